@@ -19,7 +19,6 @@ $(STAMP): setup.cfg pyproject.toml
 
 demo: $(STAMP)
 	$(PY) examples/record.py
-	$(PY) -m torchrl_swb.viz outputs/demo/dataset --episode 0 --out outputs/demo/episode0
 
 test: $(STAMP)
 	$(PY) -m pytest -n 2 tests

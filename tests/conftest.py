@@ -1,0 +1,10 @@
+"""Shared test settings: deterministic, single-threaded torch (the suite runs with -n 2)."""
+import pytest
+import torch
+
+torch.set_num_threads(1)
+
+
+@pytest.fixture(autouse=True)
+def _seed():
+    torch.manual_seed(0)

@@ -1,0 +1,33 @@
+"""Every example script runs with tiny settings (hydra overrides)."""
+import subprocess
+import sys
+from pathlib import Path
+
+from torchrl_swb.data import load_dataset
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def run(script, *overrides, cwd):
+    cmd = [sys.executable, str(ROOT / "examples" / script), *overrides]
+    res = subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-4000:]
+    return res.stdout
+
+
+def test_record_example(tmp_path):
+    out = run(
+        "record.py",
+        "env.id=swb/BranchingSpritesGame-v0",
+        "env.max_steps=6",
+        "env.num_envs=2",
+        "record.num_episodes=3",
+        f"record.out={tmp_path}/ds",
+        f"viz.out={tmp_path}/ep",
+        "record.progress=false",
+        f"hydra.run.dir={tmp_path}/hydra",
+        cwd=tmp_path,
+    )
+    assert "(3, 6) [episodes, T]" in out
+    assert load_dataset(tmp_path / "ds")["gt_position"].shape == (3, 6, 3, 2)
+    assert (tmp_path / "ep.png").exists() and (tmp_path / "ep.gif").exists()

@@ -1,0 +1,226 @@
+"""Datasets of episodes recorded through TorchRL, stored as memory-mapped TensorDicts.
+
+A dataset is a folder holding a memory-mapped TensorDict of batch ``[E, T]`` (E episodes of T
+steps) and ``dataset.json``. Step t of an episode holds the observation ``pixels`` x_t (uint8
+[H, W, 3]), its ground truth (``gt_*``), the ``action`` taken after seeing it, the ``reward``
+and ``done`` / ``terminated`` / ``truncated`` flags of that transition, ``episode`` (the
+episode's index) and ``valid`` (False on the padding after an episode that terminated early).
+The frame after the last action is not stored.
+
+Nothing half-written ever looks complete: a recording writes into a hidden ``.NAME.partial-PID``
+folder beside the target, writes ``dataset.json`` with ``"complete": true`` last, and renames the
+folder at the end; :func:`load_dataset` refuses a folder without a complete ``dataset.json``.
+
+Example:
+    >>> import tempfile, os
+    >>> from torchrl_swb.data import record_dataset, load_dataset
+    >>> root = tempfile.mkdtemp()
+    >>> path = record_dataset("swb/BranchingSprites-NoSpawn2-v0", os.path.join(root, "ds"),
+    ...                       num_episodes=2, max_steps=8, num_envs=1, progress=False)
+    >>> td = load_dataset(path)
+    >>> td.batch_size, td["pixels"].shape, td["gt_position"].shape
+    (torch.Size([2, 8]), torch.Size([2, 8, 64, 64, 3]), torch.Size([2, 8, 2, 2]))
+"""
+from __future__ import annotations
+
+import functools
+import json
+import os
+import shutil
+from pathlib import Path
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+
+DATASET_VERSION = 1
+META_FILE = "dataset.json"  # tensordict keeps its own meta.json beside it
+STEP_KEYS = ("pixels", "action")
+NEXT_KEYS = ("reward", "done", "terminated", "truncated")
+
+
+def _make_env(env_id: str, num_envs: int, seed: int, env_kwargs: dict):
+    from torchrl.envs import ParallelEnv
+
+    from .envs import make_torchrl_env
+
+    factory = functools.partial(make_torchrl_env, env_id, **env_kwargs)
+    env = factory() if num_envs == 1 else ParallelEnv(num_envs, factory)
+    env.set_seed(seed)
+    return env
+
+
+def _episode_template(step: TensorDictBase, T: int) -> TensorDict:
+    """An all-zero episode ``[T]`` with the layout of one collected step."""
+    fields = {k: step.get(k) for k in step.keys() if k in STEP_KEYS or k.startswith("gt_")}
+    fields.update({k: step.get(("next", k)) for k in NEXT_KEYS})
+    fields["reward"] = fields["reward"].reshape(())
+    for k in ("done", "terminated", "truncated"):
+        fields[k] = fields[k].reshape(())
+    fields["episode"] = torch.zeros((), dtype=torch.int64)
+    fields["valid"] = torch.zeros((), dtype=torch.bool)
+    one = TensorDict(fields, batch_size=[])
+    return one.expand(T).clone().zero_()
+
+
+def _fill_episode(template: TensorDict, steps: TensorDictBase, index: int) -> TensorDict:
+    """Copy collected steps ``[L]`` (L <= T) of one trajectory into a fresh episode ``[T]``."""
+    episode = template.clone()
+    L = steps.shape[0]
+    for key in episode.keys():
+        if key in ("episode", "valid"):
+            continue
+        src = steps.get(("next", key)) if key in NEXT_KEYS else steps.get(key)
+        episode.get(key)[:L] = src.reshape(episode.get(key)[:L].shape)
+    episode["episode"].fill_(index)
+    episode["valid"][:L] = True
+    return episode
+
+
+def record_dataset(
+    env_id: str,
+    path: str | os.PathLike,
+    *,
+    num_episodes: int,
+    max_steps: int = 100,
+    num_envs: int = 2,
+    seed: int = 0,
+    env_kwargs: dict | None = None,
+    overwrite: bool = False,
+    progress: bool = True,
+    _on_episode=None,
+) -> Path:
+    """Record ``num_episodes`` random-policy episodes of a package env into a dataset folder.
+
+    Runs a stock TorchRL :class:`~torchrl.collectors.Collector` (random policy from the action
+    spec) over a :class:`~torchrl.envs.ParallelEnv` of ``num_envs`` workers (one plain env when
+    ``num_envs == 1``). Deterministic given ``seed``.
+
+    Args:
+        env_id: a package id, e.g. ``"swb/BranchingSprites-NoSpawn2-v0"``.
+        path: target folder; must not exist unless ``overwrite=True``.
+
+    Keyword Args:
+        num_episodes: E, episodes to store.
+        max_steps: T, steps per episode (the env's ``max_steps``).
+        num_envs: parallel workers.
+        seed: seeds the envs and the random policy.
+        env_kwargs: extra keyword arguments of the gymnasium env (``image_size``, ...).
+        overwrite: replace an existing dataset, only once the new one is complete.
+        progress: show a tqdm bar.
+
+    Returns:
+        the dataset folder.
+
+    Raises:
+        ValueError: for a bad count or an existing ``path`` without ``overwrite``.
+    """
+    from torchrl.collectors import Collector
+    from tqdm.auto import tqdm
+
+    for name, value in (("num_episodes", num_episodes), ("max_steps", max_steps), ("num_envs", num_envs)):
+        if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+            raise ValueError(f"{name} must be a positive int, got {value!r}")
+    path = Path(path)
+    if path.exists() and not overwrite:
+        raise ValueError(f"path {str(path)!r} exists; pass overwrite=True to replace it")
+    env_kwargs = dict(env_kwargs or {})
+    T = max_steps
+    partial_dir = path.parent / f".{path.name}.partial-{os.getpid()}"
+    if partial_dir.exists():
+        shutil.rmtree(partial_dir)
+    partial_dir.parent.mkdir(parents=True, exist_ok=True)
+
+    torch.manual_seed(seed)
+    env = _make_env(env_id, num_envs, seed, {"max_steps": T, **env_kwargs})
+    collector = Collector(
+        env,
+        policy=None,
+        frames_per_batch=num_envs * T,
+        total_frames=-1,
+        auto_register_policy_transforms=False,
+    )
+    storage = None
+    open_trajs: dict[int, list] = {}
+    done_count = 0
+    bar = tqdm(total=num_episodes, desc=f"recording {env_id}", unit="episode", disable=not progress)
+    try:
+        for batch in collector:
+            batch = batch.reshape(-1, batch.shape[-1]) if batch.ndim > 1 else batch.unsqueeze(0)
+            for row in batch.unbind(0):  # one env's [frames] slice; loops are over envs, not K/N
+                traj = row.get(("collector", "traj_ids"))
+                for tid in traj.unique(sorted=True).tolist():
+                    steps = row[traj == tid]
+                    open_trajs.setdefault(tid, []).append(steps)
+                    if not bool(steps[-1].get(("next", "done")).any()):
+                        continue
+                    steps = torch.cat(open_trajs.pop(tid), 0)[:T]
+                    if storage is None:
+                        template = _episode_template(steps[0], T)
+                        storage = template.expand(num_episodes, T).memmap_like(prefix=partial_dir)
+                    if done_count < num_episodes:
+                        storage[done_count] = _fill_episode(template, steps, done_count)
+                        done_count += 1
+                        bar.update(1)
+                        if _on_episode is not None:
+                            _on_episode(done_count)
+            if done_count >= num_episodes:
+                break
+    finally:
+        bar.close()
+        collector.shutdown()
+    meta = {
+        "version": DATASET_VERSION,
+        "complete": True,
+        "env_id": env_id,
+        "env_kwargs": env_kwargs,
+        "num_episodes": num_episodes,
+        "max_steps": T,
+        "num_envs": num_envs,
+        "seed": seed,
+        "policy": "random",
+    }
+    (partial_dir / META_FILE).write_text(json.dumps(meta, indent=2))
+    if path.exists():  # overwrite: move the old one aside only now that the new one is complete
+        old = path.parent / f".{path.name}.old-{os.getpid()}"
+        os.replace(path, old)
+        os.replace(partial_dir, path)
+        shutil.rmtree(old)
+    else:
+        os.replace(partial_dir, path)
+    return path
+
+
+def dataset_meta(path: str | os.PathLike) -> dict:
+    """The ``dataset.json`` of a complete dataset folder.
+
+    Raises:
+        FileNotFoundError: when ``path`` holds no dataset.
+        ValueError: when the dataset is incomplete (an interrupted recording) or of another version.
+    """
+    path = Path(path)
+    meta_file = path / META_FILE
+    if not meta_file.exists():
+        hint = " (an interrupted recording?)" if path.exists() else ""
+        raise FileNotFoundError(f"path {str(path)!r} holds no complete dataset: no {META_FILE}{hint}")
+    meta = json.loads(meta_file.read_text())
+    if not meta.get("complete"):
+        raise ValueError(f"dataset {str(path)!r} is incomplete")
+    if meta.get("version") != DATASET_VERSION:
+        raise ValueError(
+            f"dataset {str(path)!r} has version {meta.get('version')}, expected {DATASET_VERSION}"
+        )
+    return meta
+
+
+def load_dataset(path: str | os.PathLike) -> TensorDict:
+    """Load a dataset as a memory-mapped TensorDict ``[E, T]`` (read lazily from disk).
+
+    Raises:
+        FileNotFoundError, ValueError: as :func:`dataset_meta`.
+    """
+    meta = dataset_meta(path)
+    td = TensorDict.load_memmap(path)
+    expected = torch.Size([meta["num_episodes"], meta["max_steps"]])
+    if td.batch_size != expected:
+        raise ValueError(f"dataset {str(path)!r} has batch {tuple(td.batch_size)}, meta says {tuple(expected)}")
+    return td
