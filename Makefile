@@ -21,7 +21,7 @@ demo: $(STAMP)
 	$(PY) examples/record.py
 
 test: $(STAMP)
-	$(PY) -m pytest -n 2 tests
+	$(PY) -m pytest -n 2
 
 bench: $(STAMP)
 	$(PY) benchmarks/envs.py

@@ -285,6 +285,10 @@ class BranchingSpritesEnv(gym.Env):
             info["gt_edge"] = np.where(self.present, leaf_edge(self.x, self.signs), -1).astype(np.int64)
         return info
 
+    def extra_info_spec(self) -> dict:
+        """``info`` keys beyond the standard ``gt_*`` ones: name -> (shape, numpy dtype)."""
+        return {"gt_edge": ((self.num_objects,), np.int64)} if self.is_game else {}
+
     def render(self):
         if self.render_mode == "rgb_array":
             return self._last_obs.copy()

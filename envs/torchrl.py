@@ -1,6 +1,7 @@
 """The package's gymnasium envs as TorchRL envs, with the ground truth read from ``info``."""
 from __future__ import annotations
 
+import numpy as np
 import torch
 
 #: ground-truth keys every env of the package reports, with their dtypes
@@ -12,10 +13,14 @@ GT_KEYS = {
     "gt_color": torch.int64,
 }
 SEGMENTS_KEY = "gt_segments"
+_TORCH_DTYPES = {"int64": torch.int64, "float32": torch.float32, "bool": torch.bool, "uint8": torch.uint8}
 
 
-def ground_truth_spec(num_objects: int, image_size: int, segments: bool = False):
-    """The TorchRL spec of the ground truth of one env with J = ``num_objects``."""
+def ground_truth_spec(num_objects: int, image_size: int, segments: bool = False, extra: dict | None = None):
+    """The TorchRL spec of the ground truth of one env with J = ``num_objects``.
+
+    ``extra`` maps further ``info`` keys to ``(shape, numpy dtype)`` (an env's ``extra_info_spec()``).
+    """
     from torchrl.data import Bounded, Composite, Unbounded
 
     J, S = num_objects, image_size
@@ -28,6 +33,8 @@ def ground_truth_spec(num_objects: int, image_size: int, segments: bool = False)
     )
     if segments:
         spec[SEGMENTS_KEY] = Bounded(0, 255, (J, S, S, 3), dtype=torch.uint8)
+    for key, (shape, np_dtype) in (extra or {}).items():
+        spec[key] = Unbounded(tuple(shape), dtype=_TORCH_DTYPES[np.dtype(np_dtype).name])
     return spec
 
 
@@ -42,7 +49,8 @@ def make_torchrl_env(env_id: str, *, ground_truth: bool = True, device=None, **e
         env_id: a registered id of the package.
 
     Keyword Args:
-        ground_truth: read ``gt_*`` from ``info`` (and ``gt_segments`` when ``segments=True``).
+        ground_truth: read ``gt_*`` from ``info`` (and ``gt_segments`` when ``segments=True``), plus
+            the keys the env declares in its ``extra_info_spec()`` (e.g. the reasoning ``label``).
         device: TorchRL device of the env.
         **env_kwargs: passed to the gymnasium env (``max_steps``, ``image_size``, ...).
 
@@ -69,7 +77,8 @@ def make_torchrl_env(env_id: str, *, ground_truth: bool = True, device=None, **e
     if ground_truth:
         base = env._env.unwrapped
         segments = bool(getattr(base, "segments", False))
-        spec = ground_truth_spec(base.num_objects, base.image_size, segments)
-        keys = list(GT_KEYS) + ([SEGMENTS_KEY] if segments else [])
+        extra = base.extra_info_spec() if hasattr(base, "extra_info_spec") else {}
+        spec = ground_truth_spec(base.num_objects, base.image_size, segments, extra)
+        keys = list(GT_KEYS) + ([SEGMENTS_KEY] if segments else []) + list(extra)
         env.set_info_dict_reader(default_info_dict_reader(keys, spec=spec))
     return env

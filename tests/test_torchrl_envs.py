@@ -72,3 +72,16 @@ def test_serial_env_matches_single_envs():
             r = e.step(r)
             assert torch.equal(r["next", "pixels"], td["next", "pixels"][i, t])
             r = r["next"]
+
+
+def test_extra_info_keys_are_read():
+    game = make_torchrl_env("swb/BranchingSpritesGame-v0", max_steps=6)
+    td = game.rollout(4)
+    assert td["next", "gt_edge"].shape == (4, 3) and td["gt_edge"].dtype == torch.int64
+    reasoning = make_torchrl_env("swb/MazeReasoning-v0", max_steps=6)
+    check_env_specs(reasoning)
+    td = reasoning.rollout(4)
+    base = reasoning._env.unwrapped
+    assert td["next", "label"].shape == (4,)
+    assert 0 <= int(td["next", "label"].min()) and int(td["next", "label"].max()) < base.num_classes
+    assert int(td["next", "label"][-1]) == base.label()
