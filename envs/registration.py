@@ -11,6 +11,8 @@ ENV_IDS: dict[str, tuple[str, dict]] = {
     "swb/BranchingSprites-Spawn2-v0": (_SPRITES, {"variant": "spawn2"}),
     "swb/BranchingSprites-Spawn4-v0": (_SPRITES, {"variant": "spawn4"}),
     "swb/BranchingSpritesGame-v0": (_SPRITES, {"variant": "game"}),
+    "swb/FoodChase3D-v0": ("torchrl_swb.envs.foodchase3d:FoodChase3DEnv", {}),
+    "swb/Billiards-v0": ("torchrl_swb.envs.billiards:BilliardsEnv", {}),
     "swb/Maze-v0": ("torchrl_swb.envs.maze:MazeEnv", {"variant": "game"}),
     "swb/MazeReasoning-v0": ("torchrl_swb.envs.maze:MazeEnv", {"variant": "reasoning"}),
 }

@@ -85,3 +85,11 @@ def test_extra_info_keys_are_read():
     assert td["next", "label"].shape == (4,)
     assert 0 <= int(td["next", "label"].min()) and int(td["next", "label"].max()) < base.num_classes
     assert int(td["next", "label"][-1]) == base.label()
+
+
+def test_foodchase_and_billiards_extra_keys():
+    for env_id, key in (("swb/FoodChase3D-v0", "gt_world_position"), ("swb/Billiards-v0", "gt_velocity")):
+        env = make_torchrl_env(env_id, max_steps=5)
+        check_env_specs(env)
+        td = env.rollout(3)
+        assert td["next", key].shape == (3, env._env.unwrapped.num_objects, 2)
