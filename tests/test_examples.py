@@ -31,3 +31,31 @@ def test_record_example(tmp_path):
     assert "(3, 6) [episodes, T]" in out
     assert load_dataset(tmp_path / "ds")["gt_position"].shape == (3, 6, 3, 2)
     assert (tmp_path / "ep.png").exists() and (tmp_path / "ep.gif").exists()
+
+
+def test_pretrain_example_smoke(tmp_path):
+    from torchrl_swb.model import SWBWorldModel
+
+    out = run(
+        "pretrain.py",
+        "model.preset=tiny",
+        f"data.path={tmp_path}/ds",
+        "data.num_episodes=2",
+        "data.max_steps=8",
+        "data.num_envs=1",
+        "train.iterations=4",
+        "train.space_iterations=2",
+        "train.batch_size=2",
+        "train.seq_len=3",
+        "train.space_batch=4",
+        "train.num_particles=2",
+        "train.log_every=1",
+        "eval.episodes=0",
+        f"out={tmp_path}/run",
+        "progress=false",
+        f"hydra.run.dir={tmp_path}/hydra",
+        cwd=tmp_path,
+    )
+    assert "trained 4 iterations" in out
+    model = SWBWorldModel.load(tmp_path / "run" / "model.pt")
+    assert model.config.image_size == 32

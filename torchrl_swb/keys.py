@@ -15,6 +15,7 @@ The belief of Structured World Belief (paper §3, §4.2) is a TensorDict of batc
     │   ├── hidden           float [*B, K, N, 128]  RNN state h
     │   └── invisible_steps  long  [*B, K, N]       counter for the optional deletion rule
     ├── log_weights  float [*B, K]                  log of the normalised particle weights
+    ├── next_id      long  [*B, K]                  the next id each particle hands out
     └── background   float [*B, K, Dbg]
 
 Import the constants, never the strings:
@@ -32,6 +33,7 @@ __all__ = [
     "FILES",
     "LOG_WEIGHTS",
     "BACKGROUND",
+    "NEXT_ID",
     "ID",
     "VISIBLE",
     "POSITION",
@@ -54,6 +56,8 @@ FILES = "files"
 LOG_WEIGHTS = "log_weights"
 #: Background state per particle, ``[*B, K, Dbg]`` (appendix "background").
 BACKGROUND = "background"
+#: Next id a particle hands out, long ``[*B, K]``; only grows, so ids are never reused.
+NEXT_ID = "next_id"
 
 # --- Fields of one object file (under FILES, batch [*B, K, N]); paper §3 "Object Files" ------
 #: Object ID, long; 0 means the file is inactive (paper: ID = null).

@@ -157,5 +157,354 @@ def main(argv=None) -> None:
     print(f"wrote {png} and {gif}")
 
 
+# ------------------------------------------------------------------------------------------------
+# Belief pictures (paper Fig. "Comparison between K=1 and K=10 for Belief Tracking and Generation")
+# ------------------------------------------------------------------------------------------------
+#: colour of the ground-truth crosses on belief pictures (not an ID_COLORS entry)
+GT_COLOR = np.array([0, 230, 255], dtype=np.uint8)
+_GAP_GREY = 80
+
+
+def _relative_weights(log_weights: np.ndarray) -> np.ndarray:
+    """``[T, K]`` log-weights -> weights normalised per step, divided by the step's largest (in (0, 1])."""
+    lw = np.asarray(log_weights, dtype=np.float64)
+    top = lw.max(-1, keepdims=True)
+    if not np.isfinite(top).all():
+        bad = np.flatnonzero(~np.isfinite(top[:, 0]))
+        raise ValueError(f"log_weights must have a finite entry at every step; steps {bad.tolist()} have none")
+    return np.exp(lw - top)  # w_k / max_k w_k, never exponentiating the unnormalised weights themselves
+
+
+def _stamp(radius: int, filled: bool) -> tuple[np.ndarray, np.ndarray]:
+    """Pixel offsets ``(dy, dx)`` of a disc (filled) or a ring (hollow, centre left empty)."""
+    R = radius + 1
+    dy, dx = np.mgrid[-R : R + 1, -R : R + 1]
+    d = np.hypot(dy, dx)
+    mask = d <= radius + 0.25 if filled else np.abs(d - radius) <= max(0.5, 0.15 * radius)
+    return dy[mask], dx[mask]
+
+
+def _trail_markers(positions, ids, visible, rel_w, columns, history, ancestors):
+    """Every marker of the trail panels of ``columns``, flattened over (column, lag, particle, file).
+
+    With ``ancestors`` the trail of particle k at step t follows its lineage (the files its
+    ancestors held); without, a past step draws the particles it had then (the paper's picture).
+    """
+    T, K, N = ids.shape
+    C = len(columns)
+    lag = np.arange(history)  # [L]
+    s = columns[:, None] - lag[None]  # [C, L] step of each lag
+    ok = s >= 0
+    s_ = np.clip(s, 0, None)
+    idx = np.broadcast_to(np.arange(K), (C, history, K)).copy()  # particle index at step s
+    if ancestors is not None:
+        for l in range(1, history):  # a loop over lags only, vectorised over columns and particles
+            step = np.clip(columns - l + 1, 0, T - 1)  # ancestors[t][k] = parent (at t - 1) of particle k
+            idx[:, l] = np.take_along_axis(ancestors[step], idx[:, l - 1], axis=1)
+        w = np.broadcast_to(rel_w[columns][:, None, :], (C, history, K))  # the descendant's weight
+    else:
+        w = rel_w[s_[..., None], idx]  # [C, L, K]
+    sk = (s_[..., None], idx)  # index [C, L, K] into [T, K, ...]
+    marker_ids = ids[sk]  # [C, L, K, N]
+    draw = (marker_ids > 0) & ok[..., None, None]
+    col = np.broadcast_to(np.arange(C)[:, None, None, None], draw.shape)[draw]
+    age = np.broadcast_to(lag[None, :, None, None], draw.shape)[draw]
+    weight = np.broadcast_to(w[..., None], draw.shape)[draw]
+    return col, positions[sk][draw], marker_ids[draw], visible[sk][draw], weight, age
+
+
+def _paint(panels: np.ndarray, col, cy, cx, colour, alpha, priority, radius, filled) -> None:
+    """Alpha-blend markers into ``panels [C, H, W, 3]`` (float) in place; per pixel the top priority wins."""
+    C, H, W, _ = panels.shape
+    pix, src = [], []
+    for r in np.unique(radius):
+        for f in (False, True):
+            sel = np.flatnonzero((radius == r) & (filled == f))
+            if sel.size == 0:
+                continue
+            dy, dx = _stamp(int(r), f)
+            ys, xs = cy[sel, None] + dy, cx[sel, None] + dx  # [S, P]
+            inside = (ys >= 0) & (ys < H) & (xs >= 0) & (xs < W)
+            rows = np.broadcast_to(sel[:, None], ys.shape)[inside]
+            pix.append((col[rows] * H + ys[inside]) * W + xs[inside])
+            src.append(rows)
+    if not pix:
+        return
+    pix, src = np.concatenate(pix), np.concatenate(src)
+    order = np.lexsort((src, priority[src], pix))  # by pixel, then priority, then marker
+    pix, src = pix[order], src[order]
+    last = np.r_[pix[1:] != pix[:-1], True]  # the top marker of every covered pixel
+    pix, src = pix[last], src[last]
+    flat = panels.reshape(-1, 3)
+    a = alpha[src, None]
+    flat[pix] = (1 - a) * flat[pix] + a * colour[src]
+
+
+def _mark_ground_truth(panels, columns, gt, radius: float) -> None:
+    """A ``+`` at every present object's true position (``x`` while it is hidden), step t of column t."""
+    pos, vis, present = (_as_numpy(gt[k]) for k in ("gt_position", "gt_visible", "gt_present"))
+    C, H, W, _ = panels.shape
+    arm = max(2, int(round(1.5 * radius)))
+    a = np.arange(-arm, arm + 1)
+    for c, t in enumerate(columns):  # a handful of objects per frame
+        for j in np.flatnonzero(present[t]):
+            cx, cy = np.rint((pos[t, j].astype(np.float64) + 1.0) / 2.0 * np.array([W, H]) - 0.5).astype(int)
+            if vis[t, j]:  # +
+                ys, xs = np.r_[cy + a, np.full_like(a, cy)], np.r_[np.full_like(a, cx), cx + a]
+            else:  # x
+                ys, xs = np.r_[cy + a, cy + a], np.r_[cx + a, cx - a]
+            keep = (ys >= 0) & (ys < H) & (xs >= 0) & (xs < W)
+            panels[c, ys[keep], xs[keep]] = GT_COLOR
+
+
+def _check_belief_arrays(frames, positions, ids, visible, log_weights, ancestors):
+    frames, positions, ids, visible, log_weights = (
+        _as_numpy(a) for a in (frames, positions, ids, visible, log_weights))
+    if frames.ndim != 4 or frames.shape[-1] != 3 or frames.dtype != np.uint8:
+        raise ValueError(f"frames must be uint8 [T, H, W, 3], got {frames.dtype} {frames.shape}")
+    T = frames.shape[0]
+    if ids.ndim != 3 or ids.shape[0] != T:
+        raise ValueError(f"ids must be [T={T}, K, N], got {ids.shape}")
+    K, N = ids.shape[1:]
+    for name, a, shape in (("positions", positions, (T, K, N, 2)), ("visible", visible, (T, K, N)),
+                           ("log_weights", log_weights, (T, K))):
+        if a.shape != shape:
+            raise ValueError(f"{name} must be {list(shape)} (T, K, N from frames and ids), got {list(a.shape)}")
+    if ancestors is not None:
+        ancestors = _as_numpy(ancestors).astype(np.int64)
+        if ancestors.shape != (T, K) or (ancestors < 0).any() or (ancestors >= K).any():
+            raise ValueError(f"ancestors must be [T={T}, K={K}] indices in [0, K), got {ancestors.shape}")
+    return frames, positions.astype(np.float64), ids.astype(np.int64), visible.astype(bool), log_weights, ancestors
+
+
+def belief_panels(frames, positions, ids, visible, log_weights, *, history: int = 8, scale: int = 4, gt=None,
+                  ancestors=None, columns=None, radius: float | None = None, backdrop: float = 0.3,
+                  gap: int = 2) -> np.ndarray:
+    """One picture per step: the observation above the belief trails (paper Fig. "K=1 and K=10").
+
+    The trail panel of step t shows, for every particle k and every active file n (id > 0), the
+    positions of the last ``history`` steps (t - history + 1 .. t), coloured by id
+    (:data:`ID_COLORS`, id 1 -> first row), a filled disc where the file was visible and a hollow
+    ring where it was not (imagination). Heavier particles draw bigger and more opaque markers
+    (size and alpha grow with w_k / max_k w_k of the step); older positions fade. Inactive files
+    (id 0) are not drawn. The panel's backdrop is the observation dimmed by ``backdrop``.
+
+    Args:
+        frames: uint8 observations ``[T, H, W, 3]``.
+        positions: file positions ``[T, K, N, 2]`` in image coordinates [-1, 1] (x right, y down).
+        ids: long ``[T, K, N]`` (0 = inactive). visible: bool ``[T, K, N]``.
+        log_weights: ``[T, K]`` particle log-weights (normalised or not; a step with no finite
+            entry is an error).
+
+    Keyword Args:
+        history: positions per trail (the paper's 8).
+        scale: integer upscaling (nearest neighbour) of observations and panels.
+        gt: optional mapping with ``gt_position [T, J, 2]``, ``gt_visible``, ``gt_present [T, J]``
+            (an episode of :func:`~torchrl_swb.evaluate.heldout_episodes`): a :data:`GT_COLOR`
+            ``+`` at each true position (``x`` while hidden).
+        ancestors: ``[T, K]`` resampling indices (``filter_episodes``): trails then follow each
+            particle's lineage and take its current weight; without, step s draws its own particles.
+        columns: the steps to draw (default all).
+        radius: marker radius of the heaviest particle in output pixels (default 2 % of the width).
+        backdrop: brightness of the observation behind the trails (0 = black).
+        gap: grey rows between the observation and the panel.
+
+    Returns:
+        uint8 ``[C, 2 * H * scale + gap, W * scale, 3]`` (C = number of columns).
+
+    Raises:
+        ValueError: for inconsistent shapes, naming the argument, or a step with no finite weight.
+
+    Example:
+        >>> import numpy as np
+        >>> from torchrl_swb.viz import ID_COLORS, belief_panels
+        >>> T, K, N = 2, 1, 1
+        >>> frames = np.zeros((T, 16, 16, 3), np.uint8)
+        >>> pos, ids = np.zeros((T, K, N, 2)), np.ones((T, K, N), int)        # file id 1 at the centre
+        >>> out = belief_panels(frames, pos, ids, np.ones((T, K, N), bool), np.zeros((T, K)))
+        >>> out.shape, bool((out[1, 64 + 2 + 32, 32] == ID_COLORS[0]).all())  # [T, 2 H + gap, W, 3]
+        ((2, 130, 64, 3), True)
+    """
+    frames, positions, ids, visible, log_weights, ancestors = _check_belief_arrays(
+        frames, positions, ids, visible, log_weights, ancestors)
+    if not isinstance(history, int) or history < 1:
+        raise ValueError(f"history must be a positive int, got {history!r}")
+    T, H, W, _ = frames.shape
+    columns = np.arange(T) if columns is None else np.asarray(columns, dtype=np.int64)
+    up = frames[columns].repeat(scale, axis=1).repeat(scale, axis=2)  # [C, Ho, Wo, 3]
+    C, Ho, Wo, _ = up.shape
+    r0 = radius if radius is not None else max(2.0, 0.02 * Wo)
+    panels = up.astype(np.float32) * backdrop
+    col, pos, mid, vis, w, age = _trail_markers(positions, ids, visible, _relative_weights(log_weights), columns,
+                                                history, ancestors)
+    centre = np.rint((pos + 1.0) / 2.0 * np.array([Wo, Ho]) - 0.5).astype(np.int64)  # [Q, 2] (x, y)
+    fade = 1.0 - 0.5 * age / history
+    _paint(panels, col, centre[:, 1], centre[:, 0], ID_COLORS[(mid - 1) % len(ID_COLORS)].astype(np.float32),
+           ((0.25 + 0.75 * w) * fade).astype(np.float32), (history - age) * 1024 + np.rint(1000 * w).astype(np.int64),
+           np.maximum(1, np.rint(r0 * (0.5 + 0.5 * w))).astype(np.int64), vis)
+    if gt is not None:
+        _mark_ground_truth(panels, columns, gt, r0)
+    sep = np.full((C, gap, Wo, 3), _GAP_GREY, np.uint8)
+    return np.concatenate((up, sep, np.clip(np.rint(panels), 0, 255).astype(np.uint8)), axis=1)
+
+
+def belief_trails(frames, positions, ids, visible, log_weights, *, history: int = 8, scale: int = 4, gt=None,
+                  ancestors=None, every: int = 1, max_frames: int | None = None, gap: int = 2, **kwargs) -> np.ndarray:
+    """The paper's belief figure as one image: observations on top, belief trails below, one column a step.
+
+    Arguments as :func:`belief_panels` (``kwargs`` go there: ``radius``, ``backdrop``); the
+    columns are every ``every``-th step (at most ``max_frames``), each trail still drawing its full
+    ``history``. Returns uint8 ``[2 * H * scale + gap, C * (W * scale + gap) - gap, 3]``.
+    """
+    T = _as_numpy(frames).shape[0]
+    columns = np.arange(0, T, every)[:max_frames]
+    panels = belief_panels(frames, positions, ids, visible, log_weights, history=history, scale=scale, gt=gt,
+                           ancestors=ancestors, columns=columns, gap=gap, **kwargs)
+    return episode_strip(panels, every=1, max_frames=len(panels), gap=gap)
+
+
+def save_belief_figure(out, frames, positions, ids, visible, log_weights, *, every: int = 5, max_frames: int = 12,
+                       fps: int = 5, segments=None, **kwargs) -> tuple[Path, Path]:
+    """Write ``OUT.png`` (:func:`belief_trails`, every ``every``-th step) and ``OUT.gif`` (every step).
+
+    ``kwargs`` go to :func:`belief_panels` (``history``, ``scale``, ``gt``, ``ancestors``, ...).
+    ``segments``: optional uint8 ``[T, h, W * scale, 3]`` rows (:func:`segment_row`) added under
+    each panel. Returns the paths of the PNG and the GIF (T frames).
+    """
+    import imageio.v3 as iio
+
+    panels = belief_panels(frames, positions, ids, visible, log_weights, **kwargs)  # [T, Hp, Wp, 3]
+    if segments is not None:
+        gap = kwargs.get("gap", 2)
+        sep = np.full((panels.shape[0], gap, panels.shape[2], 3), _GAP_GREY, np.uint8)
+        panels = np.concatenate((panels, sep, _as_numpy(segments)), axis=1)
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    png, gif = out.with_suffix(".png"), out.with_suffix(".gif")
+    iio.imwrite(png, episode_strip(panels, every=every, max_frames=max_frames))
+    iio.imwrite(gif, panels, duration=1000 / fps, loop=0)
+    return png, gif
+
+
+def file_segments(model, belief, *, particle: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Each active file of one particle rendered alone (``model.renderer``, one file in the mask).
+
+    Args:
+        model: an :class:`~torchrl_swb.model.SWBWorldModel`.
+        belief: a belief TensorDict of one env, batch ``[K]``.
+
+    Keyword Args:
+        particle: which particle (default: the heaviest).
+
+    Returns:
+        ``(images uint8 [N, S, S, 3], ids [N])``; an inactive file's image is black. Hidden files
+        are rendered too (their imagined appearance at their believed position).
+    """
+    import torch
+
+    from . import keys
+
+    if belief.batch_dims != 1:
+        raise ValueError(f"belief must have batch [K] (one env), got {list(belief.batch_size)}")
+    k = int(belief[keys.LOG_WEIGHTS].argmax()) if particle is None else int(particle)
+    files = belief[keys.FILES][k]  # [N]
+    N = files.batch_size[0]
+    where = torch.cat((files[keys.POSITION], files[keys.SCALE], files[keys.DEPTH]), -1)  # [N, 5]
+    alone = torch.eye(N, dtype=torch.bool) & (files[keys.ID] > 0)[None]  # [N (image), N (file)]
+    with torch.no_grad():
+        img = model.renderer(files[keys.WHAT].expand(N, N, -1), where.expand(N, N, 5), alone)  # [N, 3, S, S]
+    images = (img.clamp(0, 1) * 255).round().to(torch.uint8).permute(0, 2, 3, 1).numpy()
+    return images, files[keys.ID].numpy()
+
+
+def segment_row(images: np.ndarray, ids: np.ndarray, visible: np.ndarray, *, width: int) -> np.ndarray:
+    """Tile one step's file images ``[N, S, S, 3]`` into a row ``width`` wide, framed by id colour.
+
+    A hidden file's tile is shown at half brightness; an inactive file's frame is grey.
+    Returns uint8 ``[h, width, 3]``: square tiles of side h, a whole multiple of S when
+    ``width >= N * S``, else ``width // N`` (nearest-neighbour subsampling).
+    """
+    N, S = images.shape[:2]
+    side = (width // (N * S)) * S if width >= N * S else width // N
+    pick = np.arange(side) * S // side  # nearest-neighbour resampling S -> side
+    row = np.full((side, width, 3), 30, np.uint8)
+    for n in range(N):  # N tiles (a handful)
+        tile = images[n][pick][:, pick]
+        if not visible[n]:
+            tile = tile // 2
+        frame = ID_COLORS[(int(ids[n]) - 1) % len(ID_COLORS)] if ids[n] > 0 else np.array([_GAP_GREY] * 3, np.uint8)
+        tile[[0, -1], :], tile[:, [0, -1]] = frame, frame
+        row[:, n * side : (n + 1) * side] = tile
+    return row
+
+
+def belief_figure_from_model(model, episode, num_particles: int = 10, path="outputs/belief", *, seed: int = 0,
+                             lineage: bool = True, show_gt: bool = True, segments: bool = False,
+                             **kwargs) -> tuple[Path, Path]:
+    """Filter one episode (:func:`~torchrl_swb.evaluate.filter_episodes`) and write its belief figure.
+
+    Args:
+        model: an :class:`~torchrl_swb.model.SWBWorldModel`.
+        episode: a TensorDict ``[T]`` with ``pixels`` (and ``gt_*``, ``action`` when present), e.g.
+            ``heldout_episodes(...)[e]`` or a dataset episode (padding steps, ``valid`` False, dropped).
+        num_particles: K. path: output prefix (``PATH.png``, ``PATH.gif``).
+
+    Keyword Args:
+        seed: the filter's seed. lineage: trails follow each particle's ancestors.
+        show_gt: mark the ground truth when the episode has it.
+        segments: add a row per step with each file of the heaviest particle rendered alone
+            (:func:`file_segments`; a second filtering pass with the same seed, so the same beliefs).
+        kwargs: to :func:`save_belief_figure` / :func:`belief_panels` (``history``, ``scale``, ``every``, ...).
+
+    Returns:
+        the paths of the PNG and the GIF.
+    """
+    from .evaluate import filter_episodes
+
+    import torch
+
+    valid = torch.as_tensor(_as_numpy(episode["valid"])).bool() if "valid" in episode.keys() else slice(None)
+    pixels = episode["pixels"][valid]
+    actions = episode["action"][valid][None] if "action" in episode.keys() else None
+    traj = filter_episodes(model, pixels[None], actions, num_particles=num_particles, seed=seed)
+    traj = {k: v[0].numpy() for k, v in traj.items()}
+    gt = None
+    if show_gt and "gt_position" in episode.keys():
+        gt = {k: _as_numpy(episode[k][valid]) for k in ("gt_position", "gt_visible", "gt_present")}
+    rows = None
+    if segments:
+        width = model.config.image_size * kwargs.get("scale", 4)
+        rows = np.stack([segment_row(img, ids, vis, width=width)
+                         for img, ids, vis in _segments_per_step(model, pixels, actions, num_particles, seed)])
+    return save_belief_figure(path, _as_numpy(pixels), traj["position"], traj["ids"], traj["visible"],
+                              traj["log_weights"], gt=gt, ancestors=traj["ancestors"] if lineage else None,
+                              segments=rows, **kwargs)
+
+
+def _segments_per_step(model, pixels, actions, num_particles: int, seed: int):
+    """Yield ``(images [N, S, S, 3], ids [N], visible [N])`` of the heaviest particle at every step.
+
+    Replays :func:`~torchrl_swb.evaluate.filter_episodes` (eval mode, the same generator and calls).
+    """
+    import torch
+
+    from . import keys
+
+    was_training = model.training
+    model.eval()
+    g = torch.Generator().manual_seed(seed)
+    belief = model.init_belief([1], num_particles)
+    try:
+        with torch.no_grad():
+            for t in range(pixels.shape[0]):  # a loop over time only
+                a = None if actions is None or model.config.num_actions == 0 else actions[:, t]
+                belief, _ = model.filter_step(belief, pixels[t][None], a, generator=g)
+                images, ids = file_segments(model, belief[0])
+                k = int(belief[keys.LOG_WEIGHTS][0].argmax())
+                yield images, ids, belief[keys.FILES, keys.VISIBLE][0, k].numpy()
+    finally:
+        model.train(was_training)
+
+
 if __name__ == "__main__":
     main()

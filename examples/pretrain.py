@@ -1,0 +1,72 @@
+"""Pretrain the SWB world model (AESMC ELBO after a SPACE curriculum) on a recorded dataset.
+
+    python examples/pretrain.py                                   # the embedded default
+    python examples/pretrain.py resume=true                       # continue a killed run
+    python examples/pretrain.py train.iterations=20 data.num_episodes=4 out=/tmp/p   # smoke run
+
+Writes OUT/model.pt (the world model, `SWBWorldModel.load`), OUT/train_state.pt (resumable),
+OUT/history.json (the training curve), OUT/eval.json (held-out tracking figures) and the
+logger's files under OUT/logs.
+"""
+import json
+import time
+from pathlib import Path
+
+import hydra
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+from torchrl_swb.config import SWBConfig
+from torchrl_swb.data import load_dataset, record_dataset
+from torchrl_swb.evaluate import heldout_episodes, tracking_figures
+from torchrl_swb.model import SWBWorldModel
+from torchrl_swb.train import TrainConfig, train
+
+
+def make_logger(kind: str, out: Path):
+    if kind == "none":
+        return None
+    from torchrl.record.loggers import get_logger
+
+    return get_logger(kind, logger_name=str(out / "logs"), experiment_name="pretrain")
+
+
+@hydra.main(config_path=".", config_name="pretrain", version_base="1.3")
+def main(cfg: DictConfig) -> None:
+    torch.set_num_threads(2)
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    # --- model --------------------------------------------------------------------------------
+    config = getattr(SWBConfig, cfg.model.preset)(**OmegaConf.to_container(cfg.model.overrides))
+    model = SWBWorldModel(config)
+    # --- data ---------------------------------------------------------------------------------
+    path = Path(cfg.data.path)
+    if not path.exists():
+        record_dataset(cfg.data.env_id, path, num_episodes=cfg.data.num_episodes, max_steps=cfg.data.max_steps,
+                       num_envs=cfg.data.num_envs, seed=cfg.data.seed, env_kwargs={"image_size": config.image_size},
+                       progress=cfg.progress)
+    dataset = load_dataset(path)
+    if dataset["pixels"].shape[-2] != config.image_size:
+        raise ValueError(f"data.path holds {dataset['pixels'].shape[-2]}-pixel frames but the model expects "
+                         f"{config.image_size}: record a dataset at that size or choose another preset")
+    # --- train --------------------------------------------------------------------------------
+    tcfg = TrainConfig(**OmegaConf.to_container(cfg.train))
+    t0 = time.time()
+    history = train(model, dataset, tcfg, state_path=out / "train_state.pt", resume=cfg.resume,
+                    logger=make_logger(cfg.logger, out), progress=cfg.progress)
+    model.save(out / "model.pt")
+    (out / "history.json").write_text(json.dumps(history))
+    print(f"trained {history[-1]['iteration'] if history else 0} iterations in {time.time() - t0:.0f} s; "
+          f"wrote {out / 'model.pt'}")
+    # --- held-out tracking figures --------------------------------------------------------------
+    if cfg.eval.episodes > 0:
+        episodes = heldout_episodes(cfg.data.env_id, num_episodes=cfg.eval.episodes, steps=cfg.eval.steps,
+                                    image_size=config.image_size)
+        figures = tracking_figures(model, episodes, num_particles=10)
+        (out / "eval.json").write_text(json.dumps(figures, indent=2, default=float))
+        print("held-out: " + ", ".join(f"{k} {figures[k]:.3f}" for k in
+              ("visible_position_error", "reattachment_rate", "false_files_per_step", "imagination_hit_rate")))
+
+
+if __name__ == "__main__":
+    main()

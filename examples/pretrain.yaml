@@ -1,0 +1,37 @@
+# examples/pretrain.py: pretrain the SWB world model on random-policy Branching Sprites episodes.
+data:
+  path: data/nospawn2_train      # recorded first if missing
+  env_id: swb/BranchingSprites-NoSpawn2-v0
+  num_episodes: 1000
+  max_steps: 50
+  num_envs: 2
+  seed: 1000                     # held-out evaluation uses reset seeds 10000+ (never these)
+model:
+  preset: sprites                # sprites | maze | foodchase | tiny
+  overrides: {}                  # any SWBConfig field, e.g. {num_files: 4}
+train:
+  iterations: 2000
+  space_iterations: 300          # SPACE curriculum (the paper: 3000 on a GPU)
+  batch_size: 8
+  seq_len: 10
+  space_batch: 16
+  num_particles: 4
+  lr: 0.0003
+  grad_clip: 10.0
+  seed: 0
+  log_every: 10
+  checkpoint_every_s: 300
+  max_minutes: 55                # wall-clock cap (checkpointed); null = none
+eval:
+  episodes: 20                   # held-out tracking figures at the end (K = 10)
+  steps: 50
+out: outputs/pretrain
+resume: false
+logger: csv                      # csv | tensorboard | none
+progress: true
+
+hydra:
+  run:
+    dir: outputs/hydra/pretrain/${now:%Y-%m-%d_%H-%M-%S}
+  job:
+    chdir: false

@@ -1,0 +1,237 @@
+"""Behaviour and maths of the SWB world model (torchrl_swb/model.py) on the tiny config."""
+import math
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+import torchrl_swb  # noqa: F401
+from torchrl_swb import keys
+from torchrl_swb.config import SWBConfig
+from torchrl_swb.model import NEXT_ID, SWBWorldModel, as_image, vimco_signal
+
+CFG = SWBConfig.tiny()
+
+
+def sprite_frames(T=6, seed=0, n=2):
+    """uint8 [n, T, 32, 32, 3] Branching Sprites frames at the tiny config's size."""
+    env = gym.make("swb/BranchingSprites-NoSpawn2-v0", image_size=32, max_steps=T + 1)
+    eps = []
+    for e in range(n):
+        obs, _ = env.reset(seed=seed + e)
+        frames = [obs]
+        for _ in range(T - 1):
+            frames.append(env.step(0)[0])
+        eps.append(np.stack(frames))
+    return torch.as_tensor(np.stack(eps))
+
+
+@pytest.fixture(scope="module")
+def model():
+    torch.manual_seed(0)
+    return SWBWorldModel(CFG)
+
+
+def test_increment_is_the_sum_of_its_named_terms(model):
+    px = sprite_frames(4)
+    belief = model.init_belief([2], 3)
+    for t in range(4):
+        belief, out = model.filter_step(belief, px[:, t], generator=torch.Generator().manual_seed(t))
+        total = out.log_likelihood + (out.log_ratio_obj + out.log_ratio_vis + out.log_ratio_match).sum(-1)
+        torch.testing.assert_close(out.log_increment, total + out.log_ratio_background)
+        # the object term is exactly zero for files the prior imagined (invisible)
+        hidden = ~belief["files", keys.VISIBLE]
+        assert torch.all(out.log_ratio_obj[hidden] == 0)
+        # the match prior is uniform over the M + 1 slots
+        M1 = CFG.num_slots + 1
+        log_q = -(out.log_ratio_match - (-math.log(M1)))
+        assert torch.all(log_q <= 1e-6)
+        # the ELBO term is log sum_k w_{t-1} exp(increment)
+        torch.testing.assert_close(out.elbo_term, torch.logsumexp(out.log_weights_prev + out.log_increment, -1))
+        torch.testing.assert_close(belief[keys.LOG_WEIGHTS].logsumexp(-1), torch.zeros(2))
+
+
+def test_ids_unique_and_new_only_on_first_visibility(model):
+    px = sprite_frames(6)
+    belief = model.init_belief([2], 4)
+    seen_next = belief[NEXT_ID].clone()
+    for t in range(6):
+        prev_ids = belief["files", keys.ID].clone()
+        belief, out = model.filter_step(belief, px[:, t], generator=torch.Generator().manual_seed(t))
+        ids = belief["files", keys.ID]
+        anc_ids = torch.gather(prev_ids, 1, out.ancestors.unsqueeze(-1).expand_as(prev_ids))
+        active = ids > 0
+        for b in range(2):
+            for k in range(4):
+                a = ids[b, k][active[b, k]].tolist()
+                assert len(a) == len(set(a))  # unique within a particle
+        changed = ids != anc_ids
+        # an id only changes from 0 (new, and then the file is visible) or to 0 (freed)
+        assert torch.all((anc_ids[changed] == 0) | (ids[changed] == 0))
+        new = changed & (anc_ids == 0)
+        assert torch.all(belief["files", keys.VISIBLE][new])
+        assert torch.all(belief[NEXT_ID] >= torch.gather(seen_next, 1, out.ancestors))
+        seen_next = belief[NEXT_ID].clone()
+
+
+def _force_visibility(model, logit):
+    with torch.no_grad():
+        model.posterior.mlp[-1].bias[-1] = logit
+        model.prior.mlp[-1].bias[-1] = logit
+
+
+@pytest.mark.parametrize("permanence", [True, False])
+def test_object_permanence_on_and_off(permanence):
+    torch.manual_seed(0)
+    m = SWBWorldModel(CFG.replace(object_permanence=permanence))
+    px = sprite_frames(3)
+    belief = m.init_belief([2], 3)
+    _force_visibility(m, 30.0)
+    belief, _ = m.filter_step(belief, px[:, 0])
+    ids_before = belief["files", keys.ID].clone()
+    assert torch.all(ids_before > 0)  # every file bound
+    _force_visibility(m, -30.0)
+    belief, out = m.filter_step(belief, px[:, 1], alpha=1.0)
+    ids_after = belief["files", keys.ID]
+    assert not belief["files", keys.VISIBLE].any()
+    if permanence:  # hidden files keep their id and are imagined by the prior
+        anc = torch.gather(ids_before, 1, out.ancestors.unsqueeze(-1).expand_as(ids_before))
+        assert torch.equal(ids_after, anc)
+        assert torch.all(out.log_ratio_obj == 0)
+    else:  # GSWM-like: deleted
+        assert torch.all(ids_after == 0)
+
+
+def test_determinism_by_seed(model):
+    px = sprite_frames(3)
+    runs = []
+    for _ in range(2):
+        g = torch.Generator().manual_seed(123)
+        belief = model.init_belief([2], 3)
+        for t in range(3):
+            belief, _ = model.filter_step(belief, px[:, t], generator=g)
+        runs.append(belief)
+    assert (runs[0] == runs[1]).all()
+    belief = model.init_belief([2], 3)
+    for t in range(3):
+        belief, _ = model.filter_step(belief, px[:, t], generator=torch.Generator().manual_seed(7))
+    assert not torch.equal(belief["files", keys.POSITION], runs[0]["files", keys.POSITION])
+
+
+def test_every_parameter_group_gets_gradient_from_the_elbo():
+    torch.manual_seed(0)
+    m = SWBWorldModel(CFG.replace(background=True))
+    px = sprite_frames(4)
+    out = m.elbo(px, num_particles=3)
+    out.loss.backward()
+    for name, module in m.named_children():
+        grads = [p.grad for n, p in module.named_parameters() if not n.startswith("what_head")]
+        total = sum(float(g.abs().sum()) for g in grads if g is not None)
+        assert total > 0, f"no gradient reaches {name}"
+    # the encoder's slot features reach the loss only through the REINFORCE score of the match
+    # and through the glimpse proposal; check the score path alone
+    m.zero_grad()
+    m.glimpse_encoder.requires_grad_(False)
+    m.elbo(px, num_particles=3).loss.backward()
+    assert float(m.encoder.head.weight.grad.abs().sum()) > 0
+
+
+def test_elbo_improves_on_a_fixed_batch():
+    torch.manual_seed(0)
+    m = SWBWorldModel(CFG)
+    px = sprite_frames(4, n=2)
+    opt = torch.optim.Adam(m.parameters(), lr=1e-3)
+    g = lambda: torch.Generator().manual_seed(0)  # noqa: E731  common random numbers
+    with torch.no_grad():
+        before = m.elbo(px, num_particles=3, generator=g()).elbo.mean().item()
+    for _ in range(25):
+        loss = m.elbo(px, num_particles=3, generator=g()).loss
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    with torch.no_grad():
+        after = m.elbo(px, num_particles=3, generator=g()).elbo.mean().item()
+    # per frame the ELBO is about -3e3 before; 25 steps must gain clearly more than noise
+    assert after > before + 0.2 * abs(before), (before, after)
+
+
+@pytest.mark.parametrize("batch", [(), (3,), (2, 3)])
+def test_arbitrary_batch_dims(model, batch):
+    px = torch.randint(0, 256, (*batch, 32, 32, 3), dtype=torch.uint8)
+    belief = model.init_belief(batch, 2)
+    belief, out = model.filter_step(belief, px)
+    assert belief.batch_size == (*batch, 2)
+    assert out.elbo_term.shape == batch
+    future, frames = model.generate(belief, 2)
+    assert future.batch_size == (*batch, 2, 2) and frames.shape == (*batch, 2, 2, 3, 32, 32)
+
+
+def test_test_time_k_and_n_differ_from_training(model):
+    px = sprite_frames(2)
+    belief = model.init_belief([2], num_particles=7, num_files=5)
+    for t in range(2):
+        belief, out = model.filter_step(belief, px[:, t])
+    assert belief["files"].batch_size == (2, 7, 5)
+
+
+@pytest.mark.parametrize(
+    "pixels, match",
+    [
+        (torch.zeros(2, 32, 32, 4, dtype=torch.uint8), "shape"),
+        (torch.zeros(2, 3, 32, 32, dtype=torch.int32), "dtype"),
+        (torch.full((2, 3, 32, 32), float("nan")), "NaN"),
+        (torch.full((2, 3, 32, 32), 2.0), r"\[0, 1\]"),
+        (torch.zeros(3, 32, 32, 3, dtype=torch.uint8), "batch"),
+    ],
+)
+def test_bad_pixels_are_refused_and_the_belief_is_untouched(model, pixels, match):
+    belief = model.init_belief([2], 3)
+    belief, _ = model.filter_step(belief, sprite_frames(1)[:, 0])
+    before = belief.clone()
+    with pytest.raises((ValueError, TypeError), match=match):
+        model.filter_step(belief, pixels)
+    assert (belief == before).all()
+
+
+def test_uint8_and_float_pixels_agree():
+    x = torch.randint(0, 256, (2, 32, 32, 3), dtype=torch.uint8)
+    torch.testing.assert_close(as_image(x, 32), as_image(x.permute(0, 3, 1, 2).float() / 255, 32))
+
+
+def test_vimco_signal_closed_form():
+    lw = torch.log(torch.tensor([0.5, 0.25, 0.25]))
+    f = torch.tensor([1.0, -2.0, 0.5])
+    sig = vimco_signal(lw, f)
+    full = torch.logsumexp(lw + f, -1)
+    for k in range(3):
+        g = f.clone()
+        g[k] = (f.sum() - f[k]) / 2
+        torch.testing.assert_close(sig[k], full - torch.logsumexp(lw + g, -1))
+
+
+def test_save_load_round_trip_and_refusals(tmp_path, model):
+    path = model.save(tmp_path / "m.pt")
+    loaded = SWBWorldModel.load(path)
+    assert loaded.config == model.config
+    for (n, a), (_, b) in zip(model.state_dict().items(), loaded.state_dict().items()):
+        assert torch.equal(a, b), n
+    with pytest.raises(ValueError, match="another config"):
+        SWBWorldModel.load(path, config=CFG.replace(num_files=5))
+    torch.save({"format": "torchrl_swb.SWBWorldModel", "version": 99, "config": {}, "state_dict": {}}, tmp_path / "v.pt")
+    with pytest.raises(ValueError, match="version"):
+        SWBWorldModel.load(tmp_path / "v.pt")
+    (tmp_path / "junk.pt").write_text("not a checkpoint")
+    with pytest.raises(ValueError, match="not a torchrl_swb checkpoint"):
+        SWBWorldModel.load(tmp_path / "junk.pt")
+    with pytest.raises(ValueError, match="no pretrained model"):
+        SWBWorldModel.from_pretrained("nope")
+
+
+def test_action_conditioning_is_required_when_configured():
+    m = SWBWorldModel(CFG.replace(num_actions=5))
+    belief = m.init_belief([2], 2)
+    px = torch.randint(0, 256, (2, 32, 32, 3), dtype=torch.uint8)
+    with pytest.raises(ValueError, match="action"):
+        m.filter_step(belief, px)
+    m.filter_step(belief, px, torch.tensor([1, 4]))

@@ -1,0 +1,118 @@
+"""Sizes and switches of the SWB world model (seed appendix "Hyper-Parameters").
+
+Example:
+    >>> from torchrl_swb.config import SWBConfig
+    >>> cfg = SWBConfig.sprites()
+    >>> (cfg.num_files, cfg.grid_size, cfg.sigma, cfg.background)
+    (4, 8, 0.05, False)
+    >>> SWBConfig.maze().replace(num_files=6).num_files
+    6
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class SWBConfig:
+    """Every size and switch of :class:`~torchrl_swb.model.SWBWorldModel`.
+
+    Paper values (appendix table) are the defaults of the presets; the ``tiny`` preset is for tests.
+    """
+
+    # --- image and encoder (appendix "Image Encoder") -------------------------------------------
+    image_size: int = 64  #: side S of the square RGB input
+    grid_size: int = 8  #: G: the encoder's G x G cells
+    num_slots: int = 8  #: M: top-M cells by presence become slots (+ the null slot)
+    feature_dim: int = 64  #: per-cell feature size of the encoder
+    encoder_channels: tuple[int, ...] = (32, 64, 64)  #: CNN channels (one stride-2 conv each)
+    min_scale: float = 0.05  #: smallest box side (fraction of the image) the encoder proposes
+    max_scale: float = 0.25  #: largest box side (fraction of the image) the encoder proposes
+    space_prior_presence: float = 0.1  #: SPACE curriculum: prior presence probability
+    glimpse_alpha_init: float = -3.0  #: initial bias of the decoded alpha logit (glimpses start faint)
+    # --- object files (appendix table) ----------------------------------------------------------
+    num_files: int = 4  #: N: object files per particle
+    what_dim: int = 32  #: size of the `what` attribute
+    dynamics_dim: int = 8  #: size of the `dynamics` attribute
+    hidden_dim: int = 128  #: RNN hidden state size
+    glimpse_size: int = 16  #: glimpse crop side in pixels
+    glimpse_dim: int = 128  #: glimpse encoding size
+    mlp_dim: int = 128  #: width of the prior / posterior / interaction MLPs
+    match_dim: int = 64  #: width of the file-slot matching MLPs
+    head_init_std: float = 0.1  #: std of the prior / posterior at initialisation (means start at residual 0)
+    # --- background (appendix "Background") -----------------------------------------------------
+    background: bool = False  #: the background module (off for sprites, on for maze and 3D)
+    background_dim: int = 16  #: background state size
+    background_context_dim: int = 32  #: per-file background context size
+    # --- likelihood and SMC ---------------------------------------------------------------------
+    sigma: float = 0.05  #: fixed std of the Gaussian pixel likelihood ("Reconstruction Sigma")
+    num_particles: int = 10  #: K used in training
+    alpha: float = 0.6  #: soft-resampling trade-off in training (1 = plain resampling)
+    # --- switches for baselines and ablations ---------------------------------------------------
+    object_permanence: bool = True  #: off: a file is deleted when its object turns invisible
+    match_interaction: bool = True  #: off: matching without the interaction summary
+    use_glimpse: bool = True  #: off: files are updated from the matched slot directly
+    invisibility_counter: bool = False  #: free the longest-invisible file when capacity is full
+    num_actions: int = 0  #: > 0: one-hot actions condition the dynamics (the agent's object)
+
+    def __post_init__(self) -> None:
+        for name in ("image_size", "grid_size", "num_slots", "num_files", "what_dim", "dynamics_dim",
+                     "hidden_dim", "glimpse_size", "glimpse_dim", "mlp_dim", "match_dim", "num_particles"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+                raise ValueError(f"{name} must be a positive int, got {value!r}")
+        if self.num_slots > self.grid_size**2:
+            raise ValueError(f"num_slots must be <= grid_size**2 = {self.grid_size**2}, got {self.num_slots}")
+        if not 0.0 < self.alpha <= 1.0:
+            raise ValueError(f"alpha must be in (0, 1], got {self.alpha}")
+        if not self.sigma > 0:
+            raise ValueError(f"sigma must be > 0, got {self.sigma}")
+        if self.num_actions < 0:
+            raise ValueError(f"num_actions must be >= 0, got {self.num_actions}")
+
+    def replace(self, **changes) -> "SWBConfig":
+        """A copy with some fields changed (validated again)."""
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "SWBConfig":
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise ValueError(f"unknown SWBConfig fields {unknown}")
+        d = dict(d)
+        if "encoder_channels" in d:
+            d["encoder_channels"] = tuple(d["encoder_channels"])
+        return cls(**d)
+
+    # --- presets (appendix table) -------------------------------------------------------------------
+    @classmethod
+    def sprites(cls, **changes) -> "SWBConfig":
+        """2D Branching Sprites: N = 4, G = 8, background off, σ = 0.05."""
+        return cls(**changes)
+
+    @classmethod
+    def maze(cls, **changes) -> "SWBConfig":
+        """2D Maze: N = 8, G = 16, background on, σ = 0.075, the agent's 5 moves in the dynamics."""
+        base = dict(num_files=8, grid_size=16, num_slots=12, background=True, sigma=0.075, num_actions=5,
+                    encoder_channels=(32, 64))
+        return cls(**{**base, **changes})
+
+    @classmethod
+    def foodchase(cls, **changes) -> "SWBConfig":
+        """3D Food Chase: N = 8, G = 16, background on, σ = 0.1, the agent's 9 actions in the dynamics."""
+        base = dict(num_files=8, grid_size=16, num_slots=12, background=True, sigma=0.1, num_actions=9,
+                    encoder_channels=(32, 64))
+        return cls(**{**base, **changes})
+
+    @classmethod
+    def tiny(cls, **changes) -> "SWBConfig":
+        """Small sizes for tests: 32 x 32 images, N = 3, K = 4."""
+        base = dict(image_size=32, grid_size=4, num_slots=4, feature_dim=16, encoder_channels=(8, 16, 16),
+                    num_files=3, what_dim=8, dynamics_dim=4, hidden_dim=16, glimpse_size=8, glimpse_dim=16,
+                    mlp_dim=32, match_dim=16, background_dim=4, background_context_dim=8, num_particles=4)
+        return cls(**{**base, **changes})

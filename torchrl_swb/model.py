@@ -1,0 +1,584 @@
+"""The SWB world model: one SMC filter step over object files, generation, the AESMC ELBO.
+
+Paper §4 and appendix "SPACE-based Implementation". One :meth:`SWBWorldModel.filter_step`
+(DESIGN.md "One filter step"), batched over ``[*B, K, N]`` with no loop over K, N or M:
+
+1. resample the particles by their weights (soft resampling with α, appendix "Soft-Resampling");
+2. encode x_t once per env: G x G cells, the top-M become slots, the null slot is row 0;
+3. match every file to a slot (Algorithm 1): logits [*B, K, N, M+1], m ~ Categorical, log q(m),
+   uniform prior log p(m) = -log(M+1);
+4. glimpse: proposal box from (file, u_m), a 16 x 16 spatial-transformer crop, its encoding;
+5. background (when on): z^bg, its image and a context crop per file;
+6. file interaction (GNN) -> prior and posterior heads; z^vis ~ posterior; z^obj ~ posterior where
+   visible, prior where not (imagination); position = previous position + velocity;
+7. ids (a new id at first visibility), permanence / deletion rules, RNN update;
+8. render every particle, log p(x_t | s_t) with the fixed σ;
+9. log-weight increment = log p(x|s) + Σ_n [w^file + w^match] (+ background); w^ID = 1 since the id is
+   a deterministic function of (z^vis, i_{t-1}).
+
+Parametrisation (written down because the paper leaves it open): the heads predict *residuals*:
+the prior's velocity, scale, depth and what are offsets from the file's previous values (so an
+untrained prior keeps a file moving at constant velocity with a constant appearance), and the
+posterior's velocity and scale are offsets from the proposal box (its centre minus the previous
+position, its size) and its what an offset from the matched slot's SPACE ``what`` (the code the
+curriculum taught the shared glimpse decoder; the file's own ``what`` for the null slot). The distributions are the paper's Normals; only their means are shifted.
+
+Gradients: continuous latents are reparameterised; the match index and the visibility are
+discrete: their log q is returned per particle (``log_q_discrete``) for the REINFORCE surrogate
+of :meth:`SWBWorldModel.elbo`; ancestor indices carry none (soft-resampled weights do).
+"""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import NamedTuple
+
+import torch
+import torch.nn.functional as F
+from tensordict import TensorDict
+from torch import nn
+
+from . import keys
+from .belief import gather_particles, normalize_log_weights, soft_resample
+from .config import SWBConfig
+from .nn.background import Background
+from .nn.dynamics import (
+    FileInteraction,
+    FileRNN,
+    FileStats,
+    PosteriorHead,
+    PriorHead,
+    assign_ids,
+    capacity_full,
+    delete_invisible,
+    file_features,
+    file_state_dim,
+    free_longest_invisible,
+    sample_files,
+    update_invisible_steps,
+)
+from .nn.encoder import GridEncoder, select_top_m
+from .nn.glimpse import GlimpseEncoder, GlimpseProposal
+from .nn.matching import FileSlotMatcher, gather_slots
+from .nn.renderer import GlimpseDecoder, Renderer
+
+CHECKPOINT_VERSION = 1
+NEXT_ID = keys.NEXT_ID
+_FLOAT_FIELDS = {keys.POSITION: 2, keys.SCALE: 2, keys.DEPTH: 1, keys.VELOCITY: 2}
+
+
+class StepOutput(NamedTuple):
+    """What one filter step reports besides the new belief (all ``[*B, K]`` unless said).
+
+    ``log_increment``: the log-weight increment; ``log_weights_prev``: the (soft-resampled)
+    weights it was added to; ``elbo_term`` ``[*B]``: log Σ_k w_{t-1}^k exp(increment);
+    ``log_q_discrete``: Σ_n log q(m) + log q(z^vis) (REINFORCE); ``ancestors``: resampling
+    indices; ``log_likelihood``: log p(x_t | s_t); ``rendered``: ``[*B, K, 3, H, W]`` means;
+    the named terms of the increment (§4.2.2): ``log_ratio_obj``, ``log_ratio_vis``,
+    ``log_ratio_match`` ``[*B, K, N]`` (w^file = obj + vis, w^match) and ``log_ratio_background``.
+    ``increment = log_likelihood + Σ_n (obj + vis + match) + background``.
+    """
+
+    log_increment: torch.Tensor
+    log_weights_prev: torch.Tensor
+    elbo_term: torch.Tensor
+    log_q_discrete: torch.Tensor
+    ancestors: torch.Tensor
+    log_likelihood: torch.Tensor
+    rendered: torch.Tensor
+    log_ratio_obj: torch.Tensor
+    log_ratio_vis: torch.Tensor
+    log_ratio_match: torch.Tensor
+    log_ratio_background: torch.Tensor
+
+
+def as_image(pixels, image_size: int) -> torch.Tensor:
+    """Pixels as float ``[*B, 3, S, S]`` in [0, 1]: uint8 ``[*B, S, S, 3]`` or float ``[*B, 3, S, S]``.
+
+    Raises:
+        TypeError: for another dtype. ValueError: for another shape, values outside [0, 1] or NaN.
+    """
+    if not isinstance(pixels, torch.Tensor):
+        pixels = torch.as_tensor(pixels)
+    S = image_size
+    if pixels.dtype == torch.uint8:
+        if pixels.dim() < 3 or tuple(pixels.shape[-3:]) != (S, S, 3):
+            raise ValueError(f"uint8 pixels must be [*B, {S}, {S}, 3], got shape {tuple(pixels.shape)}")
+        return pixels.movedim(-1, -3).float().div_(255.0)
+    if pixels.is_floating_point():
+        if pixels.dim() < 3 or tuple(pixels.shape[-3:]) != (3, S, S):
+            raise ValueError(f"float pixels must be [*B, 3, {S}, {S}] in [0, 1], got shape {tuple(pixels.shape)}")
+        if torch.isnan(pixels).any():
+            raise ValueError("pixels contain NaN")
+        if pixels.min() < 0 or pixels.max() > 1:
+            raise ValueError(
+                f"float pixels must lie in [0, 1], got [{pixels.min().item():.3g}, {pixels.max().item():.3g}]"
+            )
+        return pixels.float()
+    raise TypeError(f"pixels must be uint8 [*B, H, W, 3] or float [*B, 3, H, W], got dtype {pixels.dtype}")
+
+
+def _start_at_residual_zero(head, std: float) -> None:
+    """Start a prior / posterior head at residual 0 with a small std (weights still learn).
+
+    With the residual parametrisation an untrained posterior then puts a file exactly on its
+    proposal box and an untrained prior keeps it moving at constant velocity; a default-initialised
+    head instead drew positions with std ~0.7 of the image, and 60 ELBO iterations had not
+    brought the files back near their objects (measured on Branching Sprites).
+    """
+    last = head.mlp[-1]  # Linear(hidden, 2 Dobj + 1): loc, raw std, visibility logit
+    D = head.obj_dim
+    with torch.no_grad():
+        last.weight[: 2 * D].zero_()
+        last.bias[:D].zero_()
+        last.bias[D : 2 * D].fill_(math.log(math.expm1(max(std - head.min_std, 1e-4))))
+
+
+class _FaintAlpha(nn.Module):
+    """A glimpse decoder whose alpha logit is offset by a constant (``glimpse_alpha_init``).
+
+    The family of glimpses is unchanged (a learned bias absorbs any offset); only the start is:
+    glimpses begin nearly transparent. Without it the SPACE curriculum on sprites switched every
+    cell's presence off within 20 iterations (faint glimpses on empty cells cost little, so the
+    gradient on sprite cells wins).
+    """
+
+    def __init__(self, decoder: GlimpseDecoder, offset: float):
+        super().__init__()
+        self.inner, self.offset, self.what_dim = decoder, float(offset), decoder.what_dim
+
+    def forward(self, what: torch.Tensor) -> torch.Tensor:
+        g = self.inner(what)  # [*S, C + 1, g, g] in (0, 1)
+        if self.offset == 0.0:
+            return g
+        alpha = torch.sigmoid(_logit(g[..., -1:, :, :], 1e-6) + self.offset)
+        return torch.cat((g[..., :-1, :, :], alpha), -3)
+
+
+def _logit(p: torch.Tensor, eps: float = 1e-3) -> torch.Tensor:
+    p = p.clamp(eps, 1 - eps)
+    return p.log() - (-p).log1p()
+
+
+def vimco_signal(log_weights: torch.Tensor, increment: torch.Tensor) -> torch.Tensor:
+    """Per-particle learning signal of one ELBO term for REINFORCE (VIMCO, Mnih & Rezende 2016).
+
+    L = log Σ_k w_k e^{f_k}; the signal of particle k is L − L_{−k}, where L_{−k} replaces f_k by
+    the mean of the other particles' f (leave-one-out baseline). Detached. ``[*B, K]`` each.
+    With K = 1 the baseline is L itself minus a running mean kept by the trainer; here 0.
+    """
+    with torch.no_grad():
+        K = increment.shape[-1]
+        if K == 1:
+            return torch.zeros_like(increment)
+        f = increment
+        full = torch.logsumexp(log_weights + f, -1, keepdim=True)  # [*B, 1]
+        mean_others = (f.sum(-1, keepdim=True) - f) / (K - 1)  # [*B, K]
+        # replace f_k by mean_others_k in the sum, for every k at once
+        others = log_weights + f  # [*B, K]
+        lse_all = torch.logsumexp(others, -1, keepdim=True)
+        # log(Σ_{j≠k} e^{others_j}) computed stably via log(e^{lse} − e^{others_k})
+        without_k = lse_all + torch.log1p(-torch.exp((others - lse_all).clamp(max=-1e-7)))
+        replaced = torch.logaddexp(without_k, log_weights + mean_others)
+        return full - replaced
+
+
+class SWBWorldModel(nn.Module):
+    """Structured World Belief world model (paper §4).
+
+    Args:
+        config: an :class:`~torchrl_swb.config.SWBConfig` (kept as ``model.config``).
+
+    Example:
+        >>> import torch
+        >>> from torchrl_swb import SWBConfig, SWBWorldModel
+        >>> _ = torch.manual_seed(0)
+        >>> model = SWBWorldModel(SWBConfig.tiny())
+        >>> belief = model.init_belief([2], num_particles=3)        # 2 envs, K = 3
+        >>> pixels = torch.randint(0, 256, (2, 32, 32, 3), dtype=torch.uint8)
+        >>> belief, out = model.filter_step(belief, pixels)
+        >>> belief["files"].batch_size, out.elbo_term.shape        # [B, K, N], [B]
+        (torch.Size([2, 3, 3]), torch.Size([2]))
+    """
+
+    def __init__(self, config: SWBConfig):
+        super().__init__()
+        if not isinstance(config, SWBConfig):
+            raise TypeError(f"config must be an SWBConfig, got {type(config).__name__}")
+        self.config = c = config
+        # one glimpse decoder for the SPACE curriculum and the renderer, so the curriculum pretrains it
+        self.decoder = _FaintAlpha(GlimpseDecoder(what_dim=c.what_dim, glimpse_size=c.glimpse_size), c.glimpse_alpha_init)
+        self.encoder = GridEncoder(
+            image_size=c.image_size, grid_size=c.grid_size, feature_dim=c.feature_dim, what_dim=c.what_dim,
+            channels=tuple(c.encoder_channels), min_scale=c.min_scale, max_scale=c.max_scale,
+            glimpse_size=c.glimpse_size, sigma=c.sigma, prior_pres_prob=c.space_prior_presence, decoder=self.decoder,
+        )
+        state_dim = file_state_dim(c.what_dim, c.dynamics_dim)  # Ds
+        self.file_dim = state_dim + 1 + c.hidden_dim  # matcher / proposal input: z, active, h
+        self.matcher = FileSlotMatcher(
+            self.file_dim, self.encoder.slot_dim, hidden_dim=c.match_dim, interaction_dim=c.match_dim,
+            interaction=c.match_interaction,
+        )
+        self.proposal = GlimpseProposal(self.file_dim, hidden_dim=c.match_dim, min_scale=c.min_scale, max_scale=c.max_scale)
+        self.glimpse_encoder = GlimpseEncoder(glimpse_size=c.glimpse_size, out_dim=c.glimpse_dim) if c.use_glimpse else None
+        obs_dim = (c.glimpse_dim if c.use_glimpse else self.encoder.slot_dim) + 4  # + proposal box
+        self.background = (
+            Background(bg_dim=c.background_dim, image_size=c.image_size, context_dim=c.background_context_dim,
+                       crop_size=c.glimpse_size)
+            if c.background else None
+        )
+        self.interaction = FileInteraction(
+            state_dim, hidden_dim=c.hidden_dim, bg_dim=c.background_context_dim if c.background else 0,
+            action_dim=c.num_actions, node_dim=c.mlp_dim, message_dim=c.mlp_dim, out_dim=c.mlp_dim,
+        )
+        self.prior = PriorHead(c.mlp_dim, what_dim=c.what_dim, dynamics_dim=c.dynamics_dim, hidden=c.mlp_dim)
+        self.posterior = PosteriorHead(c.mlp_dim, obs_dim, what_dim=c.what_dim, dynamics_dim=c.dynamics_dim, hidden=c.mlp_dim)
+        self.rnn = FileRNN(state_dim, hidden_dim=c.hidden_dim)
+        for head in (self.prior, self.posterior):
+            _start_at_residual_zero(head, c.head_init_std)
+        self.renderer = Renderer(what_dim=c.what_dim, image_size=c.image_size, glimpse_size=c.glimpse_size,
+                                 sigma=c.sigma, decoder=self.decoder)
+
+    # ------------------------------------------------------------------------------- belief
+    def init_belief(self, batch_shape=(), num_particles: int | None = None, num_files: int | None = None) -> TensorDict:
+        """The belief at the start of an episode: every file inactive, uniform weights.
+
+        K and N default to the config's; both may differ at test time (the paper runs K up to 30
+        and N 4 -> 8 with a model trained at K = 10, N = 4).
+
+        Returns a TensorDict of batch ``[*batch_shape, K]`` (see :mod:`torchrl_swb.keys`).
+        """
+        c = self.config
+        K = c.num_particles if num_particles is None else int(num_particles)
+        N = c.num_files if num_files is None else int(num_files)
+        if K < 1 or N < 1:
+            raise ValueError(f"num_particles and num_files must be >= 1, got {num_particles}, {num_files}")
+        B = tuple(batch_shape)
+        dims = B + (K, N)
+        dev = next(self.parameters()).device
+        z = lambda *d: torch.zeros(*dims, *d, device=dev)  # noqa: E731
+        files = TensorDict(
+            {keys.ID: torch.zeros(dims, dtype=torch.long, device=dev), keys.VISIBLE: torch.zeros(dims, dtype=torch.bool, device=dev),
+             keys.POSITION: z(2), keys.SCALE: z(2), keys.DEPTH: z(1), keys.VELOCITY: z(2), keys.WHAT: z(c.what_dim),
+             keys.DYNAMICS: z(c.dynamics_dim), keys.HIDDEN: z(c.hidden_dim),
+             keys.INVISIBLE_STEPS: torch.zeros(dims, dtype=torch.long, device=dev)},
+            batch_size=dims,
+        )
+        belief = TensorDict(
+            {keys.FILES: files, keys.LOG_WEIGHTS: torch.full(B + (K,), -math.log(K), device=dev),
+             NEXT_ID: torch.ones(B + (K,), dtype=torch.long, device=dev)},
+            batch_size=B + (K,),
+        )
+        if c.background:
+            belief[keys.BACKGROUND] = torch.zeros(B + (K, c.background_dim), device=dev)
+        return belief
+
+    def _check_belief(self, belief) -> tuple[tuple[int, ...], int]:
+        """Batch dims and K of a belief. N may differ from ``config.num_files`` (test-time N)."""
+        if not isinstance(belief, TensorDict) or keys.FILES not in belief.keys() or belief.batch_dims < 1:
+            raise TypeError("belief must be a TensorDict [*B, K] from init_belief() or filter_step()")
+        return tuple(belief.batch_size[:-1]), belief.batch_size[-1]
+
+    # ----------------------------------------------------------------------------- pieces
+    def _file_vectors(self, files: TensorDict) -> tuple[torch.Tensor, torch.Tensor]:
+        state = file_features(files[keys.POSITION], files[keys.SCALE], files[keys.DEPTH], files[keys.VELOCITY],
+                              files[keys.WHAT], files[keys.DYNAMICS], files[keys.VISIBLE])  # [*B, K, N, Ds]
+        active = (files[keys.ID] > 0).unsqueeze(-1).to(state.dtype)
+        return state, torch.cat((state, active, files[keys.HIDDEN]), -1)  # [*B, K, N, Df]
+
+    def _action(self, action, batch: tuple[int, ...]) -> torch.Tensor | None:
+        A = self.config.num_actions
+        if A == 0:
+            return None
+        if action is None:
+            raise ValueError(f"action is required: the model conditions its dynamics on {A} actions")
+        action = torch.as_tensor(action)
+        if action.is_floating_point() and tuple(action.shape) == batch + (A,):
+            onehot = action
+        elif not action.is_floating_point() and tuple(action.shape) in (batch, batch + (1,)):
+            onehot = F.one_hot(action.reshape(batch).long(), A).float()
+        else:
+            raise ValueError(f"action must be int {batch} or one-hot {batch + (A,)}, got {action.dtype} {tuple(action.shape)}")
+        return onehot.unsqueeze(-2)  # [*B, 1, A], broadcast over K
+
+    def _residual(self, stats: FileStats, files: TensorDict, *, prior: bool, box: torch.Tensor | None,
+                  what: torch.Tensor | None = None) -> FileStats:
+        """Shift the heads' means to residuals (see the module docstring). Layout: depth, scale, velocity, what, dyn."""
+        c = self.config
+        lo, hi = c.min_scale, c.max_scale
+        parts = list(stats.loc.split((1, 2, 2, c.what_dim, c.dynamics_dim), -1))
+        if prior:
+            parts[0] = parts[0] + files[keys.DEPTH]
+            parts[1] = parts[1] + _logit((files[keys.SCALE] - lo) / (hi - lo))
+            parts[2] = parts[2] + files[keys.VELOCITY]
+            parts[3] = parts[3] + files[keys.WHAT]
+        else:
+            parts[1] = parts[1] + _logit((box[..., 2:] - lo) / (hi - lo))
+            parts[2] = parts[2] + (box[..., :2] - files[keys.POSITION])
+            parts[3] = parts[3] + what
+        return FileStats(torch.cat(parts, -1), stats.scale, stats.vis_logits)
+
+    # --------------------------------------------------------------------------- filtering
+    def filter_step(self, belief: TensorDict, pixels, action=None, *, alpha: float | None = None,
+                    generator: torch.Generator | None = None) -> tuple[TensorDict, StepOutput]:
+        """One belief update b_{t-1} -> b_t with the observation x_t (paper §4.2).
+
+        Args:
+            belief: TensorDict ``[*B, K]`` (from :meth:`init_belief` or a previous step).
+            pixels: x_t, uint8 ``[*B, H, W, 3]`` or float ``[*B, 3, H, W]`` in [0, 1].
+            action: a_{t-1} (int ``[*B]`` or one-hot ``[*B, A]``), required iff ``num_actions > 0``.
+
+        Keyword Args:
+            alpha: soft-resampling α; default ``config.alpha`` in training mode, 1 in eval mode.
+            generator: random generator for every sample of the step (determinism by seed).
+
+        Returns:
+            ``(belief_t, StepOutput)``; the input belief is not modified.
+
+        Raises:
+            TypeError, ValueError: for bad pixels (shape, dtype, range, NaN) or a bad action;
+                nothing is computed then.
+        """
+        c = self.config
+        x = as_image(pixels, c.image_size)  # [*B, 3, S, S]
+        batch, K = self._check_belief(belief)
+        if tuple(x.shape[:-3]) != batch:
+            raise ValueError(f"pixels have batch {tuple(x.shape[:-3])} but the belief has batch {batch}")
+        a = self._action(action, batch)
+        alpha = (c.alpha if self.training else 1.0) if alpha is None else alpha
+        # 1. resample (the weights carried into step t)
+        ancestors, log_w = soft_resample(belief[keys.LOG_WEIGHTS], alpha, generator)
+        prev = gather_particles(belief.exclude(keys.LOG_WEIGHTS), ancestors)
+        files = prev[keys.FILES]
+        ids, active = files[keys.ID], files[keys.ID] > 0
+        # 2. slots, shared by the K particles of an env
+        cells = self.encoder(x)
+        slots = select_top_m(cells, c.num_slots)  # u [*B, M+1, Du], box [*B, M+1, 4]
+        top = slots.cell_index[..., 1:, None].expand(*slots.cell_index.shape[:-1], c.num_slots, c.what_dim)
+        slot_what = F.pad(cells.what_loc.gather(-2, top), (0, 0, 1, 0))  # [*B, M+1, Dw], null row 0
+        # 3. match
+        state, fvec = self._file_vectors(files)
+        logits = self.matcher(fvec, slots.u)  # [*B, K, N, M+1]
+        m = torch.multinomial(logits.detach().softmax(-1).reshape(-1, logits.shape[-1]), 1, generator=generator)
+        m = m.view(logits.shape[:-1])  # [*B, K, N]
+        log_q_m = logits.log_softmax(-1).gather(-1, m.unsqueeze(-1)).squeeze(-1)  # [*B, K, N]
+        log_p_m = -math.log(logits.shape[-1])
+        # 4. glimpse
+        prev_box = torch.cat((files[keys.POSITION], files[keys.SCALE]), -1)
+        box = self.proposal(fvec, slots.box, m, file_box=prev_box)  # [*B, K, N, 4]
+        if self.glimpse_encoder is not None:
+            obs = self.glimpse_encoder.crop_and_encode(x, box)  # [*B, K, N, Dg]
+        else:
+            obs = gather_slots(slots.u, m)  # [*B, K, N, Du]
+        # 5. background
+        bg = None
+        if self.background is not None:
+            bg = self.background(prev[keys.BACKGROUND], files[keys.POSITION], files[keys.SCALE],
+                                 self.background.encode(x), generator=generator)
+        # 6. dynamics, imagination
+        e = self.interaction(state, files[keys.HIDDEN], active, bg_context=None if bg is None else bg.context, action=a)
+        prior = self._residual(self.prior(e), files, prior=True, box=None)
+        what_base = torch.where((m == 0).unsqueeze(-1), files[keys.WHAT], gather_slots(slot_what, m))  # [*B, K, N, Dw]
+        post = self._residual(self.posterior(e, torch.cat((obs, box), -1)), files, prior=False, box=box, what=what_base)
+        s = sample_files(prior, post, files[keys.POSITION], what_dim=c.what_dim, scale_range=(c.min_scale, c.max_scale),
+                         generator=generator)
+        new_files, next_id = self._commit(files, s, prev[NEXT_ID])
+        # 8. render and weigh
+        where = torch.cat((new_files[keys.POSITION], new_files[keys.SCALE], new_files[keys.DEPTH]), -1)
+        rendered = self.renderer(new_files[keys.WHAT], where, new_files[keys.VISIBLE],
+                                 background=None if bg is None else bg.image)  # [*B, K, 3, H, W]
+        log_lik = self.renderer.log_likelihood(x, rendered)  # [*B, K]
+        log_ratio_match = log_p_m - log_q_m  # [*B, K, N]
+        log_ratio_bg = torch.zeros_like(log_lik) if bg is None else bg.log_ratio
+        increment = log_lik + (s.log_ratio_obj + s.log_ratio_vis + log_ratio_match).sum(-1) + log_ratio_bg
+        elbo_term = torch.logsumexp(log_w + increment, -1)  # [*B]
+        out = TensorDict(
+            {keys.FILES: new_files, keys.LOG_WEIGHTS: normalize_log_weights(log_w + increment), NEXT_ID: next_id},
+            batch_size=belief.batch_size,
+        )
+        if bg is not None:
+            out[keys.BACKGROUND] = bg.z
+        log_q_discrete = (log_q_m + s.log_q_vis).sum(-1)  # [*B, K]
+        return out, StepOutput(increment, log_w, elbo_term, log_q_discrete, ancestors, log_lik, rendered,
+                               s.log_ratio_obj, s.log_ratio_vis, log_ratio_match, log_ratio_bg)
+
+    def _commit(self, files: TensorDict, s, next_id: torch.Tensor) -> tuple[TensorDict, torch.Tensor]:
+        """Ids, the deletion rules and the RNN update after a sample (step 7 of the module docstring).
+
+        Inactive files (id 0 after the rules) are reset to the initial state.
+        """
+        c = self.config
+        ids, visible, counter = files[keys.ID], s.visible, files[keys.INVISIBLE_STEPS]
+        new_ids, next_id = assign_ids(ids, visible, next_id)
+        if not c.object_permanence:  # GSWM-like: a file is deleted when its object is invisible
+            new_ids, _ = delete_invisible(new_ids, visible)
+        elif c.invisibility_counter:  # keep one file free: release the longest-invisible one
+            new_ids, _ = free_longest_invisible(new_ids, counter, capacity_full(new_ids))
+        active = new_ids > 0
+        visible = visible & active
+        state = file_features(s.position, s.scale, s.depth, s.velocity, s.what, s.dynamics, visible)
+        hidden = self.rnn(state, files[keys.HIDDEN], reset=ids == 0, active=active)  # [*B, K, N, Dh]
+        keep = active.unsqueeze(-1).to(state.dtype)
+        new = TensorDict(
+            {keys.ID: new_ids, keys.VISIBLE: visible, keys.POSITION: s.position * keep, keys.SCALE: s.scale * keep,
+             keys.DEPTH: s.depth * keep, keys.VELOCITY: s.velocity * keep, keys.WHAT: s.what * keep,
+             keys.DYNAMICS: s.dynamics * keep, keys.HIDDEN: hidden,
+             keys.INVISIBLE_STEPS: update_invisible_steps(counter, visible, active)},
+            batch_size=files.batch_size,
+        )
+        return new, next_id
+
+    # -------------------------------------------------------------------------- generation
+    @torch.no_grad()
+    def generate(self, belief: TensorDict, steps: int, actions=None, *,
+                 generator: torch.Generator | None = None) -> tuple[TensorDict, torch.Tensor]:
+        """Roll the belief forward with the prior (imagination of every file), no observation.
+
+        Paper §6.1 "generation" and appendix "Generation": files interact, z^vis and z^obj are
+        drawn from the prior, the RNN is updated, ids carried (a file the prior makes visible for
+        the first time gets a new id); weights are unchanged (nothing is observed).
+
+        Args:
+            belief: TensorDict ``[*B, K]``.
+            steps: number of future steps.
+            actions: ``[*B, steps]`` ints (or ``[*B, steps, A]`` one-hot), iff ``num_actions > 0``.
+
+        Returns:
+            ``(beliefs [*B, steps, K], frames [*B, steps, K, 3, H, W])``: the imagined beliefs and
+            the rendered means. Runs under no_grad.
+        """
+        if not isinstance(steps, int) or steps < 1:
+            raise ValueError(f"steps must be a positive int, got {steps!r}")
+        batch, K = self._check_belief(belief)
+        out_beliefs, frames = [], []
+        for t in range(steps):  # a loop over time only
+            a = None if actions is None else torch.as_tensor(actions).select(len(batch), t)
+            belief, frame = self._prior_step(belief, self._action(a, batch), generator)
+            out_beliefs.append(belief)
+            frames.append(frame)
+        d = len(batch)
+        return torch.stack(out_beliefs, d), torch.stack(frames, d)
+
+    def _prior_step(self, belief: TensorDict, a, generator) -> tuple[TensorDict, torch.Tensor]:
+        c = self.config
+        files = belief[keys.FILES]
+        state, _ = self._file_vectors(files)
+        bg = None
+        if self.background is not None:
+            bg = self.background(belief[keys.BACKGROUND], files[keys.POSITION], files[keys.SCALE], None, generator=generator)
+        e = self.interaction(state, files[keys.HIDDEN], files[keys.ID] > 0,
+                             bg_context=None if bg is None else bg.context, action=a)
+        prior = self._residual(self.prior(e), files, prior=True, box=None)
+        s = sample_files(prior, None, files[keys.POSITION], what_dim=c.what_dim,
+                         scale_range=(c.min_scale, c.max_scale), generator=generator)
+        new_files, next_id = self._commit(files, s, belief[NEXT_ID])
+        where = torch.cat((new_files[keys.POSITION], new_files[keys.SCALE], new_files[keys.DEPTH]), -1)
+        frame = self.renderer(new_files[keys.WHAT], where, new_files[keys.VISIBLE],
+                              background=None if bg is None else bg.image)
+        out = belief.clone(False)
+        out[keys.FILES], out[NEXT_ID] = new_files, next_id
+        if bg is not None:
+            out[keys.BACKGROUND] = bg.z
+        return out, frame
+
+    # ------------------------------------------------------------------------------- ELBO
+    def elbo(self, pixels, actions=None, *, num_particles: int | None = None, alpha: float | None = None,
+             generator: torch.Generator | None = None) -> "ElboOutput":
+        """AESMC ELBO (1/T) Σ_t log Σ_k w_t^k of sequences, with the REINFORCE surrogate (paper §4.3).
+
+        Args:
+            pixels: ``[*B, T, H, W, 3]`` uint8 or ``[*B, T, 3, H, W]`` float.
+            actions: ``[*B, T]`` (a_{t-1} for frame t; the first is ignored by convention 0),
+                iff ``num_actions > 0``.
+
+        Keyword Args:
+            num_particles: K (default ``config.num_particles``).
+            alpha: soft-resampling α (default as :meth:`filter_step`).
+            generator: random generator (determinism by seed).
+
+        Returns:
+            :class:`ElboOutput`; minimise ``loss``. Its gradient is the reparameterised ELBO
+            gradient plus, for the match index and the visibility, the score-function term with
+            a per-step leave-one-out (VIMCO) learning signal; the surrogate's value is 0.
+        """
+        px = torch.as_tensor(pixels)
+        time_dim = px.dim() - 4
+        if time_dim < 0:
+            raise ValueError(f"pixels must be [*B, T, H, W, 3] or [*B, T, 3, H, W], got shape {tuple(px.shape)}")
+        batch, T = tuple(px.shape[:time_dim]), px.shape[time_dim]
+        belief = self.init_belief(batch, num_particles)
+        terms, surrogate = [], []
+        for t in range(T):  # a loop over time only
+            a = None if actions is None else torch.as_tensor(actions).select(time_dim, t)
+            belief, out = self.filter_step(belief, px.select(time_dim, t), a, alpha=alpha, generator=generator)
+            terms.append(out.elbo_term)
+            if out.log_increment.shape[-1] > 1:
+                signal = vimco_signal(out.log_weights_prev.detach(), out.log_increment.detach())
+            else:  # K = 1: the other sequences of the batch are the baseline
+                inc = out.log_increment.detach()
+                signal = inc - inc.mean() if inc.numel() > 1 else torch.zeros_like(inc)
+            score = (signal * out.log_q_discrete).sum(-1)  # [*B]
+            surrogate.append(score - score.detach())
+        terms = torch.stack(terms, -1)  # [*B, T]
+        surrogate = torch.stack(surrogate, -1).mean(-1)  # [*B], value 0
+        elbo = terms.mean(-1)
+        return ElboOutput(loss=-(elbo + surrogate).mean(), elbo=elbo, terms=terms, belief=belief)
+
+    # ------------------------------------------------------------------------- checkpoints
+    def save(self, path) -> Path:
+        """Write config and weights to ``path`` atomically (a temporary file, then a rename)."""
+        import os
+
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+        torch.save({"format": "torchrl_swb.SWBWorldModel", "version": CHECKPOINT_VERSION,
+                    "config": self.config.to_dict(), "state_dict": self.state_dict()}, tmp)
+        os.replace(tmp, path)
+        return path
+
+    @classmethod
+    def load(cls, path, *, config: SWBConfig | None = None, map_location="cpu") -> "SWBWorldModel":
+        """Load a checkpoint written by :meth:`save` (weights only: no pickled code is run).
+
+        Raises:
+            FileNotFoundError: no file at ``path``.
+            ValueError: a file of another format or version, or a config other than ``config``.
+        """
+        path = Path(path)
+        if not path.exists():
+            raise FileNotFoundError(f"no checkpoint at {str(path)!r}")
+        try:
+            ckpt = torch.load(path, map_location=map_location, weights_only=True)
+        except Exception as err:  # not a torch file, or one that needs pickled code
+            raise ValueError(f"{str(path)!r} is not a torchrl_swb checkpoint: {err}") from None
+        if not isinstance(ckpt, dict) or ckpt.get("format") != "torchrl_swb.SWBWorldModel":
+            raise ValueError(f"{str(path)!r} is not a torchrl_swb SWBWorldModel checkpoint")
+        if ckpt.get("version") != CHECKPOINT_VERSION:
+            raise ValueError(f"checkpoint {str(path)!r} has version {ckpt.get('version')}, this code reads {CHECKPOINT_VERSION}")
+        saved = SWBConfig.from_dict(ckpt["config"])
+        if config is not None and config != saved:
+            diff = {k: (v, getattr(config, k)) for k, v in saved.to_dict().items() if getattr(config, k) != v}
+            raise ValueError(f"checkpoint {str(path)!r} has another config (saved, asked): {diff}")
+        model = cls(saved)
+        model.load_state_dict(ckpt["state_dict"])
+        return model
+
+    @classmethod
+    def from_pretrained(cls, name: str, **kwargs) -> "SWBWorldModel":
+        """A shipped checkpoint by name, e.g. ``"branching_sprites"`` (``checkpoints/NAME.pt``)."""
+        folders = [Path(__file__).resolve().parent / "checkpoints", Path(__file__).resolve().parents[1] / "checkpoints"]
+        for folder in folders:
+            if (folder / f"{name}.pt").exists():
+                return cls.load(folder / f"{name}.pt", **kwargs)
+        available = sorted({p.stem for f in folders if f.is_dir() for p in f.glob("*.pt")})
+        raise ValueError(f"no pretrained model named {name!r}; available: {available}")
+
+
+class ElboOutput(NamedTuple):
+    """``loss`` (scalar to minimise), ``elbo`` ``[*B]`` (1/T Σ_t terms), ``terms`` ``[*B, T]``, final ``belief``."""
+
+    loss: torch.Tensor
+    elbo: torch.Tensor
+    terms: torch.Tensor
+    belief: TensorDict

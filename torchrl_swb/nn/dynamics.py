@@ -1,0 +1,742 @@
+"""Object-file dynamics: file-file GNN, prior / posterior heads, imagination, RNN and ID update.
+
+Paper: §4.2.1 ("State Inference", "Imagination", "Discovery and Deletion"), §4.2.2 (the file
+weight w^file) and the appendix "SPACE-based Implementation" ("Foreground Generation",
+"Foreground Inference", "Position Prediction via Velocity Offset", the ID update). Sizes of the
+object state z^obj follow the hyper-parameter table: depth 1, scale 2, velocity 2, what 32,
+dynamics 8; position (2) is not sampled but follows ``position = previous + velocity``.
+
+Everything is batched over leading dims ``[*B, K, N, ...]`` (envs, particles, files); nothing
+loops over K or N. The layout of a sampled z^obj vector (``[..., Dobj]``, Dobj = 5 + Dw + Dd) is
+``(depth 1, scale 2, velocity 2, what Dw, dynamics Dd)``; :func:`file_features` packs a file into
+the ``[..., Ds]`` state vector (Ds = 8 + Dw + Dd) that the GNN and the RNN read.
+
+Gradients: z^obj is reparameterised (``loc + scale * eps``), so it carries gradients to the head
+that produced it (posterior for visible files, prior for imagined ones). The visibility sample
+z^vis is discrete and carries none; its log-probabilities (``log_q_vis``, ``log_ratio_vis``) do,
+for REINFORCE. IDs and counters are integers and carry none.
+"""
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import NamedTuple
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from ._checks import check_float, check_shape
+
+__all__ = [
+    "file_state_dim",
+    "file_features",
+    "FileInteraction",
+    "FileStats",
+    "PriorHead",
+    "PosteriorHead",
+    "FileSample",
+    "sample_files",
+    "FileRNN",
+    "assign_ids",
+    "update_invisible_steps",
+    "capacity_full",
+    "free_longest_invisible",
+    "delete_invisible",
+    "reset_files",
+]
+
+_GEOM = 5  # depth 1 + scale 2 + velocity 2 at the start of z^obj
+
+
+def _expect_shape(name: str, t: torch.Tensor, shape: tuple[int, ...], layout: str) -> None:
+    """Raise ``ValueError`` naming ``name`` unless ``t.shape == shape``."""
+    if tuple(t.shape) != tuple(shape):
+        raise ValueError(f"{name} must have shape {layout} = {tuple(shape)}, got {tuple(t.shape)}")
+
+
+def _expect_tensor(name: str, t, dtype: torch.dtype, shape: tuple[int, ...], layout: str) -> None:
+    """Raise ``ValueError`` naming ``name`` unless ``t`` is a tensor of ``dtype`` and ``shape``."""
+    if not isinstance(t, torch.Tensor) or t.dtype != dtype or tuple(t.shape) != tuple(shape):
+        got = f"{t.dtype} {tuple(t.shape)}" if isinstance(t, torch.Tensor) else type(t).__name__
+        raise ValueError(f"{name} must be a {dtype} tensor of shape {layout} = {tuple(shape)}, got {got}")
+
+
+def file_state_dim(what_dim: int = 32, dynamics_dim: int = 8) -> int:
+    """Size Ds of :func:`file_features`: position 2, scale 2, depth 1, velocity 2, what, dynamics, visible 1.
+
+    >>> file_state_dim()
+    48
+    """
+    return 8 + what_dim + dynamics_dim
+
+
+def file_features(
+    position: torch.Tensor,
+    scale: torch.Tensor,
+    depth: torch.Tensor,
+    velocity: torch.Tensor,
+    what: torch.Tensor,
+    dynamics: torch.Tensor,
+    visible: torch.Tensor,
+) -> torch.Tensor:
+    """Pack a file's state z = (z^obj, position, z^vis) into one vector ``[*B, K, N, Ds]``.
+
+    Args:
+        position, scale, velocity: ``[*B, K, N, 2]``; depth ``[*B, K, N, 1]``;
+        what ``[*B, K, N, Dw]``; dynamics ``[*B, K, N, Dd]``; visible ``[*B, K, N]`` (bool or float).
+
+    Returns:
+        ``[*B, K, N, 8 + Dw + Dd]`` in the order of the arguments (visible last, as 0/1).
+
+    Raises:
+        ValueError: if the leading dims ``[*B, K, N]`` or the fixed sizes do not match.
+
+    >>> f = file_features(*(torch.zeros(3, n) for n in (2, 2, 1, 2, 4, 2)), torch.ones(3, dtype=torch.bool))
+    >>> f.shape, f[0, -1].item()
+    (torch.Size([3, 14]), 1.0)
+    """
+    dims = check_shape("position", position, (2,), "[*B, K, N, 2]")
+    for name, t, d in (("scale", scale, 2), ("depth", depth, 1), ("velocity", velocity, 2)):
+        if check_shape(name, t, (d,), f"[*B, K, N, {d}]") != dims:
+            raise ValueError(f"{name} must have shape {dims + (d,)}, got {tuple(t.shape)}")
+    for name, t in (("what", what), ("dynamics", dynamics)):
+        if check_shape(name, t, (None,), "[*B, K, N, D]") != dims:
+            raise ValueError(f"{name} must have leading shape {dims}, got {tuple(t.shape)}")
+    if tuple(visible.shape) != dims:
+        raise ValueError(f"visible must have shape {dims} ([*B, K, N]), got {tuple(visible.shape)}")
+    vis = visible.to(position.dtype).unsqueeze(-1)
+    return torch.cat((position, scale, depth, velocity, what, dynamics, vis), dim=-1)
+
+
+# --------------------------------------------------------------------------------------------
+# File-file interaction (GNN)
+# --------------------------------------------------------------------------------------------
+
+
+class FileInteraction(nn.Module):
+    """GNN over the N files of each particle: e_n = GNN(z_{t-1,1:N}, h_{t-1,1:N}, e^bg_{1:N}, a).
+
+    Paper: appendix "Foreground Generation / Inference", e^file-interaction = GNN_θ(z, h, e^bg);
+    the action (optional) conditions the dynamics of the agent-object games (§6). Node
+    u_n = MLP(z_n, h_n, e^bg_n, a); message m_n = Σ_{n' ≠ n, active n'} f(u_n, u_n');
+    e_n = MLP(u_n, m_n). Inactive files (id = 0) send nothing, no file sends to itself; every
+    file (inactive ones too) receives. The first edge layer is split, W_a u_n + W_b u_n', so the
+    pairs ``[*, N, N, 2 Du]`` are never built; only the hidden ``[*, N, N, H]`` is, and the
+    second edge layer is applied after the masked sum (it is linear), on ``[*, N, H]``.
+
+    Args:
+        state_dim: size Ds of the file state (:func:`file_state_dim`, 48 in the paper's sizes).
+
+    Keyword Args:
+        hidden_dim: RNN state size Dh (128).
+        bg_dim: size of the per-file background context e^bg (0 = background off).
+        action_dim: size A of the action vector (0 = no action; one-hot a discrete action).
+        node_dim, message_dim: widths of the node embedding and the edge MLP.
+        out_dim: size De of e^file-interaction.
+
+    Gradients: flow to all inputs (but not through ``active``) and parameters.
+
+    Example:
+        >>> _ = torch.manual_seed(0)
+        >>> gnn = FileInteraction(6, hidden_dim=4, node_dim=8, message_dim=8, out_dim=5)
+        >>> z, h = torch.randn(2, 3, 4, 6), torch.randn(2, 3, 4, 4)      # [B, K, N, Ds], [B, K, N, Dh]
+        >>> active = torch.tensor([True, True, False, False]).expand(2, 3, 4)
+        >>> e = gnn(z, h, active)
+        >>> e.shape
+        torch.Size([2, 3, 4, 5])
+        >>> z2 = z.clone(); z2[..., 2, :] += 1.0                         # an inactive file moves
+        >>> torch.equal(gnn(z2, h, active)[..., :2, :], e[..., :2, :])   # active files do not see it
+        True
+    """
+
+    def __init__(
+        self,
+        state_dim: int,
+        *,
+        hidden_dim: int = 128,
+        bg_dim: int = 0,
+        action_dim: int = 0,
+        node_dim: int = 128,
+        message_dim: int = 128,
+        out_dim: int = 128,
+    ) -> None:
+        super().__init__()
+        self.state_dim, self.hidden_dim = state_dim, hidden_dim
+        self.bg_dim, self.action_dim, self.out_dim = bg_dim, action_dim, out_dim
+        # node MLP; its first layer is split per input so the action is broadcast lazily
+        self.node_z = nn.Linear(state_dim, node_dim)
+        self.node_h = nn.Linear(hidden_dim, node_dim, bias=False)
+        self.node_bg = nn.Linear(bg_dim, node_dim, bias=False) if bg_dim else None
+        self.node_a = nn.Linear(action_dim, node_dim, bias=False) if action_dim else None
+        self.node_out = nn.Linear(node_dim, node_dim)
+        # edge MLP f(u_n, u_n') = W2 act(W_recv u_n + W_send u_n' + b1) + b2
+        self.edge_recv = nn.Linear(node_dim, message_dim)
+        self.edge_send = nn.Linear(node_dim, message_dim, bias=False)
+        self.edge_out = nn.Linear(message_dim, message_dim)
+        # output MLP on (u_n, m_n)
+        self.out_u = nn.Linear(node_dim, node_dim)
+        self.out_m = nn.Linear(message_dim, node_dim, bias=False)
+        self.out = nn.Linear(node_dim, out_dim)
+
+    def forward(
+        self,
+        state: torch.Tensor,
+        hidden: torch.Tensor,
+        active: torch.Tensor,
+        *,
+        bg_context: torch.Tensor | None = None,
+        action: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """Interact the files of every particle.
+
+        Args:
+            state: previous file states z_{t-1} ``[*B, K, N, Ds]``.
+            hidden: previous RNN states h_{t-1} ``[*B, K, N, Dh]``.
+            active: ``[*B, K, N]`` bool, ``ids > 0``: which files send messages.
+
+        Keyword Args:
+            bg_context: e^bg ``[*B, K, N, bg_dim]``; required iff ``bg_dim > 0``.
+            action: ``[*B, K, A]`` float (``[*B, 1, A]`` is broadcast over particles);
+                required iff ``action_dim > 0``.
+
+        Returns:
+            e^file-interaction ``[*B, K, N, De]``.
+
+        Raises:
+            ValueError: on a shape that does not match, or a missing / unexpected input.
+            TypeError: on a wrong dtype.
+        """
+        check_float("state", state)
+        dims = check_shape("state", state, (self.state_dim,), "[*B, K, N, Ds]", min_batch=2)
+        _expect_shape("hidden", hidden, dims + (self.hidden_dim,), "[*B, K, N, Dh]")
+        _expect_tensor("active", active, torch.bool, dims, "[*B, K, N]")
+        pre = self.node_z(state) + self.node_h(hidden)  # [*B, K, N, Du]
+        if self.node_bg is not None:
+            if bg_context is None:
+                raise ValueError("bg_context [*B, K, N, bg_dim] is required: the module was built with bg_dim > 0")
+            _expect_shape("bg_context", bg_context, dims + (self.bg_dim,), "[*B, K, N, bg_dim]")
+            pre = pre + self.node_bg(bg_context)
+        elif bg_context is not None:
+            raise ValueError("bg_context given but the module was built with bg_dim=0")
+        if self.node_a is not None:
+            if action is None:
+                raise ValueError("action [*B, K, A] is required: the module was built with action_dim > 0")
+            k = action.shape[-2] if action.dim() >= 2 and action.shape[-2] == 1 else dims[-2]
+            _expect_shape("action", action, dims[:-2] + (k, self.action_dim), "[*B, K or 1, A]")
+            pre = pre + self.node_a(action).unsqueeze(-2)  # [*B, K|1, 1, Du], broadcast over N
+        elif action is not None:
+            raise ValueError("action given but the module was built with action_dim=0")
+        u = self.node_out(F.celu(pre))  # [*B, K, N, Du]
+        # edges: receiver n (dim -3), sender n' (dim -2); only [*, N, N, H] is materialised
+        n_files = dims[-1]
+        eye = torch.eye(n_files, dtype=torch.bool, device=state.device)  # [N, N]
+        mask = (active.unsqueeze(-2) & ~eye).to(u.dtype)  # [*B, K, N(recv), N(send)]
+        # ReLU here (CELU elsewhere): this is the one [*, N, N, H] activation, and exp-based CELU
+        # cost ~6x ReLU on it (measured, 1 thread)
+        hid = torch.relu_(self.edge_recv(u).unsqueeze(-2) + self.edge_send(u).unsqueeze(-3))  # [*B, K, N, N, H]
+        summed = (mask.unsqueeze(-2) @ hid).squeeze(-2)  # [*B, K, N, 1, N] @ [.., N, N, H] -> [*B, K, N, H]
+        count = mask.sum(-1, keepdim=True)  # [*B, K, N, 1] senders per receiver
+        msg = F.linear(summed, self.edge_out.weight) + count * self.edge_out.bias  # [*B, K, N, H]
+        return self.out(F.celu(self.out_u(u) + self.out_m(msg)))  # [*B, K, N, De]
+
+
+# --------------------------------------------------------------------------------------------
+# Prior and posterior heads
+# --------------------------------------------------------------------------------------------
+
+
+class FileStats(NamedTuple):
+    """Parameters of the file distributions: z^obj ~ Normal(loc, scale), z^vis ~ Bernoulli(logits).
+
+    Paper: appendix "Foreground Inference" (μ^obj, σ^obj, ρ^vis of the prior and the posterior).
+    ``loc``, ``scale``: ``[*B, K, N, Dobj]``; ``vis_logits``: ``[*B, K, N]`` (ρ^vis).
+
+    >>> s = FileStats(torch.zeros(2, 10), torch.ones(2, 10), torch.zeros(2))
+    >>> s._replace(vis_logits=torch.ones(2)).vis_logits.tolist()
+    [1.0, 1.0]
+    """
+
+    loc: torch.Tensor
+    scale: torch.Tensor
+    vis_logits: torch.Tensor
+
+
+class _Head(nn.Module):
+    """MLP from inputs to ``FileStats`` (σ = softplus + floor)."""
+
+    def __init__(self, in_dim: int, obj_dim: int, hidden: int, min_std: float) -> None:
+        super().__init__()
+        self.obj_dim, self.min_std = obj_dim, min_std
+        self.mlp = nn.Sequential(nn.Linear(in_dim, hidden), nn.CELU(), nn.Linear(hidden, 2 * obj_dim + 1))
+
+    def stats(self, x: torch.Tensor) -> FileStats:
+        out = self.mlp(x)  # [*B, K, N, 2 Dobj + 1]
+        loc, raw, vis = out.split((self.obj_dim, self.obj_dim, 1), dim=-1)
+        return FileStats(loc, F.softplus(raw) + self.min_std, vis.squeeze(-1))
+
+
+class PriorHead(_Head):
+    """Dynamics prior p_θ(z^obj, z^vis | s_{t-1}) = MLP_θ(e^file-interaction).
+
+    Paper: appendix "Foreground Inference", μ^obj,prior, σ^obj,prior, ρ^vis,prior = MLP_θ(e_n).
+
+    Args:
+        in_dim: size De of e^file-interaction.
+
+    Keyword Args:
+        what_dim, dynamics_dim: sizes of what (32) and dynamics (8); Dobj = 5 + what + dynamics.
+        hidden: MLP width.
+        min_std: floor added to softplus for σ.
+
+    Example:
+        >>> _ = torch.manual_seed(0)
+        >>> p = PriorHead(5, what_dim=3, dynamics_dim=2, hidden=8)(torch.randn(2, 3, 4, 5))
+        >>> p.loc.shape, p.vis_logits.shape, bool((p.scale > 0).all())
+        (torch.Size([2, 3, 4, 10]), torch.Size([2, 3, 4]), True)
+    """
+
+    def __init__(
+        self, in_dim: int, *, what_dim: int = 32, dynamics_dim: int = 8, hidden: int = 128, min_std: float = 1e-3
+    ) -> None:
+        super().__init__(in_dim, _GEOM + what_dim + dynamics_dim, hidden, min_std)
+        self.in_dim = in_dim
+
+    def forward(self, e: torch.Tensor) -> FileStats:
+        """``e [*B, K, N, De]`` -> :class:`FileStats` (``[*B, K, N, Dobj]``, ``[*B, K, N]``).
+
+        Raises:
+            ValueError, TypeError: if ``e`` is not a float ``[*B, K, N, in_dim]``.
+        """
+        check_float("e", e)
+        check_shape("e", e, (self.in_dim,), "[*B, K, N, De]")
+        return self.stats(e)
+
+
+class PosteriorHead(_Head):
+    """Proposal q_φ(z^obj, z^vis | s_{t-1}, x_t) = MLP_φ(e^file-interaction, e^glimpse).
+
+    Paper: appendix "Foreground Inference", μ^obj,post, σ^obj,post, ρ^vis,post = MLP_φ(e_n, e^glimpse_n).
+    The glimpse encoding is any vector of size ``glimpse_dim`` (the paper's glimpse CNN gives
+    128; an ablation without glimpse can pass the matched slot instead).
+
+    Args:
+        in_dim: size De of e^file-interaction.
+        glimpse_dim: size Dg of the glimpse encoding.
+
+    Keyword Args:
+        what_dim, dynamics_dim, hidden, min_std: as :class:`PriorHead`.
+
+    Example:
+        >>> _ = torch.manual_seed(0)
+        >>> q = PosteriorHead(5, 7, what_dim=3, dynamics_dim=2, hidden=8)
+        >>> q(torch.randn(2, 3, 4, 5), torch.randn(2, 3, 4, 7)).loc.shape
+        torch.Size([2, 3, 4, 10])
+    """
+
+    def __init__(
+        self,
+        in_dim: int,
+        glimpse_dim: int,
+        *,
+        what_dim: int = 32,
+        dynamics_dim: int = 8,
+        hidden: int = 128,
+        min_std: float = 1e-3,
+    ) -> None:
+        super().__init__(in_dim + glimpse_dim, _GEOM + what_dim + dynamics_dim, hidden, min_std)
+        self.in_dim, self.glimpse_dim = in_dim, glimpse_dim
+
+    def forward(self, e: torch.Tensor, glimpse: torch.Tensor) -> FileStats:
+        """``e [*B, K, N, De]``, ``glimpse [*B, K, N, Dg]`` -> :class:`FileStats`.
+
+        Raises:
+            ValueError, TypeError: if the shapes (or the float dtype of ``e``) do not match.
+        """
+        check_float("e", e)
+        dims = check_shape("e", e, (self.in_dim,), "[*B, K, N, De]")
+        _expect_shape("glimpse", glimpse, dims + (self.glimpse_dim,), "[*B, K, N, Dg]")
+        return self.stats(torch.cat((e, glimpse), dim=-1))
+
+
+# --------------------------------------------------------------------------------------------
+# Sampling: visibility, imagination, velocity offset, log-densities of the file weight
+# --------------------------------------------------------------------------------------------
+
+
+class FileSample(NamedTuple):
+    """One sampled file update (shapes ``[*B, K, N, ...]``).
+
+    ``visible`` bool ``[*B, K, N]``; ``z_obj`` ``[.., Dobj]`` (raw sample, layout of the module
+    docstring); ``depth [.., 1]``, ``scale [.., 2]`` (squashed into ``scale_range``),
+    ``velocity [.., 2]``, ``what [.., Dw]``, ``dynamics [.., Dd]``, ``position [.., 2]``;
+    ``log_ratio_obj``, ``log_ratio_vis``, ``log_q_vis`` ``[*B, K, N]``. Paper: §4.2.1, §4.2.2.
+
+    >>> FileSample._fields[:2], FileSample._fields[-3:]
+    (('visible', 'z_obj'), ('log_ratio_obj', 'log_ratio_vis', 'log_q_vis'))
+    """
+
+    visible: torch.Tensor
+    z_obj: torch.Tensor
+    depth: torch.Tensor
+    scale: torch.Tensor
+    velocity: torch.Tensor
+    what: torch.Tensor
+    dynamics: torch.Tensor
+    position: torch.Tensor
+    log_ratio_obj: torch.Tensor
+    log_ratio_vis: torch.Tensor
+    log_q_vis: torch.Tensor
+
+
+def _normal_log_prob(z: torch.Tensor, loc: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
+    return torch.distributions.Normal(loc, scale).log_prob(z).sum(-1)
+
+
+def _bernoulli_log_prob(v: torch.Tensor, logits: torch.Tensor) -> torch.Tensor:
+    return -F.binary_cross_entropy_with_logits(logits, v, reduction="none")  # as torch.distributions.Bernoulli
+
+
+def _check_stats(name: str, s: FileStats) -> tuple[int, ...]:
+    dims = check_shape(f"{name}.loc", s.loc, (None,), "[*B, K, N, Dobj]", min_batch=1)
+    if tuple(s.scale.shape) != tuple(s.loc.shape) or tuple(s.vis_logits.shape) != dims:
+        raise ValueError(
+            f"{name}: scale must match loc {tuple(s.loc.shape)} and vis_logits must be {dims}, "
+            f"got {tuple(s.scale.shape)} and {tuple(s.vis_logits.shape)}"
+        )
+    return dims
+
+
+def sample_files(
+    prior: FileStats,
+    posterior: FileStats | None,
+    position_prev: torch.Tensor,
+    *,
+    what_dim: int = 32,
+    scale_range: tuple[float, float] | None = (0.02, 1.0),
+    eps: torch.Tensor | None = None,
+    uniform: torch.Tensor | None = None,
+    generator: torch.Generator | None = None,
+) -> FileSample:
+    """Sample z^vis, then z^obj from the posterior where visible and from the prior elsewhere.
+
+    Paper: §4.2.1 "Imagination" (q^{z^vis} p^{1 - z^vis}), §4.2.2 w^file, appendix "Position
+    Prediction via Velocity Offset". z^vis ~ Bernoulli(ρ^post) (``uniform < sigmoid(ρ)``);
+    z^obj = loc + scale * eps of the chosen distribution; position = position_prev + velocity.
+    With ``posterior=None`` (generation) everything is drawn from the prior and both log-ratios
+    are 0. ``log_ratio_obj`` = log p(z^obj) − log q(z^obj) summed over Dobj for visible files and
+    exactly 0 for imagined ones (q = p there, so it is set to 0, not computed);
+    ``log_ratio_vis`` = log p(z^vis) − log q(z^vis).
+
+    Args:
+        prior: :class:`FileStats` of p_θ, ``[*B, K, N, Dobj]`` / ``[*B, K, N]``.
+        posterior: :class:`FileStats` of q_φ, same shapes, or ``None``.
+        position_prev: previous positions ``[*B, K, N, 2]``.
+
+    Keyword Args:
+        what_dim: size of what in z^obj (dynamics is the rest).
+        scale_range: ``(lo, hi)``: scale = lo + (hi − lo) sigmoid(z^scale); ``None`` keeps it raw.
+        eps: standard normal noise ``[*B, K, N, Dobj]``; drawn if ``None``.
+        uniform: U[0, 1) noise ``[*B, K, N]`` for z^vis; drawn if ``None``.
+        generator: for the drawn noise.
+
+    Returns:
+        :class:`FileSample`.
+
+    Raises:
+        ValueError: on shapes that do not match.
+
+    Gradients: z^obj (and so position, scale, ...) is reparameterised: gradients reach the
+    posterior's loc/scale for visible files and the prior's for imagined ones. ``visible`` is
+    a discrete sample without gradient, and the choice posterior/prior passes none. ``log_q_vis``
+    and ``log_ratio_vis`` carry gradients to ρ (REINFORCE score and weight); ``log_ratio_obj``
+    to both heads and through z.
+
+    Example:
+        >>> _ = torch.manual_seed(0)
+        >>> p = FileStats(torch.zeros(2, 3, 10), torch.ones(2, 3, 10), torch.zeros(2, 3))
+        >>> q = FileStats(torch.ones(2, 3, 10), torch.ones(2, 3, 10), torch.tensor([-30.0, 30.0, 0.0]).expand(2, 3))
+        >>> s = sample_files(p, q, torch.zeros(2, 3, 2), what_dim=3)
+        >>> s.visible[0].tolist()[:2], s.log_ratio_obj[0, 0].item()      # file 0 imagined: ratio 0
+        ([False, True], 0.0)
+        >>> torch.equal(s.position, torch.zeros(2, 3, 2) + s.velocity)
+        True
+    """
+    dims = _check_stats("prior", prior)
+    if posterior is not None:
+        _check_stats("posterior", posterior)
+        _expect_shape("posterior.loc", posterior.loc, tuple(prior.loc.shape), "[*B, K, N, Dobj] of prior.loc")
+    _expect_shape("position_prev", position_prev, dims + (2,), "[*B, K, N, 2]")
+    obj_dim = prior.loc.shape[-1]
+    dyn_dim = obj_dim - _GEOM - what_dim
+    if dyn_dim < 0:
+        raise ValueError(f"prior.loc has Dobj = {obj_dim} < 5 + what_dim = {_GEOM + what_dim}")
+    like = prior.loc
+    if eps is None:
+        eps = torch.randn(like.shape, generator=generator, dtype=like.dtype, device=like.device)
+    _expect_shape("eps", eps, tuple(like.shape), "[*B, K, N, Dobj]")
+    if uniform is None:
+        uniform = torch.rand(dims, generator=generator, dtype=like.dtype, device=like.device)
+    _expect_shape("uniform", uniform, dims, "[*B, K, N]")
+
+    src = prior if posterior is None else posterior
+    visible = uniform < torch.sigmoid(src.vis_logits.detach())  # [*B, K, N] bool, no gradient
+    vis_f = visible.to(like.dtype)
+    log_q_vis = _bernoulli_log_prob(vis_f, src.vis_logits)  # [*B, K, N]
+    z_prior = prior.loc + prior.scale * eps  # [*B, K, N, Dobj]
+    zero = torch.zeros(dims, dtype=like.dtype, device=like.device)
+    if posterior is None:
+        z, log_ratio_obj, log_ratio_vis = z_prior, zero, zero
+    else:
+        z_post = posterior.loc + posterior.scale * eps  # [*B, K, N, Dobj]
+        z = torch.where(visible.unsqueeze(-1), z_post, z_prior)
+        diff = _normal_log_prob(z, prior.loc, prior.scale) - _normal_log_prob(z, posterior.loc, posterior.scale)
+        log_ratio_obj = torch.where(visible, diff, zero)  # exactly 0 where imagined
+        log_ratio_vis = _bernoulli_log_prob(vis_f, prior.vis_logits) - log_q_vis
+    depth, scale, velocity, what, dynamics = z.split((1, 2, 2, what_dim, dyn_dim), dim=-1)
+    if scale_range is not None:
+        lo, hi = scale_range
+        scale = lo + (hi - lo) * torch.sigmoid(scale)
+    position = position_prev + velocity  # velocity offset
+    return FileSample(
+        visible, z, depth, scale, velocity, what, dynamics, position, log_ratio_obj, log_ratio_vis, log_q_vis
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# RNN update
+# --------------------------------------------------------------------------------------------
+
+
+class FileRNN(nn.Module):
+    """h_t = GRUCell(z_t, h_{t-1}) for every file, batched over ``[*B, K, N]``.
+
+    Paper: §4.1 h_{t,n} = RNN_θ(z_{t,n}, h_{t-1,n}). A file that binds to an object starts from
+    the initial state 0 (``reset``); an inactive file keeps state 0 (``active``).
+
+    Args:
+        input_dim: size of z_t (e.g. :func:`file_state_dim`).
+
+    Keyword Args:
+        hidden_dim: size Dh (128).
+
+    Gradients: flow to z_t, h_{t-1} (except where reset) and the GRU parameters.
+
+    Example:
+        >>> _ = torch.manual_seed(0)
+        >>> rnn = FileRNN(6, hidden_dim=4)
+        >>> z, h = torch.randn(2, 3, 4, 6), torch.randn(2, 3, 4, 4)
+        >>> active = torch.tensor([True, True, True, False]).expand(2, 3, 4)
+        >>> h1 = rnn(z, h, active=active)
+        >>> h1.shape, bool((h1[..., 3, :] == 0).all())
+        (torch.Size([2, 3, 4, 4]), True)
+    """
+
+    def __init__(self, input_dim: int, *, hidden_dim: int = 128) -> None:
+        super().__init__()
+        self.input_dim, self.hidden_dim = input_dim, hidden_dim
+        self.cell = nn.GRUCell(input_dim, hidden_dim)
+
+    def forward(
+        self,
+        z: torch.Tensor,
+        hidden: torch.Tensor,
+        *,
+        reset: torch.Tensor | None = None,
+        active: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """Update ``hidden [*B, K, N, Dh]`` with ``z [*B, K, N, Din]``.
+
+        Keyword Args:
+            reset: ``[*B, K, N]`` bool: files whose h_{t-1} is replaced by 0 (newly bound files).
+            active: ``[*B, K, N]`` bool: files that are active after the step; the others get 0.
+
+        Returns:
+            h_t ``[*B, K, N, Dh]``.
+
+        Raises:
+            ValueError: on shapes that do not match.
+        """
+        check_float("z", z)
+        dims = check_shape("z", z, (self.input_dim,), "[*B, K, N, Din]")
+        _expect_shape("hidden", hidden, dims + (self.hidden_dim,), "[*B, K, N, Dh]")
+        for name, m in (("reset", reset), ("active", active)):
+            if m is not None:
+                _expect_tensor(name, m, torch.bool, dims, "[*B, K, N]")
+        if reset is not None:
+            hidden = hidden.masked_fill(reset.unsqueeze(-1), 0.0)
+        h = self.cell(z.reshape(-1, self.input_dim), hidden.reshape(-1, self.hidden_dim))  # [B*K*N, Dh]
+        h = h.view(*dims, self.hidden_dim)  # [*B, K, N, Dh]
+        if active is not None:
+            h = h.masked_fill(~active.unsqueeze(-1), 0.0)
+        return h
+
+
+# --------------------------------------------------------------------------------------------
+# IDs, invisibility counter, deletion
+# --------------------------------------------------------------------------------------------
+
+
+def _check_ids(ids: torch.Tensor, name: str = "ids") -> tuple[int, ...]:
+    shape = tuple(ids.shape) if isinstance(ids, torch.Tensor) and ids.dim() >= 1 else ()
+    _expect_tensor(name, ids, torch.long, shape or (-1,), "[*B, K, N]")
+    return shape
+
+
+def _check_mask(name: str, m: torch.Tensor, dims: tuple[int, ...], layout: str = "[*B, K, N]") -> None:
+    _expect_tensor(name, m, torch.bool, dims, layout)
+
+
+def assign_ids(ids: torch.Tensor, visible: torch.Tensor, next_id: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Give a new ID to every file visible for the first time; carry the others.
+
+    Paper: appendix "Foreground Inference", i_t = new_id() if z^vis = 1 and i_{t-1} = null, else
+    i_{t-1}. New files of one particle get consecutive IDs ``next_id, next_id + 1, ...`` in file
+    order (a cumsum over N); ``next_id`` only grows, so an ID is never reused within a particle
+    (keep ``next_id`` in the belief and resample it with the particle). The ID is deterministic
+    given (z^vis, i_{t-1}): log q(i) = 0 and, with a flat p(i), w^ID = 1.
+
+    Args:
+        ids: ``[*B, K, N]`` long, 0 = inactive.
+        visible: ``[*B, K, N]`` bool.
+        next_id: ``[*B, K]`` long, the next ID to hand out (start at 1).
+
+    Returns:
+        ``(ids [*B, K, N], next_id [*B, K])``.
+
+    Raises:
+        ValueError: on a wrong shape or dtype.
+
+    Example:
+        >>> ids = torch.tensor([[0, 3, 0, 0]])
+        >>> vis = torch.tensor([[True, True, False, True]])
+        >>> new, nxt = assign_ids(ids, vis, torch.tensor([5]))
+        >>> new.tolist(), nxt.tolist()
+        ([[5, 3, 0, 6]], [7])
+    """
+    dims = _check_ids(ids)
+    _check_mask("visible", visible, dims)
+    _expect_tensor("next_id", next_id, torch.long, dims[:-1], "[*B, K]")
+    new = (ids == 0) & visible  # [*B, K, N]
+    rank = new.long().cumsum(-1) - 1  # [*B, K, N], 0-based order among the new files
+    out = torch.where(new, next_id.unsqueeze(-1) + rank, ids)
+    return out, next_id + new.sum(-1)
+
+
+def update_invisible_steps(counter: torch.Tensor, visible: torch.Tensor, active: torch.Tensor) -> torch.Tensor:
+    """Count consecutive invisible steps of active files: +1 if active and invisible, else 0.
+
+    Paper: §4.2.1 "Discovery and Deletion" (the invisibility counter).
+
+    Args:
+        counter: ``[*B, K, N]`` long; visible, active: ``[*B, K, N]`` bool (after the step).
+
+    Returns:
+        the new counter ``[*B, K, N]`` long.
+
+    Example:
+        >>> c = torch.tensor([2, 2, 2])
+        >>> update_invisible_steps(c, torch.tensor([False, True, False]), torch.tensor([True, True, False])).tolist()
+        [3, 0, 0]
+    """
+    dims = _check_ids(counter, "counter")
+    _check_mask("visible", visible, dims)
+    _check_mask("active", active, dims)
+    return torch.where(active & ~visible, counter + 1, torch.zeros_like(counter))
+
+
+def capacity_full(ids: torch.Tensor) -> torch.Tensor:
+    """``[*B, K]`` bool: every file of the particle is active (``ids [*B, K, N] > 0``).
+
+    Paper: §4.2.1 "Discovery and Deletion" ("when the file capacity is full").
+
+    >>> capacity_full(torch.tensor([[1, 2], [0, 3]])).tolist()
+    [True, False]
+    """
+    _check_ids(ids)
+    return (ids > 0).all(-1)
+
+
+def free_longest_invisible(
+    ids: torch.Tensor, counter: torch.Tensor, capacity_full_mask: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Free (id -> 0) the file invisible the longest in each particle that needs room.
+
+    Paper: §4.2.1 "Discovery and Deletion", the optional rule: when the file capacity is full and
+    a new object needs a file, delete the file that has been invisible the longest. A particle is
+    touched only where ``capacity_full_mask`` is set and its largest counter is > 0 (a file that
+    is visible now is never freed); ties go to the lowest file index.
+
+    Args:
+        ids: ``[*B, K, N]`` long; counter: ``[*B, K, N]`` long (:func:`update_invisible_steps`).
+        capacity_full_mask: ``[*B, K]`` bool, e.g. ``capacity_full(ids) & needs_new_file``.
+
+    Returns:
+        ``(ids [*B, K, N], freed [*B, K, N] bool)``; reset the freed files' state with :func:`reset_files`.
+
+    Example:
+        >>> ids, c = torch.tensor([[1, 2, 3], [1, 2, 3]]), torch.tensor([[0, 4, 1], [0, 4, 1]])
+        >>> new, freed = free_longest_invisible(ids, c, torch.tensor([True, False]))
+        >>> new.tolist(), freed.tolist()
+        ([[1, 0, 3], [1, 2, 3]], [[False, True, False], [False, False, False]])
+    """
+    dims = _check_ids(ids)
+    _expect_tensor("counter", counter, torch.long, dims, "[*B, K, N]")
+    _check_mask("capacity_full_mask", capacity_full_mask, dims[:-1], "[*B, K]")
+    best, arg = counter.max(-1)  # [*B, K] each; first index on ties
+    do = capacity_full_mask & (best > 0)  # [*B, K]
+    freed = F.one_hot(arg, dims[-1]).bool() & do.unsqueeze(-1)  # [*B, K, N]
+    return ids.masked_fill(freed, 0), freed
+
+
+def delete_invisible(ids: torch.Tensor, visible: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """GSWM-like rule (object permanence off): a file is deleted when it is invisible.
+
+    Paper: §3 "Object Permanence" (previous models delete the file of an invisible object),
+    the GSWM baseline of §6. Active invisible files get id 0.
+
+    Args:
+        ids: ``[*B, K, N]`` long; visible: ``[*B, K, N]`` bool.
+
+    Returns:
+        ``(ids [*B, K, N], deleted [*B, K, N] bool)``; reset the deleted files' state with :func:`reset_files`.
+
+    Example:
+        >>> new, deleted = delete_invisible(torch.tensor([4, 5, 0]), torch.tensor([True, False, False]))
+        >>> new.tolist(), deleted.tolist()
+        ([4, 0, 0], [False, True, False])
+    """
+    dims = _check_ids(ids)
+    _check_mask("visible", visible, dims)
+    deleted = (ids > 0) & ~visible
+    return ids.masked_fill(deleted, 0), deleted
+
+
+def reset_files(files: Mapping[str, torch.Tensor], mask: torch.Tensor):
+    """Zero every field of the files selected by ``mask`` (freed or deleted files).
+
+    Paper: §3 "Object Files": an inactive file is unbound, its state back to the initial one.
+
+    Args:
+        files: a mapping (dict or TensorDict of batch ``[*B, K, N]``) of tensors ``[*B, K, N, ...]``.
+        mask: ``[*B, K, N]`` bool.
+
+    Returns:
+        the same kind of mapping with the masked files set to 0 (False for bool fields).
+
+    Example:
+        >>> out = reset_files({"id": torch.tensor([3, 4]), "what": torch.ones(2, 2)}, torch.tensor([False, True]))
+        >>> out["id"].tolist(), out["what"].tolist()
+        ([3, 0], [[1.0, 1.0], [0.0, 0.0]])
+    """
+    dims = tuple(mask.shape)
+    if mask.dtype != torch.bool:
+        raise ValueError(f"mask must be a bool tensor [*B, K, N], got {mask.dtype}")
+
+    def zero(t: torch.Tensor) -> torch.Tensor:
+        if tuple(t.shape[: len(dims)]) != dims:
+            raise ValueError(f"every field must have leading shape {dims} (mask), got {tuple(t.shape)}")
+        return t.masked_fill(mask.view(dims + (1,) * (t.dim() - len(dims))), 0)
+
+    if hasattr(files, "apply"):  # TensorDict
+        return files.apply(zero)
+    return {k: zero(v) for k, v in files.items()}

@@ -1,0 +1,340 @@
+"""Rendering a particle: glimpse decoder, placement by ``where``, depth compositing, log p(x | s).
+
+Paper: appendix "Rendering" (mu = render(z_bg, z_1:N), sigma a hyper-parameter: 0.05 sprites,
+0.075 maze, 0.1 3D), rendered like SPACE / GSWM: every visible file decodes its ``what`` to an
+RGB + alpha glimpse, the glimpse is placed in its box, and the files are mixed per pixel with
+weights softmax(-depth / temperature) restricted to where they are opaque:
+
+    imp_n = alpha_n * exp(-depth_n / T),   w_n = imp_n / sum_n' imp_n'
+    mu    = sum_n w_n alpha_n rgb_n + (1 - sum_n w_n alpha_n) * background
+
+so smaller depth is nearer, one file with alpha = 1 shows its RGB, and where no file is opaque
+the background shows. Invisible files are dropped before decoding and placing (no compute, no
+effect). ``where = [..., 5] = (x, y, w, h, depth)``, the box convention of :mod:`.glimpse`.
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+from ._checks import check_float, check_shape
+from .glimpse import place_window, window_sizes
+
+__all__ = ["GlimpseDecoder", "composite_glimpses", "gaussian_log_likelihood", "Renderer"]
+
+_TINY = 1e-30  # alpha floor inside the log of the depth weights
+
+
+class GlimpseDecoder(nn.Module):
+    """Decode ``what [*S, Dw]`` to an RGB + alpha glimpse ``[*S, C + 1, g, g]`` in (0, 1) (sigmoid).
+
+    Keyword Args:
+        what_dim: size Dw of ``what`` (32 in the paper's table).
+        glimpse_size: glimpse side g (16; divisible by 4).
+        out_channels: colour channels C (3); the last output channel is alpha.
+        channels: widths ``(c0, c1)`` of the ``g/4`` and ``g/2`` feature maps (two x2
+            upsamplings by sub-pixel convolution, the last one straight to C + 1 channels).
+
+    Gradients: flow to the parameters and ``what``.
+
+    Example:
+        >>> _ = torch.manual_seed(0)
+        >>> dec = GlimpseDecoder(what_dim=4, channels=(8, 8))
+        >>> g = dec(torch.randn(2, 3, 4))               # [*S, Dw] -> [*S, 4, 16, 16]
+        >>> g.shape, bool(((g > 0) & (g < 1)).all())
+        (torch.Size([2, 3, 4, 16, 16]), True)
+    """
+
+    def __init__(
+        self,
+        *,
+        what_dim: int = 32,
+        glimpse_size: int = 16,
+        out_channels: int = 3,
+        channels: tuple[int, int] = (32, 32),
+    ) -> None:
+        super().__init__()
+        if glimpse_size % 4:
+            raise ValueError(f"glimpse_size must be divisible by 4, got {glimpse_size}")
+        self.what_dim, self.glimpse_size, self.out_channels = what_dim, glimpse_size, out_channels
+        c0, c1 = channels
+        side = glimpse_size // 4
+        self.fc = nn.Linear(what_dim, c0 * side * side)
+        # sub-pixel convolutions (3x3 conv to 4x the channels, then PixelShuffle(2)): the same
+        # upsampling as a stride-2 transposed convolution, about 1.5x faster on CPU here
+        self.net = nn.Sequential(
+            nn.CELU(), nn.Unflatten(1, (c0, side, side)),  # [., c0, g/4, g/4]
+            nn.Conv2d(c0, 4 * c1, 3, padding=1), nn.PixelShuffle(2), nn.CELU(),  # [., c1, g/2, g/2]
+            nn.Conv2d(c1, 4 * (out_channels + 1), 3, padding=1), nn.PixelShuffle(2),  # [., C + 1, g, g]
+        )
+
+    def forward(self, what: torch.Tensor) -> torch.Tensor:
+        """``what [*S, Dw]`` -> glimpses ``[*S, C + 1, g, g]`` (RGB then alpha)."""
+        dims = check_shape("what", what, (self.what_dim,), "[*S, Dw]")
+        g = self.glimpse_size
+        out = self.net(self.fc(what.reshape(-1, self.what_dim)))  # [S', C + 1, g, g]
+        return torch.sigmoid(out).view(*dims, self.out_channels + 1, g, g)
+
+
+def _place_in_windows(
+    glimpses: torch.Tensor, where: torch.Tensor, owner: torch.Tensor, out_size: tuple[int, int]
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Place ``glimpses [V, C1, g, g]`` by ``where [V, >=4]`` on windows, as flat pixel entries.
+
+    Files are grouped by window size class (at most 8, 16, 32, ... pixels, the class of the
+    larger side), so one large box does not enlarge every window; this is a loop over at most
+    log2(H) size classes, never over files.
+
+    Returns:
+        ``pixel [E]`` (index into ``[P'·H·W]`` via ``owner``), ``layers [C1, E]`` (the placed
+        values, channels first) and ``entry [E]`` (which of the V files each entry belongs to).
+    """
+    H, W = out_size
+    C1, gh, gw = glimpses.shape[-3:]
+    side = window_sizes(where, out_size, (gh, gw)).amax(-1)  # [V]
+    size_class = torch.ceil(torch.log2(side.clamp_min(8).float())).long()  # [V]
+    pixels, layers, entries = [], [], []
+    for c in size_class.unique().tolist():
+        sel = (size_class == c).nonzero().squeeze(-1)  # [Vc]
+        patch, top_left = place_window(glimpses[sel], where[sel], out_size)  # [Vc, C1, Lr, Lc]
+        Lr, Lc = patch.shape[-2:]
+        rows = top_left[:, 0, None, None] + torch.arange(Lr, device=sel.device)[:, None]  # [Vc, Lr, 1]
+        cols = top_left[:, 1, None, None] + torch.arange(Lc, device=sel.device)  # [Vc, 1, Lc]
+        pixels.append(((owner[sel, None, None] * H + rows) * W + cols).reshape(-1))  # [Vc·Lr·Lc]
+        layers.append(patch.transpose(0, 1).reshape(C1, -1))  # [C1, Vc·Lr·Lc]
+        entries.append(sel.repeat_interleave(Lr * Lc))
+    if not pixels:
+        empty = owner.new_zeros(0)
+        return empty, glimpses.new_zeros(C1, 0), empty
+    return torch.cat(pixels), torch.cat(layers, dim=1), torch.cat(entries)
+
+
+def composite_glimpses(
+    glimpses: torch.Tensor,
+    where: torch.Tensor,
+    out_size: int | tuple[int, int],
+    *,
+    visible: torch.Tensor | None = None,
+    presence: torch.Tensor | None = None,
+    background: torch.Tensor | None = None,
+    depth_temperature: float = 1.0,
+) -> torch.Tensor:
+    """Place the glimpses of N files per image by ``where`` and composite them by depth.
+
+    Only the visible files are placed (a gather of the visible rows), each only on a window
+    around its box (:func:`~torchrl_swb.nn.glimpse.place_window`), and summed into the images
+    with one ``index_add``; an invisible file costs nothing and changes nothing.
+
+    Args:
+        glimpses: RGB + alpha glimpses ``[*P, N, C + 1, g, g]`` (alpha last, in [0, 1]).
+        where: ``[*P, N, 5]`` = box (x, y, w, h) and depth (smaller = nearer).
+        out_size: image ``H`` (and ``W``) or ``(H, W)``.
+
+    Keyword Args:
+        visible: ``[*P, N]`` bool; ``None`` = every file is visible.
+        presence: ``[*P, N]`` float in [0, 1] multiplying each file's alpha (SPACE's z_pres).
+        background: broadcastable to ``[*P, C, H, W]``; ``None`` = black.
+        depth_temperature: T in softmax(-depth / T); small T gives a hard z-buffer.
+
+    Returns:
+        the mean image ``[*P, C, H, W]``; differentiable w.r.t. glimpses, where, presence and
+        background (not ``visible``).
+
+    Raises:
+        ValueError: if the shapes do not match.
+
+    >>> g = torch.ones(1, 1, 4, 2, 2)                        # one white opaque 2x2 glimpse
+    >>> where = torch.tensor([[[0.5, 0.5, 0.5, 0.5, 0.0]]])  # bottom-right quarter of a 4x4 image
+    >>> composite_glimpses(g, where, 4)[0, 0].round(decimals=4)
+    tensor([[0., 0., 0., 0.],
+            [0., 0., 0., 0.],
+            [0., 0., 1., 1.],
+            [0., 0., 1., 1.]])
+    """
+    check_float("glimpses", glimpses)
+    file_dims = check_shape("glimpses", glimpses, (None, None, None), "[*P, N, C + 1, g, g]", min_batch=1)
+    wdims = check_shape("where", where, (5,), "[*P, N, 5]", min_batch=1)
+    if wdims != file_dims:
+        raise ValueError(
+            f"glimpses [*P, N, C + 1, g, g] and where [*P, N, 5] disagree: got "
+            f"{tuple(glimpses.shape)} and {tuple(where.shape)}"
+        )
+    for name, t in (("visible", visible), ("presence", presence)):
+        if t is not None and tuple(t.shape) != file_dims:
+            raise ValueError(f"{name} must have shape [*P, N] = {file_dims}, got {tuple(t.shape)}")
+    H, W = (out_size, out_size) if isinstance(out_size, int) else out_size
+    *P, N = file_dims
+    C1, gh, gw = glimpses.shape[-3:]
+    if background is not None:
+        want = (*P, C1 - 1, H, W)
+        try:
+            ok = torch.broadcast_shapes(background.shape, want) == torch.Size(want)
+        except RuntimeError:
+            ok = False
+        if not ok:
+            raise ValueError(f"background must be broadcastable to [*P, C, H, W] = {want}, got {tuple(background.shape)}")
+    n_img = math.prod(P)
+    flat_g = glimpses.reshape(-1, C1, gh, gw)  # [P'·N, C + 1, g, g]
+    flat_w = where.reshape(-1, 5)  # [P'·N, 5]
+    if visible is None:
+        idx = torch.arange(flat_w.shape[0], device=where.device)
+    else:
+        if visible.dtype != torch.bool:
+            raise ValueError(f"visible must be a bool tensor, got {visible.dtype}")
+        idx = visible.reshape(-1).nonzero().squeeze(-1)  # [V]
+    owner = torch.div(idx, N, rounding_mode="floor")  # [V] image of each visible file
+    pixel, layers, entry = _place_in_windows(flat_g[idx], flat_w[idx], owner, (H, W))
+    # pixel [E] flat index into [P'·H·W], layers [C + 1, E], entry [E] its visible file in [0, V)
+    rgb, alpha = layers[:-1], layers[-1]
+    if presence is not None:
+        alpha = alpha * presence.reshape(-1)[idx][entry]
+    depth = flat_w[idx, 4][entry]  # [E]
+    # imp_n = alpha_n exp(-depth_n / T), scaled per pixel by the largest one (w is invariant to
+    # this): every scaled imp is in [0, 1], the top file's is 1, so nothing overflows or vanishes
+    log_imp = alpha.clamp_min(_TINY).log() - depth / depth_temperature  # [E]
+    top = log_imp.new_full((n_img * H * W,), float("-inf"))
+    top = top.scatter_reduce(0, pixel, log_imp.detach(), "amax")  # [P'·H·W]
+    imp = torch.exp(log_imp - top[pixel])  # [E]
+    imp_alpha = imp * alpha
+    terms = torch.cat((imp_alpha * rgb, imp_alpha[None], imp[None]), dim=0)  # [C + 2, E]
+    acc = terms.new_zeros(C1 + 1, n_img * H * W).index_add(1, pixel, terms)  # [C + 2, P'·H·W]
+    acc = acc.view(C1 + 1, *P, H, W).movedim(0, -3)  # [*P, C + 2, H, W] (a strided view)
+    den = acc[..., -1:, :, :].clamp_min(1.0)  # >= 1 wherever a visible file reaches; 0 (-> 1) elsewhere
+    fg = acc[..., : C1 - 1, :, :]  # sum_n imp_n alpha_n rgb_n
+    if background is None:
+        return fg / den
+    # fg / den + (1 - fg_alpha / den) * background, in two full-image passes
+    return torch.addcmul(fg, den - acc[..., C1 - 1 : C1, :, :], background) / den
+
+
+def gaussian_log_likelihood(x: torch.Tensor, mean: torch.Tensor, sigma: float) -> torch.Tensor:
+    """log N(x | mean, sigma^2 I) summed over the last three (C, H, W) dims.
+
+    Args:
+        x: observation, broadcastable to ``mean`` (e.g. ``x.unsqueeze(-4)`` against particles).
+        mean: rendered means ``[*P, C, H, W]``.
+        sigma: the fixed standard deviation.
+
+    Returns:
+        ``[*P]``; differentiable w.r.t. ``mean`` (and ``x``).
+
+    >>> gaussian_log_likelihood(torch.zeros(1, 1, 1), torch.zeros(1, 1, 1), 1.0)
+    tensor(-0.9189)
+    """
+    n = math.prod(mean.shape[-3:])
+    sq = (x - mean).square().sum(dim=(-3, -2, -1))
+    return sq * (-0.5 / sigma**2) - n * (math.log(sigma) + 0.5 * math.log(2 * math.pi))
+
+
+class Renderer(nn.Module):
+    """Render the mean image of every particle from its files and score x under it (appendix Rendering).
+
+    Keyword Args:
+        what_dim: size of ``what`` (32).
+        image_size: output side (64) or ``(H, W)``.
+        glimpse_size: decoded glimpse side (16).
+        sigma: fixed likelihood std (0.05 sprites, 0.075 maze, 0.1 3D).
+        depth_temperature: T of the depth softmax (1.0).
+        decoder: a :class:`GlimpseDecoder` to use (e.g. shared with the encoder's SPACE
+            objective); ``None`` builds one.
+
+    Gradients: the mean and log-likelihood are differentiable w.r.t. ``what``, ``where``, the
+    background and the decoder's parameters; not w.r.t. the ``visible`` mask.
+
+    Example:
+        >>> _ = torch.manual_seed(0)
+        >>> r = Renderer(what_dim=4, image_size=32, decoder=GlimpseDecoder(what_dim=4, channels=(8, 8)))
+        >>> what = torch.randn(2, 3, 4, 4)                          # [B, K, N, Dw]
+        >>> where = torch.tensor([0.0, 0.0, 0.3, 0.3, 0.0]).expand(2, 3, 4, 5)
+        >>> visible = torch.rand(2, 3, 4) < 0.5                     # [B, K, N]
+        >>> mean = r(what, where, visible)                          # [B, K, 3, H, W]
+        >>> mean.shape, r.log_likelihood(torch.rand(2, 3, 32, 32), mean).shape
+        (torch.Size([2, 3, 3, 32, 32]), torch.Size([2, 3]))
+    """
+
+    def __init__(
+        self,
+        *,
+        what_dim: int = 32,
+        image_size: int | tuple[int, int] = 64,
+        glimpse_size: int = 16,
+        sigma: float = 0.05,
+        depth_temperature: float = 1.0,
+        decoder: GlimpseDecoder | None = None,
+    ) -> None:
+        super().__init__()
+        self.decoder = decoder if decoder is not None else GlimpseDecoder(what_dim=what_dim, glimpse_size=glimpse_size)
+        if self.decoder.what_dim != what_dim:
+            raise ValueError(f"decoder.what_dim = {self.decoder.what_dim} but what_dim = {what_dim}")
+        self.what_dim = what_dim
+        self.image_size = (image_size, image_size) if isinstance(image_size, int) else tuple(image_size)
+        self.sigma, self.depth_temperature = sigma, depth_temperature
+
+    def forward(
+        self,
+        what: torch.Tensor,
+        where: torch.Tensor,
+        visible: torch.Tensor | None = None,
+        background: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """Mean image of each particle.
+
+        Args:
+            what: ``[*P, N, Dw]`` (e.g. ``*P = *B, K``).
+            where: ``[*P, N, 5]`` (box, depth).
+            visible: ``[*P, N]`` bool, ``None`` = all visible; invisible files are not decoded.
+            background: broadcastable to ``[*P, 3, H, W]`` (e.g. ``[*B, 1, 3, H, W]`` for one
+                background per env); ``None`` = black.
+
+        Returns:
+            ``[*P, 3, H, W]``.
+
+        Raises:
+            ValueError: if the shapes do not match.
+        """
+        check_shape("what", what, (None, self.what_dim), "[*P, N, Dw]")
+        dims = tuple(what.shape[:-1])  # (*P, N)
+        if tuple(where.shape) != dims + (5,):
+            raise ValueError(f"where must have shape [*P, N, 5] = {dims + (5,)}, got {tuple(where.shape)}")
+        if visible is not None:
+            if tuple(visible.shape) != dims or visible.dtype != torch.bool:
+                raise ValueError(
+                    f"visible must be a bool tensor of shape [*P, N] = {dims}, got {visible.dtype} {tuple(visible.shape)}"
+                )
+            # decode only the visible files; scatter them back into a [*P, N] stack of glimpses
+            idx = visible.reshape(-1).nonzero().squeeze(-1)  # [V]
+            decoded = self.decoder(what.reshape(-1, self.what_dim)[idx])  # [V, 4, g, g]
+            glimpses = decoded.new_zeros(math.prod(dims), *decoded.shape[1:]).index_copy(0, idx, decoded)
+            glimpses = glimpses.view(*dims, *decoded.shape[1:])  # [*P, N, 4, g, g]; invisible rows 0
+        else:
+            glimpses = self.decoder(what)  # [*P, N, 4, g, g]
+        return composite_glimpses(
+            glimpses, where, self.image_size, visible=visible, background=background,
+            depth_temperature=self.depth_temperature,
+        )
+
+    def log_likelihood(self, x: torch.Tensor, mean: torch.Tensor) -> torch.Tensor:
+        """log p(x | s) per particle with the fixed sigma, summed over pixels.
+
+        Args:
+            x: the observation ``[*B, 3, H, W]`` (one per env, shared by the particles) or
+                ``[*B, K, 3, H, W]``.
+            mean: rendered means ``[*B, K, 3, H, W]``.
+
+        Returns:
+            ``[*B, K]``.
+
+        Raises:
+            ValueError: if ``x`` is neither ``mean``'s shape nor that without the K dim.
+        """
+        check_float("x", x)
+        if x.dim() == mean.dim() - 1 and x.shape == mean.shape[:-4] + mean.shape[-3:]:
+            x = x.unsqueeze(-4)  # [*B, 1, 3, H, W], broadcast lazily over K
+        elif x.shape != mean.shape:
+            raise ValueError(
+                f"x must have shape [*B, 3, H, W] or [*B, K, 3, H, W] matching mean {tuple(mean.shape)}, "
+                f"got {tuple(x.shape)}"
+            )
+        return gaussian_log_likelihood(x, mean, self.sigma)

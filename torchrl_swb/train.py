@@ -1,0 +1,175 @@
+"""Pretraining the world model on a recorded dataset: curriculum, AESMC ELBO, checkpoints, logs.
+
+Paper §4.3 and appendix "Curriculum": for the first ``space_iterations`` the image encoder is
+trained alone with the SPACE auto-encoding objective; then the whole model maximises the AESMC
+ELBO (the encoder with it). Adam, gradient clipping by norm.
+
+The loop is written so that torch's DDP could wrap it later: no module-level state, every random
+draw from generators seeded per rank, checkpoints written by the caller's rank 0 only.
+
+Checkpoints (``save_training_state``) hold the model, the optimiser, the iteration, the sampler's
+and torch's RNG states and the log so far; ``resume=True`` continues from one exactly. They are
+written atomically (temporary file, then rename), so a killed run never leaves a broken file.
+"""
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import torch
+from tensordict import TensorDict
+
+from .model import SWBWorldModel
+
+
+@dataclass
+class TrainConfig:
+    """Settings of :func:`train` (one line each; the defaults are sized for a 2-core CPU)."""
+
+    iterations: int = 3000  #: total optimiser steps (curriculum included)
+    space_iterations: int = 500  #: SPACE-only curriculum steps at the start (the paper: 3000)
+    batch_size: int = 8  #: sequences per step
+    seq_len: int = 10  #: steps per training sequence
+    space_batch: int = 32  #: frames per SPACE step
+    num_particles: int = 4  #: K in training (the paper: 10)
+    lr: float = 3e-4  #: Adam learning rate (the paper: 1e-4, with far more steps)
+    grad_clip: float = 10.0  #: max gradient norm
+    seed: int = 0  #: seeds the sampler and the model's noise
+    log_every: int = 10  #: iterations between log lines
+    checkpoint_every_s: float = 300.0  #: seconds between training-state checkpoints
+    max_minutes: float | None = None  #: stop after this wall-clock time (checkpointing first)
+    extra: dict = field(default_factory=dict)
+
+
+class SequenceSampler:
+    """Random windows ``[B, L]`` of a dataset ``[E, T]`` (only windows inside valid steps).
+
+    Args:
+        dataset: TensorDict ``[E, T]`` from :func:`torchrl_swb.data.load_dataset`.
+        seq_len: L.
+        batch_size: B.
+        generator: a seeded ``torch.Generator``; its state is checkpointed.
+    """
+
+    def __init__(self, dataset: TensorDict, seq_len: int, batch_size: int, generator: torch.Generator):
+        E, T = dataset.batch_size
+        if not 1 <= seq_len <= T:
+            raise ValueError(f"seq_len must be in [1, {T}] (the dataset's T), got {seq_len}")
+        self.dataset, self.seq_len, self.batch_size, self.generator = dataset, seq_len, batch_size, generator
+        valid = dataset["valid"].sum(-1) if "valid" in dataset.keys() else torch.full((E,), T)
+        self.episodes = torch.nonzero(valid >= seq_len).squeeze(-1)
+        self.num_starts = (valid[self.episodes] - seq_len + 1).long()
+        if len(self.episodes) == 0:
+            raise ValueError(f"no episode of the dataset has {seq_len} valid steps")
+
+    def sample(self) -> TensorDict:
+        g = self.generator
+        pick = torch.randint(len(self.episodes), (self.batch_size,), generator=g)
+        start = (torch.rand(self.batch_size, generator=g) * self.num_starts[pick]).long()
+        idx_t = start[:, None] + torch.arange(self.seq_len)  # [B, L]
+        ep = self.episodes[pick][:, None].expand_as(idx_t)
+        keys_ = [k for k in ("pixels", "action") if k in self.dataset.keys()]
+        return self.dataset.select(*keys_)[ep, idx_t].to_tensordict()  # [B, L] in memory
+
+    def frames(self, n: int) -> torch.Tensor:
+        """``n`` random single frames uint8 ``[n, H, W, 3]`` (for the SPACE curriculum)."""
+        g = self.generator
+        E, T = self.dataset.batch_size
+        e = self.episodes[torch.randint(len(self.episodes), (n,), generator=g)]
+        t = (torch.rand(n, generator=g) * self.num_starts[torch.searchsorted(self.episodes, e)]).long()
+        return self.dataset["pixels"][e, t].clone()
+
+
+def save_training_state(path, model, optimizer, iteration: int, sampler_gen, history: list, cfg: TrainConfig) -> None:
+    """Atomically write everything :func:`train` needs to resume."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    torch.save(
+        {"model": model.state_dict(), "config": model.config.to_dict(), "optimizer": optimizer.state_dict(),
+         "iteration": iteration, "sampler_rng": sampler_gen.get_state(), "torch_rng": torch.get_rng_state(),
+         "history": history, "train_config": asdict(cfg)},
+        tmp,
+    )
+    os.replace(tmp, path)
+
+
+def train(model: SWBWorldModel, dataset: TensorDict, cfg: TrainConfig, *, state_path=None, resume: bool = False,
+          logger=None, progress: bool = True, on_log=None) -> list[dict]:
+    """Pretrain ``model`` on ``dataset`` (``[E, T]``); returns the log (one dict per log line).
+
+    Args:
+        model: the world model (trained in place).
+        dataset: TensorDict ``[E, T]`` with ``pixels`` (and ``action`` when the model uses it).
+        cfg: :class:`TrainConfig`.
+
+    Keyword Args:
+        state_path: where training-state checkpoints go (every ``checkpoint_every_s`` and at
+            the end); ``None`` = none.
+        resume: continue from ``state_path`` (model, optimiser, iteration, RNG, log).
+        logger: a TorchRL logger (``log_scalar(name, value, step)``); ``None`` = none.
+        progress: tqdm bar with the ELBO, it/s and ETA.
+        on_log: called with each log dict (e.g. to evaluate on the side).
+    """
+    from tqdm.auto import tqdm
+
+    torch.manual_seed(cfg.seed)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    sampler = SequenceSampler(dataset, cfg.seq_len, cfg.batch_size, gen)
+    optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    start, history = 0, []
+    if resume:
+        if state_path is None or not Path(state_path).exists():
+            raise FileNotFoundError(f"resume=True but there is no training state at {state_path!r}")
+        st = torch.load(state_path, weights_only=False)  # our own file: optimiser state and RNG
+        model.load_state_dict(st["model"])
+        optimizer.load_state_dict(st["optimizer"])
+        start, history = st["iteration"], st["history"]
+        gen.set_state(st["sampler_rng"])
+        torch.set_rng_state(st["torch_rng"])
+    use_actions = model.config.num_actions > 0
+    model.train()
+    t_begin = last_ckpt = time.time()
+    elapsed0 = history[-1]["wall_s"] if history else 0.0
+    bar = tqdm(total=cfg.iterations, initial=start, desc="pretrain", disable=not progress, unit="it")
+    try:
+        for it in range(start, cfg.iterations):
+            t0 = time.time()
+            if it < cfg.space_iterations:  # curriculum: SPACE auto-encoding of single frames
+                x = sampler.frames(cfg.space_batch).movedim(-1, -3).float() / 255.0
+                out = model.encoder.space_loss(x)
+                loss, phase, value = out.loss, "space", -out.loss.item()
+            else:
+                batch = sampler.sample()
+                actions = batch["action"] if use_actions else None
+                out = model.elbo(batch["pixels"], actions, num_particles=cfg.num_particles)
+                loss, phase, value = out.loss, "elbo", out.elbo.mean().item()
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip).item()
+            optimizer.step()
+            bar.update(1)
+            bar.set_postfix({phase: f"{value:.1f}"})
+            wall = elapsed0 + time.time() - t_begin
+            if (it + 1) % cfg.log_every == 0 or it + 1 == cfg.iterations:
+                row = {"iteration": it + 1, "phase": phase, "objective": value, "grad_norm": grad_norm,
+                       "step_s": time.time() - t0, "wall_s": wall}
+                history.append(row)
+                if logger is not None:
+                    for k in ("objective", "grad_norm", "step_s"):
+                        logger.log_scalar(f"{phase}/{k}", row[k], step=it + 1)
+                if on_log is not None:
+                    on_log(row)
+            timeout = cfg.max_minutes is not None and wall > 60 * cfg.max_minutes
+            if state_path is not None and (time.time() - last_ckpt > cfg.checkpoint_every_s or timeout):
+                save_training_state(state_path, model, optimizer, it + 1, gen, history, cfg)
+                last_ckpt = time.time()
+            if timeout:
+                break
+    finally:
+        bar.close()
+    if state_path is not None:
+        save_training_state(state_path, model, optimizer, it + 1 if cfg.iterations > start else start, gen, history, cfg)
+    return history
