@@ -33,7 +33,7 @@ def make_logger(kind: str, out: Path):
 
 @hydra.main(config_path=".", config_name="pretrain", version_base="1.3")
 def main(cfg: DictConfig) -> None:
-    torch.set_num_threads(2)
+    torch.set_num_threads(cfg.threads)
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     # --- model --------------------------------------------------------------------------------

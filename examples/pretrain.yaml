@@ -11,12 +11,13 @@ model:
   overrides: {}                  # any SWBConfig field, e.g. {num_files: 4}
 train:
   iterations: 2000
-  space_iterations: 300          # SPACE curriculum (the paper: 3000 on a GPU)
+  space_iterations: 600          # SPACE curriculum (the paper: 3000 on a GPU)
   batch_size: 8
   seq_len: 10
   space_batch: 16
   num_particles: 4
   lr: 0.0003
+  space_lr: 0.001
   grad_clip: 10.0
   seed: 0
   log_every: 10
@@ -29,6 +30,7 @@ out: outputs/pretrain
 resume: false
 logger: csv                      # csv | tensorboard | none
 progress: true
+threads: 2                       # torch threads; use 1 when another job shares the 2 cores
 
 hydra:
   run:

@@ -40,7 +40,8 @@ class SWBConfig:
     glimpse_dim: int = 128  #: glimpse encoding size
     mlp_dim: int = 128  #: width of the prior / posterior / interaction MLPs
     match_dim: int = 64  #: width of the file-slot matching MLPs
-    head_init_std: float = 0.1  #: std of the prior / posterior at initialisation (means start at residual 0)
+    prior_init_std: float = 1.0  #: std of the prior at initialisation (its means start at residual 0)
+    posterior_init_std: float = 0.1  #: std of the posterior at initialisation (its means start at residual 0)
     # --- background (appendix "Background") -----------------------------------------------------
     background: bool = False  #: the background module (off for sprites, on for maze and 3D)
     background_dim: int = 16  #: background state size

@@ -124,7 +124,10 @@ def _start_at_residual_zero(head, std: float) -> None:
     With the residual parametrisation an untrained posterior then puts a file exactly on its
     proposal box and an untrained prior keeps it moving at constant velocity; a default-initialised
     head instead drew positions with std ~0.7 of the image, and 60 ELBO iterations had not
-    brought the files back near their objects (measured on Branching Sprites).
+    brought the files back near their objects (measured on Branching Sprites). The prior starts
+    broad (std 1, as SPACE's N(0, 1) what prior): with std 0.1 discovering an object cost
+    ~9,000 nats of log p(z) - log q(z) against ~1,000 of likelihood, and training switched every
+    file off (measured).
     """
     last = head.mlp[-1]  # Linear(hidden, 2 Dobj + 1): loc, raw std, visibility logit
     D = head.obj_dim
@@ -234,8 +237,8 @@ class SWBWorldModel(nn.Module):
         self.prior = PriorHead(c.mlp_dim, what_dim=c.what_dim, dynamics_dim=c.dynamics_dim, hidden=c.mlp_dim)
         self.posterior = PosteriorHead(c.mlp_dim, obs_dim, what_dim=c.what_dim, dynamics_dim=c.dynamics_dim, hidden=c.mlp_dim)
         self.rnn = FileRNN(state_dim, hidden_dim=c.hidden_dim)
-        for head in (self.prior, self.posterior):
-            _start_at_residual_zero(head, c.head_init_std)
+        _start_at_residual_zero(self.prior, c.prior_init_std)
+        _start_at_residual_zero(self.posterior, c.posterior_init_std)
         self.renderer = Renderer(what_dim=c.what_dim, image_size=c.image_size, glimpse_size=c.glimpse_size,
                                  sigma=c.sigma, decoder=self.decoder)
 

@@ -34,7 +34,8 @@ class TrainConfig:
     seq_len: int = 10  #: steps per training sequence
     space_batch: int = 32  #: frames per SPACE step
     num_particles: int = 4  #: K in training (the paper: 10)
-    lr: float = 3e-4  #: Adam learning rate (the paper: 1e-4, with far more steps)
+    lr: float = 3e-4  #: Adam learning rate of the ELBO phase (the paper: 1e-4, with far more steps)
+    space_lr: float = 1e-3  #: Adam learning rate of the SPACE curriculum
     grad_clip: float = 10.0  #: max gradient norm
     seed: int = 0  #: seeds the sampler and the model's noise
     log_every: int = 10  #: iterations between log lines
@@ -137,6 +138,8 @@ def train(model: SWBWorldModel, dataset: TensorDict, cfg: TrainConfig, *, state_
     try:
         for it in range(start, cfg.iterations):
             t0 = time.time()
+            for group in optimizer.param_groups:
+                group["lr"] = cfg.space_lr if it < cfg.space_iterations else cfg.lr
             if it < cfg.space_iterations:  # curriculum: SPACE auto-encoding of single frames
                 x = sampler.frames(cfg.space_batch).movedim(-1, -3).float() / 255.0
                 out = model.encoder.space_loss(x)
