@@ -76,7 +76,8 @@ class StepOutput(NamedTuple):
     indices; ``log_likelihood``: log p(x_t | s_t); ``rendered``: ``[*B, K, 3, H, W]`` means;
     the named terms of the increment (§4.2.2): ``log_ratio_obj``, ``log_ratio_vis``,
     ``log_ratio_match`` ``[*B, K, N]`` (w^file = obj + vis, w^match) and ``log_ratio_background``.
-    ``increment = log_likelihood + Σ_n (obj + vis + match) + background``.
+    ``increment = log_likelihood + Σ_n (obj + vis + match) + background``;
+    ``log_q_discrete_files`` ``[*B, K, N]``: log q(m) + log q(z^vis) of each file.
     """
 
     log_increment: torch.Tensor
@@ -90,6 +91,7 @@ class StepOutput(NamedTuple):
     log_ratio_vis: torch.Tensor
     log_ratio_match: torch.Tensor
     log_ratio_background: torch.Tensor
+    log_q_discrete_files: torch.Tensor
 
 
 def as_image(pixels, image_size: int) -> torch.Tensor:
@@ -401,9 +403,9 @@ class SWBWorldModel(nn.Module):
         )
         if bg is not None:
             out[keys.BACKGROUND] = bg.z
-        log_q_discrete = (log_q_m + s.log_q_vis).sum(-1)  # [*B, K]
-        return out, StepOutput(increment, log_w, elbo_term, log_q_discrete, ancestors, log_lik, rendered,
-                               s.log_ratio_obj, s.log_ratio_vis, log_ratio_match, log_ratio_bg)
+        log_q_files = log_q_m + s.log_q_vis  # [*B, K, N]
+        return out, StepOutput(increment, log_w, elbo_term, log_q_files.sum(-1), ancestors, log_lik, rendered,
+                               s.log_ratio_obj, s.log_ratio_vis, log_ratio_match, log_ratio_bg, log_q_files)
 
     def _commit(self, files: TensorDict, s, next_id: torch.Tensor) -> tuple[TensorDict, torch.Tensor]:
         """Ids, the deletion rules and the RNN update after a sample (step 7 of the module docstring).
@@ -515,17 +517,35 @@ class SWBWorldModel(nn.Module):
             a = None if actions is None else torch.as_tensor(actions).select(time_dim, t)
             belief, out = self.filter_step(belief, px.select(time_dim, t), a, alpha=alpha, generator=generator)
             terms.append(out.elbo_term)
-            if out.log_increment.shape[-1] > 1:
-                signal = vimco_signal(out.log_weights_prev.detach(), out.log_increment.detach())
-            else:  # K = 1: the other sequences of the batch are the baseline
-                inc = out.log_increment.detach()
-                signal = inc - inc.mean() if inc.numel() > 1 else torch.zeros_like(inc)
-            score = (signal * out.log_q_discrete).sum(-1)  # [*B]
+            signal = self._learning_signal(out)  # [*B, K, N]
+            score = (signal * out.log_q_discrete_files).sum((-1, -2))  # [*B]
             surrogate.append(score - score.detach())
         terms = torch.stack(terms, -1)  # [*B, T]
         surrogate = torch.stack(surrogate, -1).mean(-1)  # [*B], value 0
         elbo = terms.mean(-1)
         return ElboOutput(loss=-(elbo + surrogate).mean(), elbo=elbo, terms=terms, belief=belief)
+
+    @staticmethod
+    def _learning_signal(out: StepOutput) -> torch.Tensor:
+        """REINFORCE learning signal of each file's discrete choices ``[*B, K, N]`` (detached).
+
+        File n's choices (m, z^vis) are scored with a VIMCO signal over the particles computed on
+        the part of the increment that can depend on them: the particle's likelihood and
+        background term plus file n's own terms (w^file, w^match). The other files' own terms are
+        drawn independently of file n's choices given the past, so dropping them removes noise
+        without changing the expected gradient of the linear part (Rao-Blackwellisation); through
+        the log-sum-exp over particles it is the same approximation VIMCO makes. With K = 1 the
+        other sequences of the batch give the baseline.
+        """
+        with torch.no_grad():
+            own = out.log_ratio_obj + out.log_ratio_vis + out.log_ratio_match  # [*B, K, N]
+            inc = (out.log_likelihood + out.log_ratio_background).unsqueeze(-1) + own  # [*B, K, N]
+            K = inc.shape[-2]
+            if K > 1:
+                lw = out.log_weights_prev.unsqueeze(-2)  # [*B, 1, K]
+                return vimco_signal(lw.expand(*inc.shape[:-2], inc.shape[-1], K), inc.transpose(-1, -2)).transpose(-1, -2)
+            flat = inc.reshape(-1, inc.shape[-1])
+            return inc - flat.mean(0) if flat.shape[0] > 1 else torch.zeros_like(inc)
 
     # ------------------------------------------------------------------------- checkpoints
     def save(self, path) -> Path:
