@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import os
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import torch
@@ -41,7 +41,6 @@ class TrainConfig:
     log_every: int = 10  #: iterations between log lines
     checkpoint_every_s: float = 300.0  #: seconds between training-state checkpoints
     max_minutes: float | None = None  #: stop after this wall-clock time (checkpointing first)
-    extra: dict = field(default_factory=dict)
 
 
 class SequenceSampler:

@@ -1,0 +1,63 @@
+"""The training loop (torchrl_swb/train.py): curriculum, checkpoints, exact resume."""
+import pytest
+import torch
+
+from torchrl_swb.config import SWBConfig
+from torchrl_swb.data import load_dataset, record_dataset
+from torchrl_swb.model import SWBWorldModel
+from torchrl_swb.train import SequenceSampler, TrainConfig, train
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    path = tmp_path_factory.mktemp("data") / "ds"
+    record_dataset("swb/BranchingSprites-NoSpawn2-v0", path, num_episodes=3, max_steps=8, num_envs=1,
+                   env_kwargs={"image_size": 32}, progress=False)
+    return load_dataset(path)
+
+
+def small(**kw):
+    base = dict(iterations=6, space_iterations=2, batch_size=2, seq_len=3, space_batch=3, num_particles=2,
+                log_every=1, checkpoint_every_s=1e9)
+    return TrainConfig(**{**base, **kw})
+
+
+def test_resume_continues_exactly(dataset, tmp_path):
+    torch.manual_seed(0)
+    straight = SWBWorldModel(SWBConfig.tiny())
+    init = {k: v.clone() for k, v in straight.state_dict().items()}
+    hist_straight = train(straight, dataset, small(), progress=False)
+
+    torch.manual_seed(0)
+    part = SWBWorldModel(SWBConfig.tiny())
+    part.load_state_dict(init)
+    train(part, dataset, small(iterations=4), state_path=tmp_path / "state.pt", progress=False)
+    resumed = SWBWorldModel(SWBConfig.tiny())
+    hist = train(resumed, dataset, small(), state_path=tmp_path / "state.pt", resume=True, progress=False)
+
+    assert [r["iteration"] for r in hist] == list(range(1, 7))
+    assert [r["phase"] for r in hist] == ["space"] * 2 + ["elbo"] * 4
+    for (name, a), (_, b) in zip(straight.state_dict().items(), resumed.state_dict().items()):
+        torch.testing.assert_close(a, b, msg=name)
+    assert hist[-1]["objective"] == pytest.approx(hist_straight[-1]["objective"])
+
+
+def test_resume_without_state_is_refused(dataset, tmp_path):
+    with pytest.raises(FileNotFoundError, match="resume"):
+        train(SWBWorldModel(SWBConfig.tiny()), dataset, small(), state_path=tmp_path / "none.pt", resume=True,
+              progress=False)
+
+
+def test_sampler_windows_stay_inside_episodes(dataset):
+    s = SequenceSampler(dataset, 3, 16, torch.Generator().manual_seed(0))
+    batch = s.sample()
+    assert batch.batch_size == (16, 3)
+    # windows are contiguous steps of one episode: compare with the dataset rows they came from
+    for b in range(16):
+        matches = [
+            (e, t) for e in range(3) for t in range(6)
+            if torch.equal(dataset["pixels"][e, t : t + 3], batch["pixels"][b])
+        ]
+        assert matches
+    with pytest.raises(ValueError, match="seq_len"):
+        SequenceSampler(dataset, 9, 2, torch.Generator())
