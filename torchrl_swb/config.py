@@ -41,6 +41,7 @@ class SWBConfig:
     mlp_dim: int = 128  #: width of the prior / posterior / interaction MLPs
     match_dim: int = 64  #: width of the file-slot matching MLPs
     prior_init_std: float = 1.0  #: std of the prior at initialisation (its means start at residual 0)
+    prior_velocity_init_std: float = 0.1  #: ... except velocity: a broad one makes imagined files fly away
     posterior_init_std: float = 0.1  #: std of the posterior at initialisation (its means start at residual 0)
     # --- background (appendix "Background") -----------------------------------------------------
     background: bool = False  #: the background module (off for sprites, on for maze and 3D)

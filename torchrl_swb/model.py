@@ -120,7 +120,7 @@ def as_image(pixels, image_size: int) -> torch.Tensor:
     raise TypeError(f"pixels must be uint8 [*B, H, W, 3] or float [*B, 3, H, W], got dtype {pixels.dtype}")
 
 
-def _start_at_residual_zero(head, std: float) -> None:
+def _start_at_residual_zero(head, std: torch.Tensor) -> None:
     """Start a prior / posterior head at residual 0 with a small std (weights still learn).
 
     With the residual parametrisation an untrained posterior then puts a file exactly on its
@@ -129,14 +129,15 @@ def _start_at_residual_zero(head, std: float) -> None:
     brought the files back near their objects (measured on Branching Sprites). The prior starts
     broad (std 1, as SPACE's N(0, 1) what prior): with std 0.1 discovering an object cost
     ~9,000 nats of log p(z) - log q(z) against ~1,000 of likelihood, and training switched every
-    file off (measured).
+    file off (measured) — except its velocity (``prior_velocity_init_std``, 0.1): with std 1 the
+    imagined velocity random-walked and hidden files reached |position| > 100 within 20 steps.
     """
     last = head.mlp[-1]  # Linear(hidden, 2 Dobj + 1): loc, raw std, visibility logit
     D = head.obj_dim
     with torch.no_grad():
         last.weight[: 2 * D].zero_()
         last.bias[:D].zero_()
-        last.bias[D : 2 * D].fill_(math.log(math.expm1(max(std - head.min_std, 1e-4))))
+        last.bias[D : 2 * D] = torch.expm1((std - head.min_std).clamp_min(1e-4)).log()  # softplus^-1
 
 
 class _FaintAlpha(nn.Module):
@@ -239,8 +240,10 @@ class SWBWorldModel(nn.Module):
         self.prior = PriorHead(c.mlp_dim, what_dim=c.what_dim, dynamics_dim=c.dynamics_dim, hidden=c.mlp_dim)
         self.posterior = PosteriorHead(c.mlp_dim, obs_dim, what_dim=c.what_dim, dynamics_dim=c.dynamics_dim, hidden=c.mlp_dim)
         self.rnn = FileRNN(state_dim, hidden_dim=c.hidden_dim)
-        _start_at_residual_zero(self.prior, c.prior_init_std)
-        _start_at_residual_zero(self.posterior, c.posterior_init_std)
+        prior_std = torch.full((self.prior.obj_dim,), c.prior_init_std)
+        prior_std[3:5] = c.prior_velocity_init_std  # layout: depth 1, scale 2, velocity 2, what, dynamics
+        _start_at_residual_zero(self.prior, prior_std)
+        _start_at_residual_zero(self.posterior, torch.full((self.posterior.obj_dim,), c.posterior_init_std))
         self.renderer = Renderer(what_dim=c.what_dim, image_size=c.image_size, glimpse_size=c.glimpse_size,
                                  sigma=c.sigma, decoder=self.decoder)
 

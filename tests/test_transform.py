@@ -1,0 +1,186 @@
+"""SWBTransform against TorchRL's transform contract, and BeliefEncoder's invariances."""
+import functools
+
+import pytest
+import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule, TensorDictSequential
+from torchrl.collectors import Collector
+from torchrl.data import LazyTensorStorage, ReplayBuffer
+from torchrl.envs import Compose, ParallelEnv, RewardSum, SerialEnv, StepCounter, TransformedEnv, check_env_specs
+
+from torchrl_swb import keys
+from torchrl_swb.agent import BeliefEncoder
+from torchrl_swb.config import SWBConfig
+from torchrl_swb.envs import make_torchrl_env
+from torchrl_swb.model import SWBWorldModel
+from torchrl_swb.transform import SWBTransform
+
+GAME = "swb/BranchingSpritesGame-v0"
+K = 3
+
+
+@pytest.fixture(scope="module")
+def model():
+    torch.manual_seed(0)
+    return SWBWorldModel(SWBConfig.tiny())
+
+
+def env_factory(max_steps=6):
+    return functools.partial(make_torchrl_env, GAME, image_size=32, max_steps=max_steps)
+
+
+def transformed_env(path, max_steps=6):
+    """Picklable factory of an env with the transform inside (for ParallelEnv workers)."""
+    return TransformedEnv(env_factory(max_steps)(), SWBTransform(SWBWorldModel.load(path), num_particles=K, seed=0))
+
+
+def test_single_env_specs_and_rollout(model):
+    env = TransformedEnv(env_factory()(), SWBTransform(model, num_particles=K, seed=0))
+    check_env_specs(env)
+    td = env.rollout(8, break_when_any_done=False)
+    assert td["belief", "files", "id"].shape == (8, K, 3)
+    # the belief is carried: next belief of step t is the belief of step t + 1 (no reset between)
+    done = td["next", "done"].squeeze(-1)
+    for t in range(7):
+        if not done[t]:
+            assert (td["next", "belief"][t] == td["belief"][t + 1]).all()
+
+
+@pytest.mark.parametrize("batched", [SerialEnv, ParallelEnv])
+def test_outside_batched_envs(model, batched):
+    base = batched(2, env_factory())
+    env = TransformedEnv(base, SWBTransform(model, num_particles=K, seed=0))
+    try:
+        check_env_specs(env)
+        td = env.rollout(5)
+        assert td["belief", "log_weights"].shape == (2, 5, K)
+    finally:
+        env.close()
+
+
+def test_inside_parallel_env(model, tmp_path):
+    path = model.save(tmp_path / "m.pt")
+    env = ParallelEnv(2, functools.partial(transformed_env, str(path)))
+    try:
+        check_env_specs(env)
+        td = env.rollout(4)
+        assert td["next", "belief", "files", "position"].shape == (2, 4, K, 3, 2)
+    finally:
+        env.close()
+
+
+def test_compose_with_usual_transforms(model):
+    env = TransformedEnv(env_factory()(), Compose(StepCounter(), SWBTransform(model, num_particles=K), RewardSum()))
+    check_env_specs(env)
+    td = env.rollout(4)
+    assert "episode_reward" in td["next"].keys() and "step_count" in td.keys()
+
+
+def test_belief_equals_filter_step_calls_with_the_same_seed(model):
+    env = TransformedEnv(env_factory(max_steps=20)(), SWBTransform(model, num_particles=K, seed=7))
+    td = env.rollout(5, break_when_any_done=False)
+    g = torch.Generator().manual_seed(7)
+    belief = model.init_belief((), K)
+    belief, _ = model.filter_step(belief, td["pixels"][0], generator=g, alpha=1.0)
+    assert (belief == td["belief"][0]).all()
+    for t in range(5):
+        belief, _ = model.filter_step(belief, td["next", "pixels"][t], generator=g, alpha=1.0)
+        assert (belief == td["next", "belief"][t]).all()
+
+
+def test_partial_reset_clears_only_that_env(model):
+    # env 0 ends after 3 steps, env 1 after 50: one ParallelEnv, one belief per env
+    factories = [env_factory(3), env_factory(50)]
+    env = TransformedEnv(ParallelEnv(2, factories), SWBTransform(model, num_particles=K, seed=0))
+    try:
+        td = env.rollout(6, break_when_any_done=False)
+    finally:
+        env.close()
+    done = td["next", "done"].squeeze(-1)
+    assert done[0, 2] and not done[1].any()
+    # env 1 keeps its belief across env 0's reset
+    for t in range(5):
+        assert (td["next", "belief"][1, t] == td["belief"][1, t + 1]).all()
+    # env 0 starts a fresh belief after its reset: ids restart from the first frame
+    assert not (td["next", "belief"][0, 2] == td["belief"][0, 3]).all()
+    assert int(td["belief", keys.NEXT_ID][0, 3].max()) <= 1 + 3  # at most N ids after one frame
+
+
+def test_replay_buffer_round_trip(model):
+    env = TransformedEnv(env_factory()(), SWBTransform(model, num_particles=K, seed=0))
+    td = env.rollout(6, break_when_any_done=False)
+    rb = ReplayBuffer(storage=LazyTensorStorage(10))
+    rb.extend(td)
+    sample = rb[torch.arange(6)]
+    assert (sample["belief"] == td["belief"]).all()
+    assert (sample["next", "belief"] == td["next", "belief"]).all()
+
+
+def test_collector_runs_with_the_transform(model):
+    env = TransformedEnv(env_factory()(), SWBTransform(model, num_particles=K, seed=0))
+    collector = Collector(env, policy=None, frames_per_batch=4, total_frames=8, auto_register_policy_transforms=False)
+    batches = list(collector)
+    collector.shutdown()
+    assert len(batches) == 2 and batches[0]["belief", "log_weights"].shape == (4, K)
+
+
+def test_forward_outside_an_env_explains(model):
+    with pytest.raises(RuntimeError, match="TransformedEnv"):
+        SWBTransform(model)(TensorDict({"pixels": torch.zeros(32, 32, 3, dtype=torch.uint8)}, []))
+
+
+def test_bad_inputs_are_refused(model):
+    with pytest.raises(ValueError, match="image_size"):
+        TransformedEnv(make_torchrl_env(GAME, max_steps=4), SWBTransform(model)).observation_spec
+    with pytest.raises(ValueError, match="pixel key"):
+        TransformedEnv(env_factory()(), SWBTransform(model, in_keys=["rgb"])).observation_spec
+    with pytest.raises(TypeError, match="SWBWorldModel"):
+        SWBTransform(torch.nn.Linear(2, 2))
+    with pytest.raises(ValueError, match="num_particles"):
+        SWBTransform(model, num_particles=0)
+
+
+def test_model_is_frozen_by_default(model):
+    SWBTransform(model)
+    assert not model.training and not any(p.requires_grad for p in model.parameters())
+
+
+# ------------------------------------------------------------------------------ BeliefEncoder
+def _belief(model, steps=3, seed=0):
+    env = TransformedEnv(env_factory(20)(), SWBTransform(model, num_particles=4, seed=seed))
+    return env.rollout(steps)["next", "belief"][-1]
+
+
+def test_encoder_is_permutation_invariant(model):
+    belief = _belief(model)
+    enc = BeliefEncoder(model.config, out_features=8)
+    ref = enc.encode(belief)
+    files_perm = belief.clone()
+    files_perm["files"] = belief["files"][:, torch.tensor([2, 0, 1])]
+    torch.testing.assert_close(enc.encode(files_perm), ref)
+    particles_perm = belief[torch.tensor([3, 1, 0, 2])]
+    torch.testing.assert_close(enc.encode(particles_perm), ref)
+
+
+def test_encoder_ignores_inactive_files_and_sees_weights(model):
+    belief = _belief(model)
+    enc = BeliefEncoder(model.config, out_features=8)
+    ref = enc.encode(belief)
+    changed = belief.clone()
+    inactive = changed["files", keys.ID] == 0
+    changed["files", keys.POSITION][inactive] += 5.0
+    torch.testing.assert_close(enc.encode(changed), ref)
+    reweighted = belief.clone()
+    reweighted[keys.LOG_WEIGHTS] = torch.log(torch.tensor([0.97, 0.01, 0.01, 0.01]))
+    assert not torch.allclose(enc.encode(reweighted), ref)
+
+
+def test_encoder_as_first_module_of_a_flat_agent(model):
+    td = TensorDict({"belief": _belief(model)}, []).unsqueeze(0)
+    enc = BeliefEncoder(model.config, out_features=8)
+    agent = TensorDictModule(torch.nn.Linear(8, 9), in_keys=["belief_embedding"], out_keys=["logits"])
+    out = TensorDictSequential(enc, agent)(td)
+    assert out["logits"].shape == (1, 9)
+    out["logits"].sum().backward()
+    assert enc.file_mlp[0].weight.grad is not None
