@@ -20,7 +20,8 @@ Parametrisation (written down because the paper leaves it open): the heads predi
 the prior's velocity, scale, depth and what are offsets from the file's previous values (so an
 untrained prior keeps a file moving at constant velocity with a constant appearance), and the
 posterior's velocity and scale are offsets from the proposal box (its centre minus the previous
-position, its size) and its what an offset from the matched slot's SPACE ``what`` (the code the
+position — for a file bound at this step the proposal centre is its previous position — its size)
+and its what an offset from the matched slot's SPACE ``what`` (the code the
 curriculum taught the shared glimpse decoder; the file's own ``what`` for the null slot). The distributions are the paper's Normals; only their means are shifted.
 
 Gradients: continuous latents are reparameterised; the match index and the visibility are
@@ -310,7 +311,7 @@ class SWBWorldModel(nn.Module):
         return onehot.unsqueeze(-2)  # [*B, 1, A], broadcast over K
 
     def _residual(self, stats: FileStats, files: TensorDict, *, prior: bool, box: torch.Tensor | None,
-                  what: torch.Tensor | None = None) -> FileStats:
+                  what: torch.Tensor | None = None, position_prev: torch.Tensor | None = None) -> FileStats:
         """Shift the heads' means to residuals (see the module docstring). Layout: depth, scale, velocity, what, dyn."""
         c = self.config
         lo, hi = c.min_scale, c.max_scale
@@ -322,7 +323,7 @@ class SWBWorldModel(nn.Module):
             parts[3] = parts[3] + files[keys.WHAT]
         else:
             parts[1] = parts[1] + _logit((box[..., 2:] - lo) / (hi - lo))
-            parts[2] = parts[2] + (box[..., :2] - files[keys.POSITION])
+            parts[2] = parts[2] + (box[..., :2] - position_prev)
             parts[3] = parts[3] + what
         return FileStats(torch.cat(parts, -1), stats.scale, stats.vis_logits)
 
@@ -387,8 +388,12 @@ class SWBWorldModel(nn.Module):
         e = self.interaction(state, files[keys.HIDDEN], active, bg_context=None if bg is None else bg.context, action=a)
         prior = self._residual(self.prior(e), files, prior=True, box=None)
         what_base = torch.where((m == 0).unsqueeze(-1), files[keys.WHAT], gather_slots(slot_what, m))  # [*B, K, N, Dw]
-        post = self._residual(self.posterior(e, torch.cat((obs, box), -1)), files, prior=False, box=box, what=what_base)
-        s = sample_files(prior, post, files[keys.POSITION], what_dim=c.what_dim, scale_range=(c.min_scale, c.max_scale),
+        # a file bound at this step has no previous position: its proposal centre stands in for it,
+        # so discovery does not show up as a jump of the velocity (which the prior would then learn)
+        position_prev = torch.where(active.unsqueeze(-1), files[keys.POSITION], box[..., :2])  # [*B, K, N, 2]
+        post = self._residual(self.posterior(e, torch.cat((obs, box), -1)), files, prior=False, box=box,
+                              what=what_base, position_prev=position_prev)
+        s = sample_files(prior, post, position_prev, what_dim=c.what_dim, scale_range=(c.min_scale, c.max_scale),
                          generator=generator)
         new_files, next_id = self._commit(files, s, prev[NEXT_ID])
         # 8. render and weigh
