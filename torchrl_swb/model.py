@@ -21,11 +21,12 @@ the prior's velocity, scale, depth and what are offsets from the file's previous
 untrained prior keeps a file moving at constant velocity with a constant appearance), and the
 posterior's velocity and scale are offsets from the proposal box (its centre minus the previous
 position — for a file bound at this step the proposal centre is its previous position — its size)
-and its what an offset from the matched slot's SPACE ``what`` (the code the
-curriculum taught the shared glimpse decoder; the file's own ``what`` for the null slot). The distributions are the paper's Normals; only their means are shifted.
+and its what an offset from the matched slot's SPACE ``what`` (the code the curriculum taught the
+shared glimpse decoder; the file's own ``what`` for the null slot). The distributions are the
+paper's Normals; only their means are shifted.
 
 Gradients: continuous latents are reparameterised; the match index and the visibility are
-discrete: their log q is returned per particle (``log_q_discrete``) for the REINFORCE surrogate
+discrete: their log q is returned per file (``log_q_discrete_files``) for the REINFORCE surrogate
 of :meth:`SWBWorldModel.elbo`; ancestor indices carry none (soft-resampled weights do).
 """
 from __future__ import annotations
