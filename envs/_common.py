@@ -22,6 +22,16 @@ def check_int(name: str, value, low: int, high: int | None = None) -> int:
     return value
 
 
+def check_choice(name: str, value, choices) -> None:
+    """Raise ``ValueError`` naming ``name`` unless ``value`` is one of ``choices``."""
+    if value not in choices:
+        shown = sorted(choices) if all(isinstance(c, str) for c in choices) else list(choices)
+        raise ValueError(f"{name} must be one of {shown}, got {value!r}")
+
+
+RENDER_MODES = (None, "rgb_array")
+
+
 def check_image_size(image_size) -> int:
     """Image side S: an int in [16, 512]."""
     return check_int("image_size", image_size, 16, 512)

@@ -60,7 +60,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from ._common import check_image_size, check_int, ground_truth, paste, shape_mask
+from ._common import RENDER_MODES, check_choice, check_image_size, check_int, ground_truth, paste, shape_mask
 
 RADIUS = 0.12
 SPEED_RANGE = (0.05, 0.1)
@@ -115,8 +115,7 @@ class BilliardsEnv(gym.Env):
         flicker_prob: float = 0.2,
         render_mode: str | None = None,
     ):
-        if render_mode not in (None, "rgb_array"):
-            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        check_choice("render_mode", render_mode, RENDER_MODES)
         self.num_objects = J = check_int("num_balls", num_balls, 1, MAX_BALLS)
         self.max_steps = check_int("max_steps", max_steps, 1)
         self.image_size = S = check_image_size(image_size)

@@ -95,7 +95,15 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 from gymnasium import spaces  # noqa: E402
 
-from ._common import VisibilityTimer, check_image_size, check_int, check_range, ground_truth  # noqa: E402
+from ._common import (  # noqa: E402
+    RENDER_MODES,
+    VisibilityTimer,
+    check_choice,
+    check_image_size,
+    check_int,
+    check_range,
+    ground_truth,
+)
 
 ROOM_HALF = 1.0
 OBJECT_HALF = 0.1
@@ -315,8 +323,7 @@ class FoodChase3DEnv(gym.Env):
         invisible_range=INVISIBLE_RANGE,
         render_mode: str | None = None,
     ):
-        if render_mode not in (None, "rgb_array"):
-            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        check_choice("render_mode", render_mode, RENDER_MODES)
         self.max_steps = check_int("max_steps", max_steps, 1)
         self.image_size = S = check_image_size(image_size)
         self.segments = bool(segments)

@@ -87,7 +87,9 @@ import numpy as np
 from gymnasium import spaces
 
 from ._common import (
+    RENDER_MODES,
     VisibilityTimer,
+    check_choice,
     check_image_size,
     check_int,
     check_range,
@@ -237,10 +239,8 @@ class MazeEnv(gym.Env):
         invisible_range=None,
         render_mode: str | None = None,
     ):
-        if variant not in VARIANTS:
-            raise ValueError(f"variant must be one of {sorted(VARIANTS)}, got {variant!r}")
-        if render_mode not in (None, "rgb_array"):
-            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        check_choice("variant", variant, VARIANTS)
+        check_choice("render_mode", render_mode, RENDER_MODES)
         self.variant = variant
         self.max_steps = check_int("max_steps", max_steps, 1)
         self.image_size = S = check_image_size(image_size)
