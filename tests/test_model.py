@@ -236,3 +236,21 @@ def test_action_conditioning_is_required_when_configured():
     with pytest.raises(ValueError, match="action"):
         m.filter_step(belief, px)
     m.filter_step(belief, px, torch.tensor([1, 4]))
+
+
+def test_match_collision_penalty_lowers_the_match_prior_of_shared_slots():
+    torch.manual_seed(0)
+    m = SWBWorldModel(CFG.replace(match_collision_penalty=4.0))
+    with torch.no_grad():  # uniform matching over the M + 1 = 5 slots: collisions are frequent
+        m.matcher.match_out.bias.zero_()
+        m.matcher.match_out.weight.zero_()
+    belief = m.init_belief([2], 3)
+    px = sprite_frames(1)[:, 0]
+    base = SWBWorldModel(CFG)
+    base.load_state_dict(m.state_dict())
+    _, out = m.filter_step(belief, px, generator=torch.Generator().manual_seed(0))
+    _, ref = base.filter_step(belief, px, generator=torch.Generator().manual_seed(0))
+    # same samples (same seed); the match term differs by 4 nats per other file on the same non-null slot
+    diff = ref.log_ratio_match - out.log_ratio_match  # [2, 3, N]
+    assert torch.all(diff >= 0) and torch.all(torch.remainder(diff, 4.0).abs() < 1e-4)
+    assert torch.all(diff <= 4.0 * (CFG.num_files - 1) + 1e-4) and bool((diff > 0).any())

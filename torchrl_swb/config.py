@@ -57,6 +57,7 @@ class SWBConfig:
     use_glimpse: bool = True  #: off: files are updated from the matched slot directly
     invisibility_counter: bool = False  #: free the longest-invisible file when capacity is full
     num_actions: int = 0  #: > 0: one-hot actions condition the dynamics (the agent's object)
+    match_collision_penalty: float = 0.0  #: > 0: nats taken off log p(m) per other file on the same slot (not in the paper)
 
     def __post_init__(self) -> None:
         for name in ("image_size", "grid_size", "num_slots", "num_files", "what_dim", "dynamics_dim",

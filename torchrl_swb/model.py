@@ -372,7 +372,11 @@ class SWBWorldModel(nn.Module):
         m = torch.multinomial(logits.detach().softmax(-1).reshape(-1, logits.shape[-1]), 1, generator=generator)
         m = m.view(logits.shape[:-1])  # [*B, K, N]
         log_q_m = logits.log_softmax(-1).gather(-1, m.unsqueeze(-1)).squeeze(-1)  # [*B, K, N]
-        log_p_m = -math.log(logits.shape[-1])
+        log_p_m = torch.full_like(log_q_m, -math.log(logits.shape[-1]))  # uniform prior (paper §4.2.2)
+        if c.match_collision_penalty > 0:  # optional, not in the paper: discourage two files on one slot
+            same = (m.unsqueeze(-1) == m.unsqueeze(-2)) & (m > 0).unsqueeze(-1)  # [*B, K, N, N]
+            others = same.sum(-1) - 1  # files sharing file n's (non-null) slot, itself excluded
+            log_p_m = log_p_m - c.match_collision_penalty * others.clamp_min(0)
         # 4. glimpse
         prev_box = torch.cat((files[keys.POSITION], files[keys.SCALE]), -1)
         box = self.proposal(fvec, slots.box, m, file_box=prev_box)  # [*B, K, N, 4]
