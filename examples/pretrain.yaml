@@ -8,7 +8,7 @@ data:
   seed: 1000                     # held-out evaluation uses reset seeds 10000+ (never these)
 model:
   preset: sprites                # sprites | maze | foodchase | tiny
-  overrides: {}                  # any SWBConfig field, e.g. {num_files: 4}
+  overrides: {}                  # any SWBConfig field; on the command line: +model.overrides.num_files=4
 train:
   iterations: 2000
   space_iterations: 600          # SPACE curriculum (the paper: 3000 on a GPU)
