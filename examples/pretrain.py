@@ -31,6 +31,41 @@ def make_logger(kind: str, out: Path):
     return get_logger(kind, logger_name=str(out / "logs"), experiment_name="pretrain")
 
 
+FIGURES = ("visible_position_error", "reattachment_rate", "false_files_per_step", "imagination_hit_rate")
+
+
+def heldout_progress(model, cfg: DictConfig, out: Path, logger, space_iterations: int):
+    """An ``on_log`` callback: every ``eval.every_minutes`` of training wall clock (after the
+    curriculum), the quick tracking figures on ``eval.progress_episodes`` held-out episodes (K = 10)
+    go into the log row (``row["heldout"]``, so history.json carries the time-to-quality curve),
+    the logger (``heldout/NAME``) and a snapshot ``OUT/model_latest.pt``."""
+    every = cfg.eval.get("every_minutes")
+    if not every or cfg.eval.get("progress_episodes", 0) <= 0:
+        return None
+    episodes = heldout_episodes(cfg.data.env_id, num_episodes=cfg.eval.progress_episodes, steps=cfg.eval.steps,
+                                image_size=model.config.image_size)
+    last = {"wall": None}
+
+    def on_log(row: dict) -> None:
+        if row["iteration"] <= space_iterations:
+            return
+        if last["wall"] is not None and row["wall_s"] - last["wall"] < 60 * every:
+            return
+        last["wall"] = row["wall_s"]
+        t0 = time.time()
+        figures = tracking_figures(model, episodes, num_particles=10)
+        row["heldout"] = {k: figures[k] for k in FIGURES}
+        row["heldout"]["eval_s"] = time.time() - t0
+        if logger is not None:
+            for k in FIGURES:
+                logger.log_scalar(f"heldout/{k}", figures[k], step=row["iteration"])
+        model.save(out / "model_latest.pt")
+        print(f"[it {row['iteration']}, {row['wall_s'] / 60:.1f} min] held-out: "
+              + ", ".join(f"{k} {figures[k]:.3f}" for k in FIGURES), flush=True)
+
+    return on_log
+
+
 @hydra.main(config_path=".", config_name="pretrain", version_base="1.3")
 def main(cfg: DictConfig) -> None:
     torch.set_num_threads(cfg.threads)
@@ -51,9 +86,11 @@ def main(cfg: DictConfig) -> None:
                          f"{config.image_size}: record a dataset at that size or choose another preset")
     # --- train --------------------------------------------------------------------------------
     tcfg = TrainConfig(**OmegaConf.to_container(cfg.train))
+    logger = make_logger(cfg.logger, out)
     t0 = time.time()
+    on_log = heldout_progress(model, cfg, out, logger, tcfg.space_iterations)
     history = train(model, dataset, tcfg, state_path=out / "train_state.pt", resume=cfg.resume,
-                    logger=make_logger(cfg.logger, out), progress=cfg.progress)
+                    logger=logger, progress=cfg.progress, on_log=on_log)
     model.save(out / "model.pt")
     (out / "history.json").write_text(json.dumps(history))
     print(f"trained {history[-1]['iteration'] if history else 0} iterations in {time.time() - t0:.0f} s; "
@@ -64,8 +101,7 @@ def main(cfg: DictConfig) -> None:
                                     image_size=config.image_size)
         figures = tracking_figures(model, episodes, num_particles=10)
         (out / "eval.json").write_text(json.dumps(figures, indent=2, default=float))
-        print("held-out: " + ", ".join(f"{k} {figures[k]:.3f}" for k in
-              ("visible_position_error", "reattachment_rate", "false_files_per_step", "imagination_hit_rate")))
+        print("held-out: " + ", ".join(f"{k} {figures[k]:.3f}" for k in FIGURES))
 
 
 if __name__ == "__main__":

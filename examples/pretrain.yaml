@@ -26,6 +26,8 @@ train:
 eval:
   episodes: 20                   # held-out tracking figures at the end (K = 10)
   steps: 50
+  every_minutes: 5               # ... and during training on progress_episodes (time-to-quality curve)
+  progress_episodes: 10
 out: outputs/pretrain
 resume: false
 logger: csv                      # csv | tensorboard | none

@@ -1,4 +1,5 @@
 """Every example script runs with tiny settings (hydra overrides)."""
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -51,6 +52,9 @@ def test_pretrain_example_smoke(tmp_path):
         "train.num_particles=2",
         "train.log_every=1",
         "eval.episodes=0",
+        "eval.steps=4",
+        "eval.every_minutes=1e-6",
+        "eval.progress_episodes=1",
         f"out={tmp_path}/run",
         "progress=false",
         f"hydra.run.dir={tmp_path}/hydra",
@@ -59,3 +63,25 @@ def test_pretrain_example_smoke(tmp_path):
     assert "trained 4 iterations" in out
     model = SWBWorldModel.load(tmp_path / "run" / "model.pt")
     assert model.config.image_size == 32
+    # held-out figures after the curriculum, at every log line here (every_minutes ~ 0)
+    history = json.loads((tmp_path / "run" / "history.json").read_text())
+    assert [("heldout" in row) for row in history] == [False, False, True, True]
+    assert set(history[-1]["heldout"]) >= {"visible_position_error", "false_files_per_step"}
+    assert (tmp_path / "run" / "model_latest.pt").exists()
+
+    # the tracking demo on the model just trained
+    out = run(
+        "track.py",
+        f"model.checkpoint={tmp_path}/run/model.pt",
+        "env.episodes=2",
+        "env.steps=5",
+        "viz.episodes=1",
+        "filter.num_particles=3",
+        "threads=1",
+        f"out={tmp_path}/track",
+        f"hydra.run.dir={tmp_path}/hydra_track",
+        cwd=tmp_path,
+    )
+    assert "wrote" in out and (tmp_path / "track" / "episode0.gif").exists()
+    metrics = json.loads((tmp_path / "track" / "metrics.json").read_text())
+    assert metrics["num_particles"] == 3 and metrics["figures"]["num_steps"] == 2 * 5  # 2 episodes x 5 steps

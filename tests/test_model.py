@@ -254,3 +254,21 @@ def test_match_collision_penalty_lowers_the_match_prior_of_shared_slots():
     diff = ref.log_ratio_match - out.log_ratio_match  # [2, 3, N]
     assert torch.all(diff >= 0) and torch.all(torch.remainder(diff, 4.0).abs() < 1e-4)
     assert torch.all(diff <= 4.0 * (CFG.num_files - 1) + 1e-4) and bool((diff > 0).any())
+
+
+def test_sum_compositing_reaches_the_likelihood_and_bad_modes_are_refused():
+    """With every file on one sprite, 'sum' renders it brighter than 'depth' (same samples)."""
+    torch.manual_seed(0)
+    with pytest.raises(ValueError, match="compositing"):
+        CFG.replace(compositing="over")
+    m = SWBWorldModel(CFG.replace(compositing="sum"))
+    base = SWBWorldModel(CFG)
+    base.load_state_dict(m.state_dict())
+    belief = m.init_belief([2], 3)
+    px = sprite_frames(1)[:, 0]
+    _, out = m.filter_step(belief, px, generator=torch.Generator().manual_seed(0))
+    _, ref = base.filter_step(belief, px, generator=torch.Generator().manual_seed(0))
+    assert torch.equal(out.log_ratio_obj, ref.log_ratio_obj)  # the same draws
+    # sum >= depth mix pixel-wise on a black background (the mix is a convex combination)
+    assert bool((out.rendered >= ref.rendered - 1e-6).all())
+    assert not torch.allclose(out.rendered, ref.rendered)

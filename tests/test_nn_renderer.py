@@ -193,3 +193,52 @@ def test_compositing_gradients_pass_gradcheck():
     visible = torch.tensor([[True, False, True], [True, True, True]])
     f = lambda g, w, p, b: composite_glimpses(g, w, 8, visible=visible, presence=p, background=b)  # noqa: E731
     assert torch.autograd.gradcheck(f, (glimpses, where, presence, bg), eps=1e-6, atol=1e-5)
+
+
+def test_sum_compositing_adds_duplicates_where_depth_compositing_is_idempotent():
+    """Two opaque copies of one glimpse: 'depth' renders one copy, 'sum' twice its colour."""
+    rgba = _opaque([0.4, 0.2, 0.1])
+    g = torch.stack([rgba, rgba])[None]  # [1, 2, 4, 8, 8]
+    w = torch.stack([_where(4, 4, 8, 0.0), _where(4, 4, 8, 0.0)])[None]
+    depth = composite_glimpses(g, w, S)[0]
+    summed = composite_glimpses(g, w, S, mode="sum")[0]
+    torch.testing.assert_close(depth[:, 4:12, 4:12], rgba[:3], atol=1e-5, rtol=0)
+    torch.testing.assert_close(summed[:, 4:12, 4:12], 2 * rgba[:3], atol=1e-5, rtol=0)
+    # a duplicate is rejected by the likelihood under 'sum' only
+    x = composite_glimpses(g[:, :1], w[:, :1], S)[0]
+    one = gaussian_log_likelihood(x, x, 0.05)
+    assert torch.isclose(gaussian_log_likelihood(x, depth, 0.05), one, atol=1e-2)
+    assert gaussian_log_likelihood(x, summed, 0.05) < one - 1000
+
+
+def test_sum_compositing_matches_depth_without_overlap_and_follows_its_formula():
+    gen = torch.Generator().manual_seed(1)
+    g = torch.rand(1, 2, 4, 8, 8, generator=gen)
+    w = torch.stack([_where(0, 0, 8, 0.3), _where(16, 16, 8, 0.0)])[None]  # disjoint boxes
+    bg = torch.rand(3, S, S, generator=gen)
+    torch.testing.assert_close(composite_glimpses(g, w, S, background=bg, mode="sum"),
+                               composite_glimpses(g, w, S, background=bg), atol=1e-5, rtol=0)
+    # overlapping half-transparent glimpses: mu = sum a_n rgb_n + (1 - min(1, sum a_n)) bg
+    g[..., 3, :, :] = torch.tensor([0.3, 0.9]).view(2, 1, 1)
+    w = torch.stack([_where(4, 4, 8, 0.0), _where(4, 4, 8, 0.5)])[None]
+    img = composite_glimpses(g, w, S, background=bg, mode="sum")[0]
+    a, rgb = g[0, :, 3:, :, :], g[0, :, :3, :, :]
+    want = (a * rgb).sum(0) + (1 - a.sum(0).clamp(max=1)) * bg[:, 4:12, 4:12]
+    torch.testing.assert_close(img[:, 4:12, 4:12], want, atol=1e-5, rtol=0)
+    with pytest.raises(ValueError, match="mode"):
+        composite_glimpses(g, w, S, mode="over")
+
+
+def test_peak_alpha_makes_every_visible_glimpse_opaque_at_its_peak():
+    """A faint glimpse (alpha <= 0.2) renders with alpha / max alpha: its peak pixel shows its RGB."""
+    torch.manual_seed(0)
+    dec = GlimpseDecoder(what_dim=4, glimpse_size=8, channels=(8, 8))
+    with torch.no_grad():  # constant faint alpha 0.2 (last output channel's bias), any rgb
+        dec.net[-2].weight.zero_()
+        dec.net[-2].bias.copy_(torch.tensor([0.0, 0.0, 0.0, -1.3863]).repeat_interleave(4))
+    what = torch.randn(1, 1, 4)
+    where = _where(8, 8, 8, 0.0)[None, None]
+    plain = Renderer(what_dim=4, image_size=S, glimpse_size=8, decoder=dec)(what, where)
+    peak = Renderer(what_dim=4, image_size=S, glimpse_size=8, decoder=dec, peak_alpha=True)(what, where)
+    torch.testing.assert_close(plain[0, :, 8:16, 8:16], torch.full((3, 8, 8), 0.5 * 0.2), atol=1e-4, rtol=0)
+    torch.testing.assert_close(peak[0, :, 8:16, 8:16], torch.full((3, 8, 8), 0.5), atol=1e-4, rtol=0)

@@ -43,7 +43,9 @@ class BeliefEncoder(TensorDictModuleBase):
     Keyword Args:
         out_features: size of the embedding.
         hidden: width of the MLPs.
-        in_key: the belief key; out_key: the embedding key.
+        in_key: the belief key; out_key: the embedding key. An actor and a critic that each
+            have their own encoder need distinct ``out_key`` values, or the second overwrites
+            the first's embedding in collected batches.
         use_hidden: also feed each file's RNN state (default False: the file's latent state only).
 
     Gradients: flow to the encoder's parameters and into the belief's tensors (detach them, as

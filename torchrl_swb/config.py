@@ -48,6 +48,8 @@ class SWBConfig:
     background_dim: int = 16  #: background state size
     background_context_dim: int = 32  #: per-file background context size
     # --- likelihood and SMC ---------------------------------------------------------------------
+    compositing: str = "depth"  #: "depth" (paper: depth-weighted mix) or "sum" (duplicates add up; not the paper's)
+    peak_alpha: bool = False  #: each visible glimpse's alpha divided by its peak (opaque somewhere; not the paper's)
     sigma: float = 0.05  #: fixed std of the Gaussian pixel likelihood ("Reconstruction Sigma")
     num_particles: int = 10  #: K used in training
     alpha: float = 0.6  #: soft-resampling trade-off in training (1 = plain resampling)
@@ -71,6 +73,8 @@ class SWBConfig:
             raise ValueError(f"alpha must be in (0, 1], got {self.alpha}")
         if not self.sigma > 0:
             raise ValueError(f"sigma must be > 0, got {self.sigma}")
+        if self.compositing not in ("depth", "sum"):
+            raise ValueError(f"compositing must be 'depth' or 'sum', got {self.compositing!r}")
         if self.num_actions < 0:
             raise ValueError(f"num_actions must be >= 0, got {self.num_actions}")
 

@@ -133,7 +133,7 @@ class SWBTransform(Transform):
         belief = self.model.init_belief(batch, self.num_particles, self.num_files).to(device)
         action = None
         if self.model.config.num_actions > 0:  # no action before the first frame: action 0
-            action = torch.zeros(batch, dtype=torch.long)
+            action = torch.zeros(batch, dtype=torch.long, device=device)
         tensordict_reset.set(self.out_keys[0], self._filter(belief, pixels, action))
         return tensordict_reset
 

@@ -9,7 +9,14 @@ weights softmax(-depth / temperature) restricted to where they are opaque:
     mu    = sum_n w_n alpha_n rgb_n + (1 - sum_n w_n alpha_n) * background
 
 so smaller depth is nearer, one file with alpha = 1 shows its RGB, and where no file is opaque
-the background shows. Invisible files are dropped before decoding and placing (no compute, no
+the background shows. This mix is idempotent: two opaque copies of one object at one place render
+exactly like one, so a duplicate file costs the likelihood nothing. ``compositing="sum"`` is the
+non-idempotent alternative (not the paper's; see ``SWBConfig.compositing``):
+
+    mu    = sum_n alpha_n rgb_n + (1 - min(1, sum_n alpha_n)) * background
+
+under which a duplicate doubles its object's brightness and the likelihood rejects it; distinct
+objects that overlap add up instead of occluding. Invisible files are dropped before decoding and placing (no compute, no
 effect). ``where = [..., 5] = (x, y, w, h, depth)``, the box convention of :mod:`.glimpse`.
 """
 from __future__ import annotations
@@ -120,8 +127,9 @@ def composite_glimpses(
     presence: torch.Tensor | None = None,
     background: torch.Tensor | None = None,
     depth_temperature: float = 1.0,
+    mode: str = "depth",
 ) -> torch.Tensor:
-    """Place the glimpses of N files per image by ``where`` and composite them by depth.
+    """Place the glimpses of N files per image by ``where`` and composite them by depth (or sum them).
 
     Only the visible files are placed (a gather of the visible rows), each only on a window
     around its box (:func:`~torchrl_swb.nn.glimpse.place_window`), and summed into the images
@@ -137,6 +145,8 @@ def composite_glimpses(
         presence: ``[*P, N]`` float in [0, 1] multiplying each file's alpha (SPACE's z_pres).
         background: broadcastable to ``[*P, C, H, W]``; ``None`` = black.
         depth_temperature: T in softmax(-depth / T); small T gives a hard z-buffer.
+        mode: ``"depth"`` (the depth-weighted mix above) or ``"sum"`` (alpha-weighted colours
+            added up; depth unused).
 
     Returns:
         the mean image ``[*P, C, H, W]``; differentiable w.r.t. glimpses, where, presence and
@@ -153,6 +163,8 @@ def composite_glimpses(
             [0., 0., 1., 1.],
             [0., 0., 1., 1.]])
     """
+    if mode not in ("depth", "sum"):
+        raise ValueError(f"mode must be 'depth' or 'sum', got {mode!r}")
     check_float("glimpses", glimpses)
     file_dims = check_shape("glimpses", glimpses, (None, None, None), "[*P, N, C + 1, g, g]", min_batch=1)
     wdims = check_shape("where", where, (5,), "[*P, N, 5]", min_batch=1)
@@ -190,6 +202,14 @@ def composite_glimpses(
     rgb, alpha = layers[:-1], layers[-1]
     if presence is not None:
         alpha = alpha * presence.reshape(-1)[idx][entry]
+    if mode == "sum":
+        terms = torch.cat((alpha * rgb, alpha[None]), dim=0)  # [C + 1, E]
+        acc = terms.new_zeros(C1, n_img * H * W).index_add(1, pixel, terms)
+        acc = acc.view(C1, *P, H, W).movedim(0, -3)  # [*P, C + 1, H, W]
+        fg = acc[..., : C1 - 1, :, :]
+        if background is None:
+            return fg
+        return torch.addcmul(fg, 1.0 - acc[..., C1 - 1 :, :, :].clamp(max=1.0), background)
     depth = flat_w[idx, 4][entry]  # [E]
     # imp_n = alpha_n exp(-depth_n / T), scaled per pixel by the largest one (w is invariant to
     # this): every scaled imp is in [0, 1], the top file's is 1, so nothing overflows or vanishes
@@ -237,6 +257,11 @@ class Renderer(nn.Module):
         glimpse_size: decoded glimpse side (16).
         sigma: fixed likelihood std (0.05 sprites, 0.075 maze, 0.1 3D).
         depth_temperature: T of the depth softmax (1.0).
+        compositing: ``"depth"`` (the paper's, default) or ``"sum"`` (see the module docstring).
+        peak_alpha: divide each decoded glimpse's alpha by its largest value, so a visible file
+            is fully opaque somewhere: it cannot be switched on and yet render (almost) nothing,
+            nor share one object's opacity with other files (not the paper's; see
+            ``SWBConfig.peak_alpha``).
         decoder: a :class:`GlimpseDecoder` to use (e.g. shared with the encoder's SPACE
             objective); ``None`` builds one.
 
@@ -262,6 +287,8 @@ class Renderer(nn.Module):
         glimpse_size: int = 16,
         sigma: float = 0.05,
         depth_temperature: float = 1.0,
+        compositing: str = "depth",
+        peak_alpha: bool = False,
         decoder: GlimpseDecoder | None = None,
     ) -> None:
         super().__init__()
@@ -270,7 +297,10 @@ class Renderer(nn.Module):
             raise ValueError(f"decoder.what_dim = {self.decoder.what_dim} but what_dim = {what_dim}")
         self.what_dim = what_dim
         self.image_size = (image_size, image_size) if isinstance(image_size, int) else tuple(image_size)
-        self.sigma, self.depth_temperature = sigma, depth_temperature
+        if compositing not in ("depth", "sum"):
+            raise ValueError(f"compositing must be 'depth' or 'sum', got {compositing!r}")
+        self.sigma, self.depth_temperature, self.compositing = sigma, depth_temperature, compositing
+        self.peak_alpha = bool(peak_alpha)
 
     def forward(
         self,
@@ -310,9 +340,13 @@ class Renderer(nn.Module):
             glimpses = glimpses.view(*dims, *decoded.shape[1:])  # [*P, N, 4, g, g]; invisible rows 0
         else:
             glimpses = self.decoder(what)  # [*P, N, 4, g, g]
+        if self.peak_alpha:
+            alpha = glimpses[..., -1:, :, :]
+            peak = alpha.amax(dim=(-2, -1), keepdim=True).clamp_min(1e-6)
+            glimpses = torch.cat((glimpses[..., :-1, :, :], alpha / peak), -3)
         return composite_glimpses(
             glimpses, where, self.image_size, visible=visible, background=background,
-            depth_temperature=self.depth_temperature,
+            depth_temperature=self.depth_temperature, mode=self.compositing,
         )
 
     def log_likelihood(self, x: torch.Tensor, mean: torch.Tensor) -> torch.Tensor:

@@ -1,0 +1,125 @@
+"""PPO on the Structured World Belief: the agent reads the belief, never the frame (paper §5, §6.2).
+
+    python examples/ppo.py world_model.checkpoint=outputs/pretrain/model.pt          # the game
+    python examples/ppo.py world_model.checkpoint=outputs/pretrain/model.pt env.observable=true
+    python examples/ppo.py world_model.random_init=true world_model.random_init_preset=tiny \\
+        env.batched=serial env.num_envs=2 env.max_steps=10 collector.frames_per_batch=40 \\
+        collector.total_frames=200 loss.mini_batch_size=20 logger.num_test_episodes=2 logger.out=/tmp/ppo
+
+TorchRL's stock recipe (sota-implementations/ppo) with the belief in front:
+env = ParallelEnv of the game -> SWBTransform (frozen world model, K particles per env) ->
+RewardSum, StepCounter; actor and critic each encode the belief with a BeliefEncoder; Collector ->
+for each epoch: GAE (no grad) -> replay buffer of the batch -> ClipPPOLoss on minibatches drawn
+without replacement -> Adam with clipped gradients.
+
+Writes into ``logger.out``: ``summary.json`` ({frames, eval_rewards, train_reward_curve, losses}),
+``checkpoint.pt`` (actor, critic, optimizer) and ``logs/`` (the TorchRL logger's files).
+"""
+import time
+
+import hydra
+import torch
+import tqdm
+from omegaconf import DictConfig, OmegaConf
+from rl_common import (
+    RunRecord,
+    check_batch_sizes,
+    check_finite,
+    crossed,
+    evaluate,
+    gradient_step,
+    load_world_model,
+    make_actor_critic,
+    make_env,
+    save_checkpoint,
+)
+from torchrl.collectors import Collector
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.data.replay_buffers.samplers import SamplerWithoutReplacement
+from torchrl.objectives import ClipPPOLoss
+from torchrl.objectives.value import GAE
+
+
+@hydra.main(config_path=".", config_name="ppo", version_base="1.3")
+def main(cfg: DictConfig) -> None:
+    torch.set_num_threads(cfg.threads)
+    torch.manual_seed(cfg.env.seed)
+    t0 = time.time()
+    check_batch_sizes(frames_per_batch=cfg.collector.frames_per_batch, num_envs=cfg.env.num_envs,
+                      total_frames=cfg.collector.total_frames)
+    if cfg.loss.mini_batch_size < 1 or cfg.collector.frames_per_batch % cfg.loss.mini_batch_size:
+        raise ValueError(f"loss.mini_batch_size={cfg.loss.mini_batch_size} must divide "
+                         f"collector.frames_per_batch={cfg.collector.frames_per_batch}")
+    num_mini_batches = cfg.collector.frames_per_batch // cfg.loss.mini_batch_size
+
+    # --- world model, envs, agent ----------------------------------------------------------------
+    wm = cfg.world_model
+    model = load_world_model(checkpoint=wm.checkpoint, pretrained=wm.pretrained, random_init=wm.random_init,
+                             random_init_preset=wm.random_init_preset)
+    env_kwargs = dict(num_particles=wm.num_particles, num_files=wm.num_files, max_steps=cfg.env.max_steps,
+                      image_size=cfg.env.image_size, observable=cfg.env.observable)
+    train_env = make_env(cfg.env.id, model, num_envs=cfg.env.num_envs, batched=cfg.env.batched,
+                         seed=cfg.env.seed, **env_kwargs)
+    eval_env = make_env(cfg.env.id, model, num_envs=cfg.logger.num_test_episodes, batched="serial",
+                        seed=cfg.env.seed + 1000, **env_kwargs)
+    actor, critic = make_actor_critic(model.config, train_env.action_spec.n, train_env.action_spec,
+                                      embedding_dim=cfg.model.embedding_dim, hidden_dim=cfg.model.hidden_dim)
+
+    # --- algorithm: GAE + clipped PPO on minibatches -----------------------------------------------
+    advantage = GAE(gamma=cfg.loss.gamma, lmbda=cfg.loss.gae_lambda, value_network=critic,
+                    average_gae=cfg.loss.average_gae)
+    loss_module = ClipPPOLoss(actor_network=actor, critic_network=critic, clip_epsilon=cfg.loss.clip_epsilon,
+                              entropy_coeff=cfg.loss.entropy_coeff, critic_coeff=cfg.loss.critic_coeff,
+                              loss_critic_type=cfg.loss.loss_critic_type,
+                              normalize_advantage=cfg.loss.normalize_advantage)
+    optimizer = torch.optim.Adam(loss_module.parameters(), lr=cfg.optim.lr, eps=cfg.optim.eps)
+    buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(cfg.collector.frames_per_batch),
+                                    sampler=SamplerWithoutReplacement(), batch_size=cfg.loss.mini_batch_size)
+    collector = Collector(train_env, actor, frames_per_batch=cfg.collector.frames_per_batch,
+                          total_frames=cfg.collector.total_frames, auto_register_policy_transforms=False)
+    record = RunRecord(cfg.logger.out, backend=cfg.logger.backend, exp_name=cfg.logger.exp_name)
+    settings = OmegaConf.to_container(cfg, resolve=True)
+
+    def checkpoint(frames):
+        save_checkpoint(record.out / "checkpoint.pt", actor=actor, critic=critic, optimizer=optimizer,
+                        frames=frames, world_model_config=model.config, settings=settings)
+
+    # --- training loop ---------------------------------------------------------------------------------
+    frames = 0
+    record.evaluation(frames, evaluate(actor, eval_env, max_steps=cfg.env.max_steps))  # the untrained policy
+    pbar = tqdm.tqdm(total=cfg.collector.total_frames, disable=not cfg.logger.progress)
+    for batch in collector:  # [num_envs, frames_per_batch // num_envs]
+        before, frames = frames, frames + batch.numel()
+        steps = []
+        for _ in range(cfg.loss.ppo_epochs):
+            with torch.no_grad():  # advantages from the critic of this epoch
+                batch = advantage(batch)
+            buffer.extend(batch.reshape(-1))  # overwrites the previous epoch's copy
+            for _ in range(num_mini_batches):
+                steps.append(gradient_step(loss_module, optimizer, buffer.sample(),
+                                           max_grad_norm=cfg.optim.max_grad_norm))
+        losses = {k: sum(s[k] for s in steps) / len(steps) for k in steps[0]}  # mean over minibatches
+        check_finite(losses, frames)
+        record.train_batch(frames, batch, losses)
+        collector.update_policy_weights_()
+        if crossed(cfg.logger.test_interval, before, frames):
+            mean = record.evaluation(frames, evaluate(actor, eval_env, max_steps=cfg.env.max_steps))
+            pbar.set_postfix(eval_reward=f"{mean:.2f}")
+        if crossed(cfg.logger.checkpoint_interval, before, frames):
+            checkpoint(frames)
+        pbar.update(batch.numel())
+    pbar.close()
+    collector.shutdown()
+
+    # --- final evaluation, checkpoint, summary --------------------------------------------------------
+    if record.eval_rewards[-1]["frames"] != frames:
+        record.evaluation(frames, evaluate(actor, eval_env, max_steps=cfg.env.max_steps))
+    eval_env.close()
+    checkpoint(frames)
+    path = record.finish(frames, wall_s=time.time() - t0)
+    print(f"ppo: {frames} frames in {time.time() - t0:.0f} s; eval reward {record.eval_rewards[0]['mean']:.2f} -> "
+          f"{record.eval_rewards[-1]['mean']:.2f}; last loss {record.losses[-1]['loss']:.4f}; wrote {path}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,263 @@
+"""Pieces shared by ``examples/a2c.py`` and ``examples/ppo.py``: RL on the SWB belief (paper §5, §6.2).
+
+The agent never sees a frame: ``SWBTransform`` turns the pixels of every env into a particle belief
+(key ``"belief"``) with a frozen world model, and the actor and the critic each start with their
+own trainable :class:`~torchrl_swb.agent.BeliefEncoder`. Everything after that is stock TorchRL.
+
+    world model  = load_world_model(...)           # a checkpoint, a shipped name, or random (smoke only)
+    env          = make_env(...)                   # TransformedEnv(ParallelEnv(n, gym), Compose(SWB, ...))
+    actor, critic = make_actor_critic(...)          # ProbabilisticActor / ValueOperator over the belief
+    evaluate(actor, eval_env)                       # one episode per eval env, mean episode reward
+    save_checkpoint(path, ...), RunRecord           # atomic files in the run's folder
+
+Gradients: the world model is frozen (``SWBTransform`` computes the belief without gradients), so
+the losses' gradients stop at the belief and train only the two encoders and their heads.
+
+Nothing here reads a hydra config: every function takes plain keyword arguments.
+"""
+from __future__ import annotations
+
+import functools
+import json
+import math
+import os
+import warnings
+from pathlib import Path
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModule, TensorDictSequential
+from torch import nn
+from torchrl.envs import Compose, ExplorationType, ParallelEnv, RewardSum, SerialEnv, StepCounter, TransformedEnv
+from torchrl.envs.utils import set_exploration_type
+from torchrl.modules import MLP, ProbabilisticActor, ValueOperator
+
+from torchrl_swb.agent import BeliefEncoder
+from torchrl_swb.config import SWBConfig
+from torchrl_swb.envs import make_torchrl_env
+from torchrl_swb.model import SWBWorldModel
+from torchrl_swb.transform import SWBTransform
+
+#: keys of the two embeddings (distinct, so the critic never overwrites the actor's in a batch)
+ACTOR_EMBEDDING, CRITIC_EMBEDDING, LOGITS = "actor_belief_embedding", "critic_belief_embedding", "logits"
+EPISODE_REWARD = "episode_reward"
+BATCHED_ENVS = {"parallel": ParallelEnv, "serial": SerialEnv}
+PRETRAIN_HINT = (
+    "pretrain one with `python examples/pretrain.py` (writes outputs/pretrain/model.pt) and pass "
+    "world_model.checkpoint=outputs/pretrain/model.pt; world_model.random_init=true runs with an "
+    "untrained model (smoke tests only)"
+)
+
+
+# ---------------------------------------------------------------------------------- world model
+def load_world_model(*, checkpoint: str | None = None, pretrained: str | None = None, random_init: bool = False,
+                     random_init_preset: str = "sprites") -> SWBWorldModel:
+    """The frozen world model of the belief: ``checkpoint`` if given, else ``pretrained``.
+
+    Keyword Args:
+        checkpoint: a file written by ``SWBWorldModel.save`` (``examples/pretrain.py``'s model.pt).
+        pretrained: a shipped name for :meth:`SWBWorldModel.from_pretrained`.
+        random_init: ignore both and build an untrained ``SWBConfig.<random_init_preset>()`` model;
+            the belief then carries no knowledge of objects (smoke tests only).
+
+    Raises:
+        FileNotFoundError: neither ``checkpoint`` nor ``pretrained`` resolves to a file.
+        ValueError: an unknown ``random_init_preset``.
+    """
+    if random_init:
+        if random_init_preset not in ("sprites", "tiny"):
+            raise ValueError(f"world_model.random_init_preset must be 'sprites' or 'tiny', got {random_init_preset!r}")
+        warnings.warn(
+            "\n" + "!" * 78 + f"\n!! world_model.random_init=true: the world model is UNTRAINED "
+            f"(SWBConfig.{random_init_preset}()).\n!! The belief means nothing; use this for smoke tests only.\n"
+            + "!" * 78, stacklevel=2)
+        return SWBWorldModel(getattr(SWBConfig, random_init_preset)())
+    if checkpoint:
+        if not Path(checkpoint).is_file():
+            raise FileNotFoundError(f"world_model.checkpoint={checkpoint!r}: no such file; {PRETRAIN_HINT}")
+        return SWBWorldModel.load(checkpoint)
+    if pretrained:
+        try:
+            return SWBWorldModel.from_pretrained(pretrained)
+        except ValueError as err:  # no shipped file of that name
+            raise FileNotFoundError(f"world_model.pretrained={pretrained!r}: {err}; {PRETRAIN_HINT}") from None
+    raise FileNotFoundError(f"neither world_model.checkpoint nor world_model.pretrained is set; {PRETRAIN_HINT}")
+
+
+# ------------------------------------------------------------------------------------------ envs
+def make_env(env_id: str, model: SWBWorldModel, *, num_envs: int = 4, batched: str = "parallel",
+             num_particles: int = 10, num_files: int | None = None, seed: int = 0, max_steps: int = 100,
+             image_size: int | None = None, observable: bool = False) -> TransformedEnv:
+    """``TransformedEnv(ParallelEnv(num_envs, gym env), Compose(SWBTransform, RewardSum, StepCounter))``.
+
+    The belief transform sits outside the batched env, so the world model runs once per step for
+    all envs in this process (TORCHRL_NOTES). ``image_size=None`` takes the model's.
+
+    Raises:
+        ValueError: ``batched`` not "parallel" / "serial", ``num_envs < 1``, or an ``image_size``
+            other than the model's.
+    """
+    if batched not in BATCHED_ENVS:
+        raise ValueError(f"env.batched must be one of {sorted(BATCHED_ENVS)}, got {batched!r}")
+    if not isinstance(num_envs, int) or num_envs < 1:
+        raise ValueError(f"env.num_envs must be a positive int, got {num_envs!r}")
+    size = model.config.image_size
+    if image_size is not None and image_size != size:
+        raise ValueError(f"env.image_size={image_size} but the world model reads {size}x{size} frames: "
+                         f"set env.image_size={size} (or null) or use a model of that size")
+    factory = functools.partial(make_torchrl_env, env_id, ground_truth=False, image_size=size,
+                                max_steps=max_steps, observable=observable)  # picklable for spawn
+    transforms = Compose(SWBTransform(model, num_particles=num_particles, num_files=num_files, seed=seed),
+                         RewardSum(), StepCounter())
+    env = TransformedEnv(BATCHED_ENVS[batched](num_envs, factory), transforms)
+    env.set_seed(seed)
+    return env
+
+
+# ---------------------------------------------------------------------------------------- agent
+def _head(in_features: int, out_features: int, hidden: int) -> MLP:
+    return MLP(in_features=in_features, out_features=out_features, num_cells=[hidden], activation_class=nn.Tanh)
+
+
+def make_actor_critic(config: SWBConfig, num_actions: int, action_spec=None, *, embedding_dim: int = 128,
+                      hidden_dim: int = 128) -> tuple[ProbabilisticActor, TensorDictSequential]:
+    """A categorical actor and a state-value critic, each with its own BeliefEncoder (paper §5).
+
+    actor:  belief [*B, K] -> BeliefEncoder -> MLP -> logits [*B, A] -> Categorical -> action, action_log_prob
+    critic: belief [*B, K] -> BeliefEncoder -> MLP -> state_value [*B, 1]
+
+    Raises:
+        ValueError: ``num_actions < 2``.
+    """
+    if num_actions < 2:
+        raise ValueError(f"num_actions must be >= 2 for a policy to choose, got {num_actions}")
+    actor_body = TensorDictSequential(
+        BeliefEncoder(config, out_features=embedding_dim, hidden=hidden_dim, out_key=ACTOR_EMBEDDING),
+        TensorDictModule(_head(embedding_dim, num_actions, hidden_dim), in_keys=[ACTOR_EMBEDDING], out_keys=[LOGITS]),
+    )
+    actor = ProbabilisticActor(actor_body, in_keys=[LOGITS], spec=action_spec,
+                               distribution_class=torch.distributions.Categorical, return_log_prob=True)
+    critic = TensorDictSequential(
+        BeliefEncoder(config, out_features=embedding_dim, hidden=hidden_dim, out_key=CRITIC_EMBEDDING),
+        ValueOperator(_head(embedding_dim, 1, hidden_dim), in_keys=[CRITIC_EMBEDDING]),
+    )
+    return actor, critic
+
+
+# ------------------------------------------------------------------------------------ evaluation
+def finished_episode_rewards(batch: TensorDictBase) -> torch.Tensor:
+    """Episode rewards (RewardSum) of the episodes that end in a collected batch ``[*B, T]``."""
+    done = batch["next", "done"].squeeze(-1)
+    return batch["next", EPISODE_REWARD].squeeze(-1)[done]
+
+
+@torch.no_grad()
+def evaluate(actor, env: TransformedEnv, *, max_steps: int) -> list[float]:
+    """One episode per env of ``env`` with the greedy (mode) action; returns their total rewards.
+
+    Raises:
+        RuntimeError: no episode ended within ``max_steps`` steps (``max_steps`` below the env's).
+    """
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        rollout = env.rollout(max_steps, actor, auto_reset=True, break_when_any_done=False)
+    rewards = finished_episode_rewards(rollout)  # the game truncates every episode at env.max_steps
+    if rewards.numel() == 0:
+        raise RuntimeError(f"no evaluation episode ended within {max_steps} steps: pass the env's max_steps")
+    return [float(r) for r in rewards]
+
+
+# ------------------------------------------------------------------------------------ run files
+def _atomic(path: Path, write) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    write(tmp)
+    os.replace(tmp, path)
+    return path
+
+
+def save_checkpoint(path, *, actor, critic, optimizer, frames: int, world_model_config: SWBConfig,
+                    settings: dict) -> Path:
+    """Write actor, critic and optimizer state atomically (a temporary file, then ``os.replace``)."""
+    state = {"format": "torchrl_swb.rl_agent", "frames": frames, "actor": actor.state_dict(),
+             "critic": critic.state_dict(), "optimizer": optimizer.state_dict(),
+             "world_model_config": world_model_config.to_dict(), "settings": settings}
+    return _atomic(Path(path), lambda tmp: torch.save(state, tmp))
+
+
+class RunRecord:
+    """The curves of a run, the TorchRL logger (``get_logger``: csv, tensorboard, or none) and the summary.
+
+    ``summary.json`` = ``{frames, eval_rewards: [{frames, mean, episodes}], train_reward_curve:
+    [{frames, mean}], losses: [{frames, loss_*...}]}``, written atomically at :meth:`finish`.
+    """
+
+    def __init__(self, out, *, backend: str, exp_name: str):
+        from torchrl.record.loggers import get_logger
+
+        self.out = Path(out)
+        self.out.mkdir(parents=True, exist_ok=True)
+        self.logger = None if backend in ("", "none", None) else get_logger(
+            backend, logger_name=str(self.out / "logs"), experiment_name=exp_name)
+        self.eval_rewards, self.train_reward_curve, self.losses = [], [], []
+
+    def log(self, frames: int, **scalars: float) -> None:
+        if self.logger is not None:
+            for name, value in scalars.items():
+                self.logger.log_scalar(name, float(value), step=frames)
+
+    def train_batch(self, frames: int, batch: TensorDictBase, losses: dict[str, float]) -> None:
+        rewards = finished_episode_rewards(batch)
+        if rewards.numel():
+            mean = float(rewards.mean())
+            self.train_reward_curve.append({"frames": frames, "mean": mean})
+            self.log(frames, **{"train/reward": mean})
+        self.losses.append({"frames": frames, **losses})
+        self.log(frames, **{f"train/{k}": v for k, v in losses.items()})
+
+    def evaluation(self, frames: int, episode_rewards: list[float]) -> float:
+        mean = sum(episode_rewards) / len(episode_rewards)
+        self.eval_rewards.append({"frames": frames, "mean": mean, "episodes": episode_rewards})
+        self.log(frames, **{"eval/reward": mean})
+        return mean
+
+    def finish(self, frames: int, **extra) -> Path:
+        summary = {"frames": frames, "eval_rewards": self.eval_rewards,
+                   "train_reward_curve": self.train_reward_curve, "losses": self.losses, **extra}
+        return _atomic(self.out / "summary.json", lambda tmp: tmp.write_text(json.dumps(summary, indent=1)))
+
+
+def check_batch_sizes(*, frames_per_batch: int, num_envs: int, total_frames: int) -> None:
+    """Refuse batch sizes the collector would silently round, naming the setting."""
+    if frames_per_batch < num_envs or frames_per_batch % num_envs:
+        raise ValueError(f"collector.frames_per_batch={frames_per_batch} must be a positive multiple of "
+                         f"env.num_envs={num_envs} (each batch holds frames_per_batch // num_envs steps per env)")
+    if total_frames < frames_per_batch:
+        raise ValueError(f"collector.total_frames={total_frames} is below collector.frames_per_batch={frames_per_batch}")
+
+
+def crossed(interval: int, before: int, after: int) -> bool:
+    """Whether a frame count going from ``before`` to ``after`` passed a multiple of ``interval`` (> 0)."""
+    return interval > 0 and before // interval < after // interval
+
+
+def gradient_step(loss_module, optimizer, batch: TensorDictBase, *, max_grad_norm: float) -> dict[str, float]:
+    """One Adam step on the sum of the stock loss's ``loss_*`` terms, gradients clipped by norm.
+
+    Returns the detached terms (and ``entropy``, ``grad_norm``) as floats.
+    """
+    out = loss_module(batch)
+    names = [k for k in out.keys() if k.startswith("loss_")]
+    total = sum(out[k] for k in names)
+    optimizer.zero_grad(set_to_none=True)
+    total.backward()
+    grad_norm = nn.utils.clip_grad_norm_(loss_module.parameters(), max_grad_norm)
+    optimizer.step()
+    logged = {k: float(out[k].detach()) for k in names + (["entropy"] if "entropy" in out.keys() else [])}
+    return {**logged, "loss": float(total.detach()), "grad_norm": float(grad_norm)}
+
+
+def check_finite(losses: dict[str, float], frames: int) -> None:
+    """Stop a run whose loss became NaN or infinite, naming the term."""
+    bad = {k: v for k, v in losses.items() if not math.isfinite(v)}
+    if bad:
+        raise FloatingPointError(f"non-finite loss at {frames} frames: {bad}")

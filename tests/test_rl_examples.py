@@ -1,0 +1,146 @@
+"""examples/a2c.py and examples/ppo.py: smoke runs with tiny settings, a clear error when no world model
+resolves, and a behavioural check that the stock A2C loss trains the actor through the belief embedding."""
+import importlib.util
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from omegaconf import OmegaConf
+from torchrl.collectors import Collector
+from torchrl.objectives import A2CLoss
+from torchrl.objectives.value import GAE
+
+from torchrl_swb.config import SWBConfig
+from torchrl_swb.model import SWBWorldModel
+
+ROOT = Path(__file__).resolve().parents[1]
+EXAMPLES = ROOT / "examples"
+GAME = "swb/BranchingSpritesGame-v0"
+
+#: shared tiny settings: an untrained 32-pixel model, K = 3, 2 envs, 10-step episodes
+TINY = [
+    "world_model.random_init=true", "world_model.random_init_preset=tiny", "world_model.num_particles=3",
+    "env.num_envs=2", "env.max_steps=10", "collector.total_frames=200",
+    "model.embedding_dim=16", "model.hidden_dim=32", "logger.num_test_episodes=2", "logger.test_interval=100",
+    "logger.checkpoint_interval=100", "logger.progress=false", "threads=1",
+]
+PER_SCRIPT = {  # a2c runs the default ParallelEnv (spawned workers), ppo the in-process SerialEnv
+    "a2c.py": ["collector.frames_per_batch=20", "env.batched=parallel"],  # one 10-step episode per env per batch
+    "ppo.py": ["collector.frames_per_batch=40", "loss.mini_batch_size=20", "loss.ppo_epochs=2", "env.batched=serial"],
+}
+
+
+def rl_common():
+    """The examples' helper module (examples/ is not a package)."""
+    spec = importlib.util.spec_from_file_location("rl_common", EXAMPLES / "rl_common.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def run(script, *overrides, cwd):
+    cmd = [sys.executable, str(EXAMPLES / script), *overrides]
+    return subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, timeout=300)
+
+
+@pytest.mark.parametrize("script", sorted(PER_SCRIPT))
+def test_rl_example_smoke(script, tmp_path):
+    res = run(script, *TINY, *PER_SCRIPT[script], f"logger.out={tmp_path}/run", cwd=tmp_path)
+    assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-4000:]
+    assert "UNTRAINED" in res.stderr  # the random-init warning is loud
+    out = tmp_path / "run"
+    summary = json.loads((out / "summary.json").read_text())
+    assert {"frames", "eval_rewards", "train_reward_curve"} <= set(summary)
+    assert summary["frames"] == 200
+    # evaluation before training, at the first batch past every 100 frames, greedy episodes, finite rewards
+    frames_per_batch = int(PER_SCRIPT[script][0].split("=")[1])
+    expected = {"a2c.py": [0, 100, 200], "ppo.py": [0, 120, 200]}[script]  # ppo: batches of 40 end at 120
+    assert [e["frames"] for e in summary["eval_rewards"]] == expected
+    for e in summary["eval_rewards"]:
+        assert len(e["episodes"]) == 2 and all(math.isfinite(r) for r in e["episodes"])
+        assert e["mean"] == pytest.approx(sum(e["episodes"]) / 2)
+    # every batch holds ended episodes (10-step episodes), so the training curve has one point per batch
+    assert [p["frames"] for p in summary["train_reward_curve"]] == list(range(frames_per_batch, 201, frames_per_batch))
+    assert len(summary["losses"]) == 200 // frames_per_batch
+    for losses in summary["losses"]:
+        assert {"loss_objective", "loss_critic", "loss_entropy", "grad_norm"} <= set(losses)
+        assert all(math.isfinite(v) for v in losses.values()), losses
+    ckpt = torch.load(out / "checkpoint.pt", weights_only=True)
+    assert ckpt["frames"] == 200 and {"actor", "critic", "optimizer"} <= set(ckpt)
+    assert SWBConfig.from_dict(ckpt["world_model_config"]) == SWBConfig.tiny()
+    assert not list(out.glob(".*.tmp-*"))  # atomic writes leave no temporary file
+    assert list((out / "logs").rglob("*.csv"))  # the TorchRL csv logger wrote its scalars
+
+
+def test_missing_world_model_is_a_clear_error(tmp_path):
+    res = run("a2c.py", f"world_model.checkpoint={tmp_path}/missing.pt", f"logger.out={tmp_path}/run", cwd=tmp_path)
+    assert res.returncode != 0
+    assert "world_model.checkpoint=" in res.stderr and "missing.pt" in res.stderr
+    assert "python examples/pretrain.py" in res.stderr and "random_init" in res.stderr
+    assert not (tmp_path / "run" / "summary.json").exists()
+
+
+def test_load_world_model_errors_name_the_setting(tmp_path):
+    rl = rl_common()
+    with pytest.raises(FileNotFoundError, match=r"world_model.pretrained='no_such_model'.*examples/pretrain.py"):
+        rl.load_world_model(pretrained="no_such_model")
+    with pytest.raises(FileNotFoundError, match="neither world_model.checkpoint nor world_model.pretrained"):
+        rl.load_world_model()
+    with pytest.raises(ValueError, match="random_init_preset"):
+        rl.load_world_model(random_init=True, random_init_preset="maze")
+    path = SWBWorldModel(SWBConfig.tiny()).save(tmp_path / "m.pt")
+    assert rl.load_world_model(checkpoint=str(path), pretrained="no_such_model").config == SWBConfig.tiny()
+
+
+def test_make_env_refuses_another_image_size():
+    rl = rl_common()
+    model = SWBWorldModel(SWBConfig.tiny())
+    with pytest.raises(ValueError, match=r"env.image_size=64 .* 32x32"):
+        rl.make_env(GAME, model, num_envs=1, batched="serial", image_size=64)
+    with pytest.raises(ValueError, match="env.batched"):
+        rl.make_env(GAME, model, num_envs=1, batched="threads")
+
+
+@pytest.mark.parametrize("name", ["a2c", "ppo"])
+def test_shipped_configs_have_consistent_batch_sizes(name):
+    cfg = OmegaConf.load(EXAMPLES / f"{name}.yaml")
+    rl_common().check_batch_sizes(frames_per_batch=cfg.collector.frames_per_batch, num_envs=cfg.env.num_envs,
+                                  total_frames=cfg.collector.total_frames)
+    if name == "ppo":
+        assert cfg.collector.frames_per_batch % cfg.loss.mini_batch_size == 0
+    assert cfg.world_model.num_particles == 10 and cfg.env.id == GAME
+
+
+def test_a2c_trains_the_actor_through_the_belief_embedding():
+    """Stock Collector + GAE + A2CLoss on the fully observable game: the policy-gradient term alone
+    (entropy off; the critic has its own encoder) moves every actor parameter, the belief encoder's
+    included, while the frozen world model and the belief tensors carry no gradient."""
+    rl = rl_common()
+    torch.manual_seed(0)
+    model = SWBWorldModel(SWBConfig.tiny())
+    model_before = {k: v.clone() for k, v in model.state_dict().items()}
+    env = rl.make_env(GAME, model, num_envs=2, batched="serial", num_particles=3, max_steps=30, observable=True)
+    actor, critic = rl.make_actor_critic(model.config, env.action_spec.n, env.action_spec, embedding_dim=16,
+                                         hidden_dim=32)
+    actor_before = {k: v.clone() for k, v in actor.named_parameters()}
+    advantage = GAE(gamma=0.9, lmbda=0.95, value_network=critic, average_gae=True)
+    loss_module = A2CLoss(actor_network=actor, critic_network=critic, entropy_bonus=False, entropy_coeff=0.0,
+                          loss_critic_type="l2")
+    optimizer = torch.optim.Adam(loss_module.parameters(), lr=1e-2)
+    collector = Collector(env, actor, frames_per_batch=40, total_frames=120, auto_register_policy_transforms=False)
+    for batch in collector:
+        assert not batch["belief", "files", "what"].requires_grad  # gradients stop at the belief
+        with torch.no_grad():
+            batch = advantage(batch)
+        losses = rl.gradient_step(loss_module, optimizer, batch.reshape(-1), max_grad_norm=10.0)
+        assert all(math.isfinite(v) for v in losses.values()), losses
+        assert "loss_entropy" not in losses  # only loss_objective reaches the actor's parameters
+    collector.shutdown()
+    unchanged = [k for k, v in actor.named_parameters() if torch.equal(v, actor_before[k])]
+    assert not unchanged, f"actor parameters the loss did not move: {unchanged}"
+    assert any("file_mlp" in k for k in actor_before)  # the belief encoder's first layer is among them
+    assert all(torch.equal(v, model_before[k]) for k, v in model.state_dict().items())  # frozen world model
