@@ -211,6 +211,19 @@ def test_vimco_signal_closed_form():
         torch.testing.assert_close(sig[k], full - torch.logsumexp(lw + g, -1))
 
 
+def test_vimco_signal_exact_when_one_particle_dominates():
+    """Pixel likelihoods differ by thousands of nats: the dominant particle's signal is not capped."""
+    lw = torch.log(torch.tensor([0.5, 0.25, 0.25])).double()
+    f = torch.tensor([0.0, -500.0, -800.0]).double()
+    sig = vimco_signal(lw, f)
+    full = torch.logsumexp(lw + f, -1)
+    for k in range(3):
+        g = f.clone()
+        g[k] = (f.sum() - f[k]) / 2
+        torch.testing.assert_close(sig[k], full - torch.logsumexp(lw + g, -1))
+    assert sig[0] > 400  # about 500 (particle 1 then dominates); the old log1p(-exp(.)) formula gave about 16
+
+
 def test_save_load_round_trip_and_refusals(tmp_path, model):
     path = model.save(tmp_path / "m.pt")
     loaded = SWBWorldModel.load(path)
@@ -272,3 +285,65 @@ def test_sum_compositing_reaches_the_likelihood_and_bad_modes_are_refused():
     # sum >= depth mix pixel-wise on a black background (the mix is a convex combination)
     assert bool((out.rendered >= ref.rendered - 1e-6).all())
     assert not torch.allclose(out.rendered, ref.rendered)
+
+
+def _capture_flip_inputs(monkeypatch, model):
+    """Run one flip-signal step and keep the arguments the model passed to ``_flip_signal``."""
+    seen = {}
+    real = SWBWorldModel._flip_signal
+
+    def spy(self, *args):
+        seen["args"] = args
+        seen["signal"] = real(self, *args)
+        return seen["signal"]
+
+    monkeypatch.setattr(SWBWorldModel, "_flip_signal", spy)
+    belief = model.init_belief([2], 3)
+    belief, _ = model.filter_step(belief, sprite_frames(1)[:, 0], generator=torch.Generator().manual_seed(0))
+    _, out = model.filter_step(belief, sprite_frames(2)[:, 1], generator=torch.Generator().manual_seed(1))
+    return seen, out
+
+
+@pytest.mark.parametrize("background", [False, True])
+def test_flip_counterfactual_with_nothing_flipped_is_the_step_increment(monkeypatch, background):
+    torch.manual_seed(0)
+    m = SWBWorldModel(CFG.replace(visibility_signal="flip", background=background))
+    seen, out = _capture_flip_inputs(monkeypatch, m)
+    x, prior, post, position_prev, eps, s, log_ratio_match, log_ratio_bg, bg_image, log_w, increment = seen["args"]
+    same = m._counterfactual_increments(x, prior, post, position_prev, eps, s.visible.unsqueeze(-2),
+                                        log_ratio_match, log_ratio_bg, bg_image)[..., 0]
+    torch.testing.assert_close(same, out.log_increment.detach(), rtol=1e-5, atol=1e-2)
+
+
+def test_flip_signal_is_half_the_elbo_term_difference_of_each_flip(monkeypatch):
+    """vis_signal[k, n] = (f(z) - f(z with file n of particle k flipped)) / 2, f = log sum_k w_k e^inc_k."""
+    torch.manual_seed(0)
+    m = SWBWorldModel(CFG.replace(visibility_signal="flip"))
+    seen, out = _capture_flip_inputs(monkeypatch, m)
+    x, prior, post, position_prev, eps, s, log_ratio_match, log_ratio_bg, bg_image, log_w, increment = seen["args"]
+    B, K, N = s.visible.shape
+    f = torch.logsumexp(log_w + increment, -1)  # [B]
+    for n in range(N):
+        flipped = s.visible.clone()
+        flipped[..., n] = ~flipped[..., n]
+        inc_n = m._counterfactual_increments(x, prior, post, position_prev, eps, flipped.unsqueeze(-2),
+                                             log_ratio_match, log_ratio_bg, bg_image)[..., 0]  # [B, K]
+        for k in range(K):
+            inc = increment.clone()
+            inc[:, k] = inc_n[:, k]
+            want = (f - torch.logsumexp(log_w + inc, -1)) / 2
+            torch.testing.assert_close(out.vis_signal[:, k, n], want, rtol=1e-4, atol=1e-2)
+    assert out.vis_signal is seen["signal"] and not out.vis_signal.requires_grad
+
+
+def test_flip_signal_only_with_gradients_and_elbo_trains_the_visibility_head():
+    torch.manual_seed(0)
+    m = SWBWorldModel(CFG.replace(visibility_signal="flip"))
+    with torch.no_grad():  # filtering for evaluation does no extra rendering
+        _, out = m.filter_step(m.init_belief([2], 3), sprite_frames(1)[:, 0])
+    assert out.vis_signal is None
+    m.elbo(sprite_frames(3), num_particles=3).loss.backward()
+    vis_row = m.posterior.mlp[-1].weight.grad[-1]  # the posterior's visibility logit
+    assert float(vis_row.abs().sum()) > 0
+    with pytest.raises(ValueError, match="visibility_signal"):
+        CFG.replace(visibility_signal="straight-through")

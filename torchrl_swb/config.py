@@ -59,6 +59,7 @@ class SWBConfig:
     use_glimpse: bool = True  #: off: files are updated from the matched slot directly
     invisibility_counter: bool = False  #: free the longest-invisible file when capacity is full
     num_actions: int = 0  #: > 0: one-hot actions condition the dynamics (the agent's object)
+    visibility_signal: str = "vimco"  #: REINFORCE signal of z^vis: "vimco" (leave-one-out) or "flip" (re-render flipped)
     match_collision_penalty: float = 0.0  #: > 0: nats taken off log p(m) per other file on the same slot (not in the paper)
 
     def __post_init__(self) -> None:
@@ -75,6 +76,8 @@ class SWBConfig:
             raise ValueError(f"sigma must be > 0, got {self.sigma}")
         if self.compositing not in ("depth", "sum"):
             raise ValueError(f"compositing must be 'depth' or 'sum', got {self.compositing!r}")
+        if self.visibility_signal not in ("vimco", "flip"):
+            raise ValueError(f"visibility_signal must be 'vimco' or 'flip', got {self.visibility_signal!r}")
         if self.num_actions < 0:
             raise ValueError(f"num_actions must be >= 0, got {self.num_actions}")
 

@@ -62,7 +62,7 @@ from .nn.dynamics import (
 from .nn.encoder import GridEncoder, select_top_m
 from .nn.glimpse import GlimpseEncoder, GlimpseProposal
 from .nn.matching import FileSlotMatcher, gather_slots
-from .nn.renderer import GlimpseDecoder, Renderer
+from .nn.renderer import GlimpseDecoder, Renderer, gaussian_log_likelihood
 
 CHECKPOINT_VERSION = 1
 NEXT_ID = keys.NEXT_ID
@@ -79,7 +79,9 @@ class StepOutput(NamedTuple):
     the named terms of the increment (§4.2.2): ``log_ratio_obj``, ``log_ratio_vis``,
     ``log_ratio_match`` ``[*B, K, N]`` (w^file = obj + vis, w^match) and ``log_ratio_background``.
     ``increment = log_likelihood + Σ_n (obj + vis + match) + background``;
-    ``log_q_discrete_files`` ``[*B, K, N]``: log q(m) + log q(z^vis) of each file.
+    ``log_q_discrete_files`` ``[*B, K, N]``: log q(m) + log q(z^vis) of each file, also apart as
+    ``log_q_match_files`` and ``log_q_vis_files``; ``vis_signal`` ``[*B, K, N]``: the flip learning
+    signal of each visibility (``visibility_signal="flip"`` with gradients on), else ``None``.
     """
 
     log_increment: torch.Tensor
@@ -94,6 +96,9 @@ class StepOutput(NamedTuple):
     log_ratio_match: torch.Tensor
     log_ratio_background: torch.Tensor
     log_q_discrete_files: torch.Tensor
+    log_q_match_files: torch.Tensor | None = None
+    log_q_vis_files: torch.Tensor | None = None
+    vis_signal: torch.Tensor | None = None
 
 
 def as_image(pixels, image_size: int) -> torch.Tensor:
@@ -183,12 +188,21 @@ def vimco_signal(log_weights: torch.Tensor, increment: torch.Tensor) -> torch.Te
         full = torch.logsumexp(log_weights + f, -1, keepdim=True)  # [*B, 1]
         mean_others = (f.sum(-1, keepdim=True) - f) / (K - 1)  # [*B, K]
         # replace f_k by mean_others_k in the sum, for every k at once
-        others = log_weights + f  # [*B, K]
-        lse_all = torch.logsumexp(others, -1, keepdim=True)
-        # log(Σ_{j≠k} e^{others_j}) computed stably via log(e^{lse} − e^{others_k})
-        without_k = lse_all + torch.log1p(-torch.exp((others - lse_all).clamp(max=-1e-7)))
+        without_k = _logsumexp_without_each(log_weights + f)  # [*B, K]
         replaced = torch.logaddexp(without_k, log_weights + mean_others)
         return full - replaced
+
+
+def _logsumexp_without_each(v: torch.Tensor) -> torch.Tensor:
+    """``out[..., k] = log Σ_{j≠k} exp(v[..., j])`` exactly (-inf for K = 1), ``[*B, K]``.
+
+    By masking the diagonal of a ``[*B, K, K]`` copy: log(e^{lse} − e^{v_k}) loses everything
+    below ~16 nats when one particle holds nearly all the weight (the usual case with pixel
+    likelihoods of thousands of nats) and would cap the dominant particle's signal there.
+    """
+    K = v.shape[-1]
+    eye = torch.eye(K, dtype=torch.bool, device=v.device)
+    return torch.logsumexp(v.unsqueeze(-2).expand(*v.shape, K).masked_fill(eye, float("-inf")), -1)
 
 
 class SWBWorldModel(nn.Module):
@@ -399,8 +413,14 @@ class SWBWorldModel(nn.Module):
         position_prev = torch.where(active.unsqueeze(-1), files[keys.POSITION], box[..., :2])  # [*B, K, N, 2]
         post = self._residual(self.posterior(e, torch.cat((obs, box), -1)), files, prior=False, box=box,
                               what=what_base, position_prev=position_prev)
+        flip = c.visibility_signal == "flip" and torch.is_grad_enabled()
+        eps = uniform = None
+        if flip:  # the same draws, in the same order, as sample_files makes itself
+            eps = torch.randn(prior.loc.shape, generator=generator, dtype=prior.loc.dtype, device=prior.loc.device)
+            uniform = torch.rand(prior.vis_logits.shape, generator=generator, dtype=prior.loc.dtype,
+                                 device=prior.loc.device)
         s = sample_files(prior, post, position_prev, what_dim=c.what_dim, scale_range=(c.min_scale, c.max_scale),
-                         generator=generator)
+                         eps=eps, uniform=uniform, generator=generator)
         new_files, next_id = self._commit(files, s, prev[NEXT_ID])
         # 8. render and weigh
         where = torch.cat((new_files[keys.POSITION], new_files[keys.SCALE], new_files[keys.DEPTH]), -1)
@@ -418,8 +438,43 @@ class SWBWorldModel(nn.Module):
         if bg is not None:
             out[keys.BACKGROUND] = bg.z
         log_q_files = log_q_m + s.log_q_vis  # [*B, K, N]
+        vis_signal = None
+        if flip:
+            vis_signal = self._flip_signal(x, prior, post, position_prev, eps, s, log_ratio_match, log_ratio_bg,
+                                           None if bg is None else bg.image, log_w, increment)
         return out, StepOutput(increment, log_w, elbo_term, log_q_files.sum(-1), ancestors, log_lik, rendered,
-                               s.log_ratio_obj, s.log_ratio_vis, log_ratio_match, log_ratio_bg, log_q_files)
+                               s.log_ratio_obj, s.log_ratio_vis, log_ratio_match, log_ratio_bg, log_q_files,
+                               log_q_m, s.log_q_vis, vis_signal)
+
+    @torch.no_grad()
+    def _flip_signal(self, x, prior, post, position_prev, eps, s, log_ratio_match, log_ratio_bg, bg_image,
+                     log_w, increment) -> torch.Tensor:
+        """Learning signal of each file's visibility by flipping it (``visibility_signal="flip"``).
+
+        For a Bernoulli z with the other latents held fixed, E_q[f] has the exact gradient
+        q(1 - q)(f(1) - f(0)) ∇ρ, and (f(z) − f(1 − z)) / 2 · ∇ log q(z) is an unbiased estimate of
+        it with no variance from z itself (a local expectation gradient, Titsias & Lázaro-Gredilla
+        2015). f is this step's ELBO term log Σ_k w_k e^{inc_k}; the flipped increment re-renders
+        particle k with file n's visibility flipped (the same noise: the other distribution's
+        z^obj for that file) — N extra renders per particle, under no_grad. Other files' noise no
+        longer drowns a file's own effect: a duplicate or an empty visible file sees exactly what
+        it adds to the likelihood against what it costs. Returns ``[*B, K, N]``.
+        """
+        N = s.visible.shape[-1]
+        eye = torch.eye(N, dtype=torch.bool, device=s.visible.device)
+        flipped = torch.where(eye, ~s.visible.unsqueeze(-2), s.visible.unsqueeze(-2))  # [*B, K, N(flip), N]
+        inc_cf = self._counterfactual_increments(x, prior, post, position_prev, eps, flipped, log_ratio_match,
+                                                 log_ratio_bg, bg_image)  # [*B, K, N]
+        # f with particle k's increment replaced by its flipped one, for every (k, n)
+        lw_inc = log_w + increment  # [*B, K]
+        full = torch.logsumexp(lw_inc, -1, keepdim=True)  # [*B, 1]
+        K = lw_inc.shape[-1]
+        if K > 1:
+            without_k = _logsumexp_without_each(lw_inc)  # [*B, K]
+            replaced = torch.logaddexp(without_k.unsqueeze(-1), log_w.unsqueeze(-1) + inc_cf)  # [*B, K, N]
+        else:
+            replaced = log_w.unsqueeze(-1) + inc_cf
+        return (full.unsqueeze(-1) - replaced) / 2
 
     def _commit(self, files: TensorDict, s, next_id: torch.Tensor) -> tuple[TensorDict, torch.Tensor]:
         """Ids, the deletion rules and the RNN update after a sample (step 7 of the module docstring).
@@ -532,7 +587,10 @@ class SWBWorldModel(nn.Module):
             belief, out = self.filter_step(belief, px.select(time_dim, t), a, alpha=alpha, generator=generator)
             terms.append(out.elbo_term)
             signal = self._learning_signal(out)  # [*B, K, N]
-            score = (signal * out.log_q_discrete_files).sum((-1, -2))  # [*B]
+            if out.vis_signal is None:
+                score = (signal * out.log_q_discrete_files).sum((-1, -2))  # [*B]
+            else:  # the match index keeps the VIMCO signal, the visibility gets its flip signal
+                score = (signal * out.log_q_match_files + out.vis_signal * out.log_q_vis_files).sum((-1, -2))
             surrogate.append(score - score.detach())
         terms = torch.stack(terms, -1)  # [*B, T]
         surrogate = torch.stack(surrogate, -1).mean(-1)  # [*B], value 0
@@ -560,6 +618,26 @@ class SWBWorldModel(nn.Module):
                 return vimco_signal(lw.expand(*inc.shape[:-2], inc.shape[-1], K), inc.transpose(-1, -2)).transpose(-1, -2)
             flat = inc.reshape(-1, inc.shape[-1])
             return inc - flat.mean(0) if flat.shape[0] > 1 else torch.zeros_like(inc)
+
+    @torch.no_grad()
+    def _counterfactual_increments(self, x, prior, post, position_prev, eps, visible_sets, log_ratio_match,
+                                   log_ratio_bg, bg_image) -> torch.Tensor:
+        """The log-weight increment of each particle under R other visibility sets ``[*B, K, R, N]``
+        with the step's noise ``eps`` (visible files from the posterior, others from the prior):
+        ``[*B, K, R]``. With ``visible_sets`` = the sampled visibilities it is the step's increment."""
+        c = self.config
+        R = visible_sets.shape[-2]
+        uniform = torch.where(visible_sets, 0.0, 1.0).to(eps.dtype)  # 0 < sigmoid: visible; 1 < sigmoid: never
+        grow = lambda t: t.unsqueeze(-3).expand(*t.shape[:-2], R, *t.shape[-2:])  # noqa: E731  [.., N, X] -> [.., R, N, X]
+        grow_stats = lambda f: FileStats(grow(f.loc), grow(f.scale), grow(f.vis_logits.unsqueeze(-1)).squeeze(-1))  # noqa: E731
+        cf = sample_files(grow_stats(prior), grow_stats(post), grow(position_prev), what_dim=c.what_dim,
+                          scale_range=(c.min_scale, c.max_scale), eps=grow(eps), uniform=uniform)
+        where = torch.cat((cf.position, cf.scale, cf.depth), -1)  # [*B, K, R, N, 5]
+        rendered = self.renderer(cf.what, where, cf.visible,
+                                 background=None if bg_image is None else bg_image.unsqueeze(-4))
+        log_lik = gaussian_log_likelihood(x[..., None, None, :, :, :], rendered, c.sigma)  # [*B, K, R]
+        own = cf.log_ratio_obj + cf.log_ratio_vis + log_ratio_match.unsqueeze(-2)  # [*B, K, R, N]
+        return log_lik + own.sum(-1) + log_ratio_bg.unsqueeze(-1)
 
     # ------------------------------------------------------------------------- checkpoints
     def save(self, path) -> Path:
