@@ -33,3 +33,23 @@ def test_tracking_quick_benchmark_smoke(tmp_path):
     result = json.loads(out.read_text())
     assert set(result["by_K"]) == {"10", "1"}
     assert 0 <= result["by_K"]["10"]["visible_position_error"] <= 0.3  # bounded by max_distance
+
+
+def test_pretrain_curve_reads_a_history_and_finds_the_time_to_quality(tmp_path):
+    """Bars 1-3 first hold at the second evaluation (6 min), all four never."""
+    good = {"visible_position_error": 0.05, "reattachment_rate": 0.9, "false_files_per_step": 0.05,
+            "imagination_hit_rate": 0.3}
+    bad = dict(good, false_files_per_step=0.5)
+    rows = [{"iteration": 10, "phase": "space", "objective": -5.0, "wall_s": 60.0},
+            {"iteration": 20, "phase": "elbo", "objective": -4.0, "wall_s": 180.0, "heldout": bad},
+            {"iteration": 30, "phase": "elbo", "objective": -3.0, "wall_s": 360.0, "heldout": good}]
+    (tmp_path / "run").mkdir()
+    (tmp_path / "run" / "history.json").write_text(json.dumps(rows))
+    out = tmp_path / "curve.json"
+    res = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "pretrain_curve.py"), str(tmp_path / "run"),
+                          "--out", str(out)], capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr[-4000:]
+    result = json.loads(out.read_text())
+    assert result["minutes_to_bars_1_3"] == 6.0 and result["minutes_to_all_bars"] is None
+    assert [r["iteration"] for r in result["heldout"]] == [20, 30] and len(result["elbo"]) == 2
+    assert out.with_suffix(".png").exists()

@@ -228,17 +228,3 @@ def test_sum_compositing_matches_depth_without_overlap_and_follows_its_formula()
     with pytest.raises(ValueError, match="mode"):
         composite_glimpses(g, w, S, mode="over")
 
-
-def test_peak_alpha_makes_every_visible_glimpse_opaque_at_its_peak():
-    """A faint glimpse (alpha <= 0.2) renders with alpha / max alpha: its peak pixel shows its RGB."""
-    torch.manual_seed(0)
-    dec = GlimpseDecoder(what_dim=4, glimpse_size=8, channels=(8, 8))
-    with torch.no_grad():  # constant faint alpha 0.2 (last output channel's bias), any rgb
-        dec.net[-2].weight.zero_()
-        dec.net[-2].bias.copy_(torch.tensor([0.0, 0.0, 0.0, -1.3863]).repeat_interleave(4))
-    what = torch.randn(1, 1, 4)
-    where = _where(8, 8, 8, 0.0)[None, None]
-    plain = Renderer(what_dim=4, image_size=S, glimpse_size=8, decoder=dec)(what, where)
-    peak = Renderer(what_dim=4, image_size=S, glimpse_size=8, decoder=dec, peak_alpha=True)(what, where)
-    torch.testing.assert_close(plain[0, :, 8:16, 8:16], torch.full((3, 8, 8), 0.5 * 0.2), atol=1e-4, rtol=0)
-    torch.testing.assert_close(peak[0, :, 8:16, 8:16], torch.full((3, 8, 8), 0.5), atol=1e-4, rtol=0)

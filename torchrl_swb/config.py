@@ -49,7 +49,6 @@ class SWBConfig:
     background_context_dim: int = 32  #: per-file background context size
     # --- likelihood and SMC ---------------------------------------------------------------------
     compositing: str = "depth"  #: "depth" (paper: depth-weighted mix) or "sum" (duplicates add up; not the paper's)
-    peak_alpha: bool = False  #: each visible glimpse's alpha divided by its peak (opaque somewhere; not the paper's)
     sigma: float = 0.05  #: fixed std of the Gaussian pixel likelihood ("Reconstruction Sigma")
     num_particles: int = 10  #: K used in training
     alpha: float = 0.6  #: soft-resampling trade-off in training (1 = plain resampling)

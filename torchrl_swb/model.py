@@ -262,7 +262,7 @@ class SWBWorldModel(nn.Module):
         _start_at_residual_zero(self.posterior, torch.full((self.posterior.obj_dim,), c.posterior_init_std))
         self.renderer = Renderer(what_dim=c.what_dim, image_size=c.image_size, glimpse_size=c.glimpse_size,
                                  sigma=c.sigma, compositing=c.compositing,
-                                 peak_alpha=c.peak_alpha, decoder=self.decoder)
+                                 decoder=self.decoder)
 
     # ------------------------------------------------------------------------------- belief
     def init_belief(self, batch_shape=(), num_particles: int | None = None, num_files: int | None = None) -> TensorDict:

@@ -258,10 +258,6 @@ class Renderer(nn.Module):
         sigma: fixed likelihood std (0.05 sprites, 0.075 maze, 0.1 3D).
         depth_temperature: T of the depth softmax (1.0).
         compositing: ``"depth"`` (the paper's, default) or ``"sum"`` (see the module docstring).
-        peak_alpha: divide each decoded glimpse's alpha by its largest value, so a visible file
-            is fully opaque somewhere: it cannot be switched on and yet render (almost) nothing,
-            nor share one object's opacity with other files (not the paper's; see
-            ``SWBConfig.peak_alpha``).
         decoder: a :class:`GlimpseDecoder` to use (e.g. shared with the encoder's SPACE
             objective); ``None`` builds one.
 
@@ -288,7 +284,6 @@ class Renderer(nn.Module):
         sigma: float = 0.05,
         depth_temperature: float = 1.0,
         compositing: str = "depth",
-        peak_alpha: bool = False,
         decoder: GlimpseDecoder | None = None,
     ) -> None:
         super().__init__()
@@ -300,7 +295,6 @@ class Renderer(nn.Module):
         if compositing not in ("depth", "sum"):
             raise ValueError(f"compositing must be 'depth' or 'sum', got {compositing!r}")
         self.sigma, self.depth_temperature, self.compositing = sigma, depth_temperature, compositing
-        self.peak_alpha = bool(peak_alpha)
 
     def forward(
         self,
@@ -340,10 +334,6 @@ class Renderer(nn.Module):
             glimpses = glimpses.view(*dims, *decoded.shape[1:])  # [*P, N, 4, g, g]; invisible rows 0
         else:
             glimpses = self.decoder(what)  # [*P, N, 4, g, g]
-        if self.peak_alpha:
-            alpha = glimpses[..., -1:, :, :]
-            peak = alpha.amax(dim=(-2, -1), keepdim=True).clamp_min(1e-6)
-            glimpses = torch.cat((glimpses[..., :-1, :, :], alpha / peak), -3)
         return composite_glimpses(
             glimpses, where, self.image_size, visible=visible, background=background,
             depth_temperature=self.depth_temperature, mode=self.compositing,
