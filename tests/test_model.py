@@ -261,12 +261,37 @@ def test_match_collision_penalty_lowers_the_match_prior_of_shared_slots():
     px = sprite_frames(1)[:, 0]
     base = SWBWorldModel(CFG)
     base.load_state_dict(m.state_dict())
-    _, out = m.filter_step(belief, px, generator=torch.Generator().manual_seed(0))
+    new, out = m.filter_step(belief, px, generator=torch.Generator().manual_seed(0))
     _, ref = base.filter_step(belief, px, generator=torch.Generator().manual_seed(0))
-    # same samples (same seed); the match term differs by 4 nats per other file on the same non-null slot
+    # same samples (same seed); the match term differs by 4 nats per other visible file on the same
+    # non-null slot, for visible files only
     diff = ref.log_ratio_match - out.log_ratio_match  # [2, 3, N]
     assert torch.all(diff >= 0) and torch.all(torch.remainder(diff, 4.0).abs() < 1e-4)
     assert torch.all(diff <= 4.0 * (CFG.num_files - 1) + 1e-4) and bool((diff > 0).any())
+    assert torch.all(diff[~new["files", "visible"]] == 0)
+
+
+@pytest.mark.parametrize("slot", [0, 1])
+def test_null_slot_invisible_ties_visibility_to_a_real_match(slot, monkeypatch):
+    """Matching forced to one slot: the null slot makes every file invisible with log q(z^vis) = 0."""
+    torch.manual_seed(0)
+    m = SWBWorldModel(CFG.replace(null_slot_invisible=True))
+    real = m.matcher.forward
+
+    def forced(fvec, u):
+        logits = real(fvec, u)
+        return torch.full_like(logits, -1e3).index_fill(-1, torch.tensor([slot]), 1e3)
+
+    monkeypatch.setattr(m.matcher, "forward", forced)
+    with torch.no_grad():
+        m.posterior.mlp[-1].bias[-1] = 30.0  # the posterior wants every file visible
+    px = sprite_frames(1)[:, 0]
+    new, out = m.filter_step(m.init_belief([2], 3), px, generator=torch.Generator().manual_seed(0))
+    vis = new["files", "visible"]
+    if slot == 0:
+        assert not vis.any() and torch.allclose(out.log_q_vis_files, torch.zeros_like(out.log_q_vis_files), atol=1e-6)
+    else:
+        assert vis.all()
 
 
 def test_sum_compositing_reaches_the_likelihood_and_bad_modes_are_refused():
@@ -307,10 +332,11 @@ def _capture_flip_inputs(monkeypatch, model):
 @pytest.mark.parametrize("background", [False, True])
 def test_flip_counterfactual_with_nothing_flipped_is_the_step_increment(monkeypatch, background):
     torch.manual_seed(0)
-    m = SWBWorldModel(CFG.replace(visibility_signal="flip", background=background))
+    m = SWBWorldModel(CFG.replace(visibility_signal="flip", background=background, match_collision_penalty=3.0,
+                                  null_slot_invisible=True))
     seen, out = _capture_flip_inputs(monkeypatch, m)
-    x, prior, post, position_prev, eps, s, log_ratio_match, log_ratio_bg, bg_image, log_w, increment = seen["args"]
-    same = m._counterfactual_increments(x, prior, post, position_prev, eps, s.visible.unsqueeze(-2),
+    x, prior, post, position_prev, eps, s, m_idx, log_ratio_match, log_ratio_bg, bg_image, log_w, increment = seen["args"]
+    same = m._counterfactual_increments(x, prior, post, position_prev, eps, s.visible.unsqueeze(-2), m_idx,
                                         log_ratio_match, log_ratio_bg, bg_image)[..., 0]
     torch.testing.assert_close(same, out.log_increment.detach(), rtol=1e-5, atol=1e-2)
 
@@ -318,15 +344,15 @@ def test_flip_counterfactual_with_nothing_flipped_is_the_step_increment(monkeypa
 def test_flip_signal_is_half_the_elbo_term_difference_of_each_flip(monkeypatch):
     """vis_signal[k, n] = (f(z) - f(z with file n of particle k flipped)) / 2, f = log sum_k w_k e^inc_k."""
     torch.manual_seed(0)
-    m = SWBWorldModel(CFG.replace(visibility_signal="flip"))
+    m = SWBWorldModel(CFG.replace(visibility_signal="flip", match_collision_penalty=3.0))
     seen, out = _capture_flip_inputs(monkeypatch, m)
-    x, prior, post, position_prev, eps, s, log_ratio_match, log_ratio_bg, bg_image, log_w, increment = seen["args"]
+    x, prior, post, position_prev, eps, s, m_idx, log_ratio_match, log_ratio_bg, bg_image, log_w, increment = seen["args"]
     B, K, N = s.visible.shape
     f = torch.logsumexp(log_w + increment, -1)  # [B]
     for n in range(N):
         flipped = s.visible.clone()
         flipped[..., n] = ~flipped[..., n]
-        inc_n = m._counterfactual_increments(x, prior, post, position_prev, eps, flipped.unsqueeze(-2),
+        inc_n = m._counterfactual_increments(x, prior, post, position_prev, eps, flipped.unsqueeze(-2), m_idx,
                                              log_ratio_match, log_ratio_bg, bg_image)[..., 0]  # [B, K]
         for k in range(K):
             inc = increment.clone()

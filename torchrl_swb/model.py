@@ -388,10 +388,6 @@ class SWBWorldModel(nn.Module):
         m = m.view(logits.shape[:-1])  # [*B, K, N]
         log_q_m = logits.log_softmax(-1).gather(-1, m.unsqueeze(-1)).squeeze(-1)  # [*B, K, N]
         log_p_m = torch.full_like(log_q_m, -math.log(logits.shape[-1]))  # uniform prior (paper §4.2.2)
-        if c.match_collision_penalty > 0:  # optional, not in the paper: discourage two files on one slot
-            same = (m.unsqueeze(-1) == m.unsqueeze(-2)) & (m > 0).unsqueeze(-1)  # [*B, K, N, N]
-            others = same.sum(-1) - 1  # files sharing file n's (non-null) slot, itself excluded
-            log_p_m = log_p_m - c.match_collision_penalty * others.clamp_min(0)
         # 4. glimpse
         prev_box = torch.cat((files[keys.POSITION], files[keys.SCALE]), -1)
         box = self.proposal(fvec, slots.box, m, file_box=prev_box)  # [*B, K, N, 4]
@@ -413,6 +409,8 @@ class SWBWorldModel(nn.Module):
         position_prev = torch.where(active.unsqueeze(-1), files[keys.POSITION], box[..., :2])  # [*B, K, N, 2]
         post = self._residual(self.posterior(e, torch.cat((obs, box), -1)), files, prior=False, box=box,
                               what=what_base, position_prev=position_prev)
+        if c.null_slot_invisible:  # a file matched to the null slot is not visible: q(z^vis = 1 | m = 0) = 0
+            post = post._replace(vis_logits=post.vis_logits.masked_fill(m == 0, -1e4))
         flip = c.visibility_signal == "flip" and torch.is_grad_enabled()
         eps = uniform = None
         if flip:  # the same draws, in the same order, as sample_files makes itself
@@ -427,7 +425,8 @@ class SWBWorldModel(nn.Module):
         rendered = self.renderer(new_files[keys.WHAT], where, new_files[keys.VISIBLE],
                                  background=None if bg is None else bg.image)  # [*B, K, 3, H, W]
         log_lik = self.renderer.log_likelihood(x, rendered)  # [*B, K]
-        log_ratio_match = log_p_m - log_q_m  # [*B, K, N]
+        base_ratio_match = log_p_m - log_q_m  # [*B, K, N]
+        log_ratio_match = base_ratio_match + self._collision_term(m, s.visible)
         log_ratio_bg = torch.zeros_like(log_lik) if bg is None else bg.log_ratio
         increment = log_lik + (s.log_ratio_obj + s.log_ratio_vis + log_ratio_match).sum(-1) + log_ratio_bg
         elbo_term = torch.logsumexp(log_w + increment, -1)  # [*B]
@@ -440,14 +439,27 @@ class SWBWorldModel(nn.Module):
         log_q_files = log_q_m + s.log_q_vis  # [*B, K, N]
         vis_signal = None
         if flip:
-            vis_signal = self._flip_signal(x, prior, post, position_prev, eps, s, log_ratio_match, log_ratio_bg,
+            vis_signal = self._flip_signal(x, prior, post, position_prev, eps, s, m, base_ratio_match, log_ratio_bg,
                                            None if bg is None else bg.image, log_w, increment)
         return out, StepOutput(increment, log_w, elbo_term, log_q_files.sum(-1), ancestors, log_lik, rendered,
                                s.log_ratio_obj, s.log_ratio_vis, log_ratio_match, log_ratio_bg, log_q_files,
                                log_q_m, s.log_q_vis, vis_signal)
 
+    def _collision_term(self, m: torch.Tensor, visible: torch.Tensor) -> torch.Tensor:
+        """The optional match prior term (``match_collision_penalty``, not in the paper) ``[.., N]``:
+        −λ per other *visible* file of the particle matched to the same non-null slot as a visible
+        file n (0 for invisible files). Broadcasts over leading dims of ``visible``."""
+        lam = self.config.match_collision_penalty
+        m = m.expand_as(visible)
+        if lam <= 0:
+            return torch.zeros(visible.shape, dtype=torch.get_default_dtype(), device=visible.device)
+        on = visible & (m > 0)  # [.., N]
+        same = (m.unsqueeze(-1) == m.unsqueeze(-2)) & on.unsqueeze(-1) & on.unsqueeze(-2)  # [.., N, N]
+        others = same.sum(-1) - on.long()  # itself excluded
+        return -lam * others.to(torch.get_default_dtype())
+
     @torch.no_grad()
-    def _flip_signal(self, x, prior, post, position_prev, eps, s, log_ratio_match, log_ratio_bg, bg_image,
+    def _flip_signal(self, x, prior, post, position_prev, eps, s, m, log_ratio_match, log_ratio_bg, bg_image,
                      log_w, increment) -> torch.Tensor:
         """Learning signal of each file's visibility by flipping it (``visibility_signal="flip"``).
 
@@ -463,7 +475,7 @@ class SWBWorldModel(nn.Module):
         N = s.visible.shape[-1]
         eye = torch.eye(N, dtype=torch.bool, device=s.visible.device)
         flipped = torch.where(eye, ~s.visible.unsqueeze(-2), s.visible.unsqueeze(-2))  # [*B, K, N(flip), N]
-        inc_cf = self._counterfactual_increments(x, prior, post, position_prev, eps, flipped, log_ratio_match,
+        inc_cf = self._counterfactual_increments(x, prior, post, position_prev, eps, flipped, m, log_ratio_match,
                                                  log_ratio_bg, bg_image)  # [*B, K, N]
         # f with particle k's increment replaced by its flipped one, for every (k, n)
         lw_inc = log_w + increment  # [*B, K]
@@ -620,11 +632,12 @@ class SWBWorldModel(nn.Module):
             return inc - flat.mean(0) if flat.shape[0] > 1 else torch.zeros_like(inc)
 
     @torch.no_grad()
-    def _counterfactual_increments(self, x, prior, post, position_prev, eps, visible_sets, log_ratio_match,
+    def _counterfactual_increments(self, x, prior, post, position_prev, eps, visible_sets, m, log_ratio_match,
                                    log_ratio_bg, bg_image) -> torch.Tensor:
         """The log-weight increment of each particle under R other visibility sets ``[*B, K, R, N]``
-        with the step's noise ``eps`` (visible files from the posterior, others from the prior):
-        ``[*B, K, R]``. With ``visible_sets`` = the sampled visibilities it is the step's increment."""
+        with the step's noise ``eps`` (visible files from the posterior, others from the prior) and
+        matches ``m``: ``[*B, K, R]``. ``log_ratio_match`` is log p(m) − log q(m) without the
+        collision term (recomputed per set). With the sampled visibilities it is the step's increment."""
         c = self.config
         R = visible_sets.shape[-2]
         uniform = torch.where(visible_sets, 0.0, 1.0).to(eps.dtype)  # 0 < sigmoid: visible; 1 < sigmoid: never
@@ -636,7 +649,8 @@ class SWBWorldModel(nn.Module):
         rendered = self.renderer(cf.what, where, cf.visible,
                                  background=None if bg_image is None else bg_image.unsqueeze(-4))
         log_lik = gaussian_log_likelihood(x[..., None, None, :, :, :], rendered, c.sigma)  # [*B, K, R]
-        own = cf.log_ratio_obj + cf.log_ratio_vis + log_ratio_match.unsqueeze(-2)  # [*B, K, R, N]
+        match = log_ratio_match.unsqueeze(-2) + self._collision_term(m.unsqueeze(-2), cf.visible)
+        own = cf.log_ratio_obj + cf.log_ratio_vis + match  # [*B, K, R, N]
         return log_lik + own.sum(-1) + log_ratio_bg.unsqueeze(-1)
 
     # ------------------------------------------------------------------------- checkpoints
