@@ -1,4 +1,5 @@
-# Two entry points, both idempotent: `make demo` (the main job) and `make test` (the test suite).
+# Two entry points, both idempotent: `make demo` (the main job: track fresh episodes with the
+# shipped world model) and `make test` (the test suite).
 # The virtual environment is created on first use; torch is installed first from its CPU wheel
 # (torch==2.13.0), so that no dependency range can pull a CUDA build.
 PYTHON ?= python3
@@ -6,7 +7,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: install demo test bench clean-demo
+.PHONY: install demo record test bench clean-demo
 
 install: $(STAMP)
 
@@ -18,6 +19,9 @@ $(STAMP): setup.cfg pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
+	$(PY) examples/track.py
+
+record: $(STAMP)
 	$(PY) examples/record.py
 
 test: $(STAMP)

@@ -373,3 +373,17 @@ def test_flip_signal_only_with_gradients_and_elbo_trains_the_visibility_head():
     assert float(vis_row.abs().sum()) > 0
     with pytest.raises(ValueError, match="visibility_signal"):
         CFG.replace(visibility_signal="straight-through")
+
+
+def test_collision_radius_penalises_visible_files_near_each_other():
+    """-lambda per other visible file within the radius (any slot), nothing for invisible ones."""
+    m = SWBWorldModel(CFG.replace(match_collision_penalty=5.0, match_collision_radius=0.1))
+    match = torch.tensor([1, 2, 3, 0])  # four different slots (file 3 on the null slot)
+    position = torch.tensor([[0.0, 0.0], [0.05, 0.0], [0.5, 0.5], [0.02, 0.02]])
+    visible = torch.tensor([True, True, True, True])
+    assert m._collision_term(match, visible, position).tolist() == [-10.0, -10.0, 0.0, -10.0]
+    visible = torch.tensor([True, False, True, True])
+    assert m._collision_term(match, visible, position).tolist() == [-5.0, 0.0, 0.0, -5.0]
+    same_slot = torch.tensor([1, 1, 1, 0])  # without the radius: only the shared non-null slot counts
+    plain = SWBWorldModel(CFG.replace(match_collision_penalty=5.0))
+    assert plain._collision_term(same_slot, visible, position).tolist() == [-5.0, 0.0, -5.0, 0.0]

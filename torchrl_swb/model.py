@@ -426,7 +426,7 @@ class SWBWorldModel(nn.Module):
                                  background=None if bg is None else bg.image)  # [*B, K, 3, H, W]
         log_lik = self.renderer.log_likelihood(x, rendered)  # [*B, K]
         base_ratio_match = log_p_m - log_q_m  # [*B, K, N]
-        log_ratio_match = base_ratio_match + self._collision_term(m, s.visible)
+        log_ratio_match = base_ratio_match + self._collision_term(m, s.visible, s.position)
         log_ratio_bg = torch.zeros_like(log_lik) if bg is None else bg.log_ratio
         increment = log_lik + (s.log_ratio_obj + s.log_ratio_vis + log_ratio_match).sum(-1) + log_ratio_bg
         elbo_term = torch.logsumexp(log_w + increment, -1)  # [*B]
@@ -445,17 +445,25 @@ class SWBWorldModel(nn.Module):
                                s.log_ratio_obj, s.log_ratio_vis, log_ratio_match, log_ratio_bg, log_q_files,
                                log_q_m, s.log_q_vis, vis_signal)
 
-    def _collision_term(self, m: torch.Tensor, visible: torch.Tensor) -> torch.Tensor:
-        """The optional match prior term (``match_collision_penalty``, not in the paper) ``[.., N]``:
-        −λ per other *visible* file of the particle matched to the same non-null slot as a visible
-        file n (0 for invisible files). Broadcasts over leading dims of ``visible``."""
-        lam = self.config.match_collision_penalty
+    def _collision_term(self, m: torch.Tensor, visible: torch.Tensor, position: torch.Tensor) -> torch.Tensor:
+        """The optional collision prior term (``match_collision_penalty``, not in the paper) ``[.., N]``:
+        −λ per other *visible* file of the particle that collides with visible file n — matched to
+        the same non-null slot, or (``match_collision_radius`` > 0) closer than that radius — and 0
+        for invisible files. A hard indicator: no gradient through positions. Broadcasts over
+        leading dims of ``visible``."""
+        c = self.config
+        lam = c.match_collision_penalty
         m = m.expand_as(visible)
         if lam <= 0:
             return torch.zeros(visible.shape, dtype=torch.get_default_dtype(), device=visible.device)
         on = visible & (m > 0)  # [.., N]
         same = (m.unsqueeze(-1) == m.unsqueeze(-2)) & on.unsqueeze(-1) & on.unsqueeze(-2)  # [.., N, N]
-        others = same.sum(-1) - on.long()  # itself excluded
+        if c.match_collision_radius > 0:
+            p = position.detach()
+            near = (p.unsqueeze(-2) - p.unsqueeze(-3)).norm(dim=-1) < c.match_collision_radius
+            same = same | (near & visible.unsqueeze(-1) & visible.unsqueeze(-2))
+        N = visible.shape[-1]
+        others = same.masked_fill(torch.eye(N, dtype=torch.bool, device=same.device), False).sum(-1)
         return -lam * others.to(torch.get_default_dtype())
 
     @torch.no_grad()
@@ -649,7 +657,7 @@ class SWBWorldModel(nn.Module):
         rendered = self.renderer(cf.what, where, cf.visible,
                                  background=None if bg_image is None else bg_image.unsqueeze(-4))
         log_lik = gaussian_log_likelihood(x[..., None, None, :, :, :], rendered, c.sigma)  # [*B, K, R]
-        match = log_ratio_match.unsqueeze(-2) + self._collision_term(m.unsqueeze(-2), cf.visible)
+        match = log_ratio_match.unsqueeze(-2) + self._collision_term(m.unsqueeze(-2), cf.visible, cf.position)
         own = cf.log_ratio_obj + cf.log_ratio_vis + match  # [*B, K, R, N]
         return log_lik + own.sum(-1) + log_ratio_bg.unsqueeze(-1)
 
