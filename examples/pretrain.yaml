@@ -8,12 +8,18 @@ data:
   seed: 1000                     # held-out evaluation uses reset seeds 10000+ (never these)
 model:
   preset: sprites                # sprites | maze | foodchase | tiny
-  overrides: {}                  # any SWBConfig field; on the command line: +model.overrides.num_files=4
+  overrides:                     # any SWBConfig field; a new one on the command line: +model.overrides.num_files=4
+    # departures from the paper that measured better here (README "Pretraining"; docs/ARCHITECTURE.md)
+    visibility_signal: flip      # z^vis learning signal from re-rendering with it flipped
+    null_slot_invisible: true    # matched to the null slot => invisible
+    match_collision_penalty: 30  # nats per pair of visible files on one slot or closer than the radius
+    match_collision_radius: 0.1
+    prior_velocity_init_std: 0.01
 train:
-  iterations: 2000
+  iterations: 5000
   space_iterations: 600          # SPACE curriculum (the paper: 3000 on a GPU)
-  batch_size: 8
-  seq_len: 10
+  batch_size: 4
+  seq_len: 30                    # >= a visible -> hidden (15-20 steps) -> visible cycle, to learn re-attachment
   space_batch: 16
   num_particles: 4
   lr: 0.0003
