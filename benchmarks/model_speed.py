@@ -11,8 +11,8 @@ One run measures, with the same threads (DESIGN.md "Performance notes"):
 2. one filter step (8 envs, K = 10, N = 4, 64 x 64, ``SWBConfig.sprites()``) under no_grad:
    its FLOPs (``torch.utils.flop_counter.FlopCounterMode``), its median time after warm-up and
    the fraction of peak = FLOPs / time / peak;
-3. one training iteration at the default training batch (examples/pretrain.yaml: batch 8,
-   seq_len 10, K = 4): ``elbo(...).loss.backward()``, gradient clipping and an Adam step; its
+3. one training iteration at the default training batch (examples/pretrain.yaml: batch 4,
+   seq_len 30, K = 4): ``elbo(...).loss.backward()``, gradient clipping and an Adam step; its
    forward + backward FLOPs, median time and fraction of peak;
 4. time(K = 30) / time(K = 10) of the filter step.
 
@@ -52,7 +52,7 @@ ENV = "swb/BranchingSprites-NoSpawn2-v0"
 
 #: (full, quick, smoke) sizes and repeat counts
 SIZES = {
-    "full": dict(matmul_n=2048, matmul_repeats=10, num_envs=8, repeats=7, warmup=2, train_batch=8, train_seq_len=10,
+    "full": dict(matmul_n=2048, matmul_repeats=10, num_envs=8, repeats=7, warmup=2, train_batch=4, train_seq_len=30,
                  train_repeats=3, train_warmup=1, burn_in=5),
     "quick": dict(matmul_n=2048, matmul_repeats=4, num_envs=2, repeats=3, warmup=1, train_batch=2, train_seq_len=3,
                   train_repeats=2, train_warmup=1, burn_in=3),
