@@ -23,14 +23,12 @@ import tqdm
 from omegaconf import DictConfig, OmegaConf
 from rl_common import (
     RunRecord,
+    build_run,
     check_batch_sizes,
     check_finite,
     crossed,
     evaluate,
     gradient_step,
-    load_world_model,
-    make_actor_critic,
-    make_env,
     save_checkpoint,
 )
 from torchrl.collectors import Collector
@@ -53,17 +51,7 @@ def main(cfg: DictConfig) -> None:
     num_mini_batches = cfg.collector.frames_per_batch // cfg.loss.mini_batch_size
 
     # --- world model, envs, agent ----------------------------------------------------------------
-    wm = cfg.world_model
-    model = load_world_model(checkpoint=wm.checkpoint, pretrained=wm.pretrained, random_init=wm.random_init,
-                             random_init_preset=wm.random_init_preset)
-    env_kwargs = dict(num_particles=wm.num_particles, num_files=wm.num_files, max_steps=cfg.env.max_steps,
-                      image_size=cfg.env.image_size, observable=cfg.env.observable)
-    train_env = make_env(cfg.env.id, model, num_envs=cfg.env.num_envs, batched=cfg.env.batched,
-                         seed=cfg.env.seed, **env_kwargs)
-    eval_env = make_env(cfg.env.id, model, num_envs=cfg.logger.num_test_episodes, batched="serial",
-                        seed=cfg.env.seed + 1000, **env_kwargs)
-    actor, critic = make_actor_critic(model.config, train_env.action_spec.n, train_env.action_spec,
-                                      embedding_dim=cfg.model.embedding_dim, hidden_dim=cfg.model.hidden_dim)
+    model, train_env, eval_env, actor, critic = build_run(cfg)
 
     # --- algorithm: GAE + clipped PPO on minibatches -----------------------------------------------
     advantage = GAE(gamma=cfg.loss.gamma, lmbda=cfg.loss.gae_lambda, value_network=critic,

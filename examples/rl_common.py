@@ -115,6 +115,25 @@ def make_env(env_id: str, model: SWBWorldModel, *, num_envs: int = 4, batched: s
 
 
 # ---------------------------------------------------------------------------------------- agent
+def build_run(cfg) -> tuple:
+    """The pieces both scripts build from their hydra config, in order: the world model
+    (``cfg.world_model``), the training env (``cfg.env``), the serial evaluation env
+    (``cfg.logger.num_test_episodes`` envs, seeds + 1000) and the actor and critic
+    (``cfg.model``). Returns ``(model, train_env, eval_env, actor, critic)``."""
+    wm = cfg.world_model
+    model = load_world_model(checkpoint=wm.checkpoint, pretrained=wm.pretrained, random_init=wm.random_init,
+                             random_init_preset=wm.random_init_preset)
+    env_kwargs = dict(num_particles=wm.num_particles, num_files=wm.num_files, max_steps=cfg.env.max_steps,
+                      image_size=cfg.env.image_size, observable=cfg.env.observable)
+    train_env = make_env(cfg.env.id, model, num_envs=cfg.env.num_envs, batched=cfg.env.batched,
+                         seed=cfg.env.seed, **env_kwargs)
+    eval_env = make_env(cfg.env.id, model, num_envs=cfg.logger.num_test_episodes, batched="serial",
+                        seed=cfg.env.seed + 1000, **env_kwargs)
+    actor, critic = make_actor_critic(model.config, train_env.action_spec.n, train_env.action_spec,
+                                      embedding_dim=cfg.model.embedding_dim, hidden_dim=cfg.model.hidden_dim)
+    return model, train_env, eval_env, actor, critic
+
+
 def _head(in_features: int, out_features: int, hidden: int) -> MLP:
     return MLP(in_features=in_features, out_features=out_features, num_cells=[hidden], activation_class=nn.Tanh)
 

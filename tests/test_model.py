@@ -200,28 +200,19 @@ def test_uint8_and_float_pixels_agree():
     torch.testing.assert_close(as_image(x, 32), as_image(x.permute(0, 3, 1, 2).float() / 255, 32))
 
 
-def test_vimco_signal_closed_form():
-    lw = torch.log(torch.tensor([0.5, 0.25, 0.25]))
-    f = torch.tensor([1.0, -2.0, 0.5])
-    sig = vimco_signal(lw, f)
-    full = torch.logsumexp(lw + f, -1)
-    for k in range(3):
-        g = f.clone()
-        g[k] = (f.sum() - f[k]) / 2
-        torch.testing.assert_close(sig[k], full - torch.logsumexp(lw + g, -1))
-
-
-def test_vimco_signal_exact_when_one_particle_dominates():
-    """Pixel likelihoods differ by thousands of nats: the dominant particle's signal is not capped."""
+@pytest.mark.parametrize("f", [[1.0, -2.0, 0.5], [0.0, -500.0, -800.0]], ids=["close", "one-dominates"])
+def test_vimco_signal_closed_form(f):
+    """Leave-one-out closed form, also when pixel likelihoods differ by hundreds of nats."""
     lw = torch.log(torch.tensor([0.5, 0.25, 0.25])).double()
-    f = torch.tensor([0.0, -500.0, -800.0]).double()
+    f = torch.tensor(f).double()
     sig = vimco_signal(lw, f)
     full = torch.logsumexp(lw + f, -1)
     for k in range(3):
         g = f.clone()
         g[k] = (f.sum() - f[k]) / 2
         torch.testing.assert_close(sig[k], full - torch.logsumexp(lw + g, -1))
-    assert sig[0] > 400  # about 500 (particle 1 then dominates); the old log1p(-exp(.)) formula gave about 16
+    if f[1] < -100:  # about 500 (particle 1 then dominates); the old log1p(-exp(.)) formula gave about 16
+        assert sig[0] > 400
 
 
 def test_save_load_round_trip_and_refusals(tmp_path, model):
