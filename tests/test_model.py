@@ -378,3 +378,39 @@ def test_collision_radius_penalises_visible_files_near_each_other():
     same_slot = torch.tensor([1, 1, 1, 0])  # without the radius: only the shared non-null slot counts
     plain = SWBWorldModel(CFG.replace(match_collision_penalty=5.0))
     assert plain._collision_term(same_slot, visible, position).tolist() == [-5.0, 0.0, -5.0, 0.0]
+
+
+def test_prior_velocity_std_cap_is_a_soft_bound_and_nms_reaches_the_model():
+    """s c / (s + c): below c always, close to s when s << c; other stds untouched; bad values refused."""
+    torch.manual_seed(0)
+    base = SWBWorldModel(CFG)
+    capped = SWBWorldModel(CFG.replace(prior_velocity_max_std=0.05, slot_nms_radius=0.3))
+    capped.load_state_dict(base.state_dict())
+    stats = base.prior(torch.randn(2, 3, CFG.num_files, base.prior.in_dim))
+    stats = stats._replace(scale=stats.scale * torch.logspace(-3, 2, stats.scale.shape[-1]))
+    files = base.init_belief([2], 3)["files"]
+    a = base._residual(stats, files, prior=True, box=None)
+    b = capped._residual(stats, files, prior=True, box=None)
+    s, v = a.scale[..., 3:5], b.scale[..., 3:5]
+    assert (v < 0.05).all()
+    torch.testing.assert_close(v, s * 0.05 / (s + 0.05))
+    torch.testing.assert_close(b.scale[..., :3], a.scale[..., :3])
+    torch.testing.assert_close(b.scale[..., 5:], a.scale[..., 5:])
+    torch.testing.assert_close(a.loc, b.loc)
+    with pytest.raises(ValueError, match="prior_velocity_max_std"):
+        CFG.replace(prior_velocity_max_std=-1.0)
+    with pytest.raises(ValueError, match="slot_nms_radius"):
+        CFG.replace(slot_nms_radius=-1.0)
+    # NMS reaches filtering: with a radius spanning the image only one slot has presence > 0
+    seen = {}
+    real = capped.matcher.forward
+
+    def spy(fvec, u):
+        seen["presence"] = u[..., -1].clone()
+        return real(fvec, u)
+
+    capped.matcher.forward = spy
+    capped.config = capped.config.replace(slot_nms_radius=3.0)
+    with torch.no_grad():
+        capped.filter_step(capped.init_belief([2], 3), sprite_frames(1)[:, 0], generator=torch.Generator().manual_seed(0))
+    assert ((seen["presence"][..., 1:] > 0).sum(-1) == 1).all()

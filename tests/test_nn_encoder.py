@@ -4,7 +4,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from torchrl_swb.nn.encoder import GridCells, GridEncoder, select_top_m
+from torchrl_swb.nn.encoder import GridCells, GridEncoder, select_top_m, suppress_overlapping_cells
 from torchrl_swb.nn.renderer import GlimpseDecoder, gaussian_log_likelihood
 
 
@@ -37,6 +37,56 @@ def test_select_top_m_equals_brute_force_sort_with_null_slot_first():
             torch.testing.assert_close(slots.u[b, j], want)
     with pytest.raises(ValueError, match="num_slots"):
         select_top_m(cells, 17)
+
+
+def _greedy_nms(logits, pos, radius):
+    """Reference: visit cells by presence; keep one unless a stronger cell (kept or not) is closer than radius."""
+    order = sorted(range(len(logits)), key=lambda c: (-logits[c], c))
+    kept = []
+    for rank, c in enumerate(order):
+        if all((pos[c] - pos[o]).norm() >= radius for o in order[:rank]):
+            kept.append(c)
+    return kept
+
+
+@pytest.mark.parametrize("radius", [0.0, 0.3, 0.8])
+def test_slot_nms_matches_a_brute_force_reference_and_demotes_suppressed_cells(radius):
+    cells = _random_cells(B=4, C=16, seed=3)
+    M = 6
+    slots = select_top_m(cells, M, nms_radius=radius)
+    mask = suppress_overlapping_cells(cells, radius)
+    for b in range(4):
+        kept = _greedy_nms(cells.pres_logits[b].tolist(), cells.position[b], radius)
+        assert sorted(kept) == torch.nonzero(mask[b]).flatten().tolist()
+        rest = sorted(set(range(16)) - set(kept), key=lambda c: -cells.pres_logits[b, c].item())
+        want = (kept + rest)[:M]  # kept cells first (by presence), then the suppressed ones
+        assert slots.cell_index[b, 1:].tolist() == want
+        for j, c in enumerate(want, start=1):
+            p = cells.pres_logits[b, c].sigmoid() if c in kept else torch.tensor(0.0)
+            torch.testing.assert_close(slots.presence[b, j], p)
+            torch.testing.assert_close(slots.u[b, j, -1], p)
+    if radius == 0.0:  # the paper's SelectTopM
+        plain = select_top_m(cells, M)
+        assert torch.equal(plain.cell_index, slots.cell_index) and torch.equal(plain.u, slots.u)
+    else:
+        assert not mask.all()
+    with pytest.raises(ValueError, match="nms_radius"):
+        select_top_m(cells, M, nms_radius=-0.1)
+
+
+def test_slot_nms_keeps_one_slot_per_sprite_that_straddles_cells():
+    """Two strong cells 0.05 apart (one object across a border) and one far away: two slots survive."""
+    C = 16
+    logits = torch.full((C,), -5.0)
+    logits[[5, 6, 12]] = torch.tensor([4.0, 3.5, 2.0])
+    pos = torch.zeros(C, 2) + torch.linspace(-0.9, 0.9, C).unsqueeze(-1)
+    pos[5], pos[6], pos[12] = torch.tensor([0.1, 0.1]), torch.tensor([0.15, 0.1]), torch.tensor([-0.6, 0.4])
+    z = torch.zeros(C, 1)
+    cells = GridCells(logits, pos, z.expand(C, 2), z, z.expand(C, 4), z.expand(C, 4), z, z, z, z)
+    slots = select_top_m(cells, 3, nms_radius=0.25)
+    assert slots.cell_index[1:3].tolist() == [5, 12] and 6 not in slots.cell_index.tolist()
+    assert slots.presence[1] > 0.9 and slots.presence[2] > 0.8 and slots.presence[3] < 0.01
+    assert select_top_m(cells, 3).cell_index[1:].tolist() == [5, 6, 12]  # without NMS: two slots on one object
 
 
 def test_cell_boxes_stay_in_their_cells_and_scale_range():

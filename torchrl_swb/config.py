@@ -25,6 +25,7 @@ class SWBConfig:
     image_size: int = 64  #: side S of the square RGB input
     grid_size: int = 8  #: G: the encoder's G x G cells
     num_slots: int = 8  #: M: top-M cells by presence become slots (+ the null slot)
+    slot_nms_radius: float = 0.0  #: > 0: a cell within this of a stronger cell's centre is no slot (not in the paper)
     feature_dim: int = 64  #: per-cell feature size of the encoder
     encoder_channels: tuple[int, ...] = (32, 64, 64)  #: CNN channels (one stride-2 conv each)
     min_scale: float = 0.05  #: smallest box side (fraction of the image) the encoder proposes
@@ -42,6 +43,7 @@ class SWBConfig:
     match_dim: int = 64  #: width of the file-slot matching MLPs
     prior_init_std: float = 1.0  #: std of the prior at initialisation (its means start at residual 0)
     prior_velocity_init_std: float = 0.1  #: ... except velocity: a broad one makes imagined files fly away
+    prior_velocity_max_std: float = 0.0  #: > 0: the prior's velocity std is softly capped here, s c / (s + c) (not in the paper)
     posterior_init_std: float = 0.1  #: std of the posterior at initialisation (its means start at residual 0)
     # --- background (appendix "Background") -----------------------------------------------------
     background: bool = False  #: the background module (off for sprites, on for maze and 3D)
@@ -79,6 +81,10 @@ class SWBConfig:
             raise ValueError(f"compositing must be 'depth' or 'sum', got {self.compositing!r}")
         if self.visibility_signal not in ("vimco", "flip"):
             raise ValueError(f"visibility_signal must be 'vimco' or 'flip', got {self.visibility_signal!r}")
+        if not self.prior_velocity_max_std >= 0:
+            raise ValueError(f"prior_velocity_max_std must be >= 0, got {self.prior_velocity_max_std!r}")
+        if not self.slot_nms_radius >= 0:
+            raise ValueError(f"slot_nms_radius must be >= 0, got {self.slot_nms_radius!r}")
         if self.num_actions < 0:
             raise ValueError(f"num_actions must be >= 0, got {self.num_actions}")
 

@@ -332,6 +332,12 @@ class SWBWorldModel(nn.Module):
         c = self.config
         lo, hi = c.min_scale, c.max_scale
         parts = list(stats.loc.split((1, 2, 2, c.what_dim, c.dynamics_dim), -1))
+        scale = stats.scale
+        if prior and c.prior_velocity_max_std > 0:  # soft cap s c / (s + c) < c on the velocity's std
+            cap = c.prior_velocity_max_std
+            s_parts = list(scale.split((3, 2, scale.shape[-1] - 5), -1))
+            s_parts[1] = s_parts[1] * cap / (s_parts[1] + cap)
+            scale = torch.cat(s_parts, -1)
         if prior:
             parts[0] = parts[0] + files[keys.DEPTH]
             parts[1] = parts[1] + _logit((files[keys.SCALE] - lo) / (hi - lo))
@@ -341,7 +347,7 @@ class SWBWorldModel(nn.Module):
             parts[1] = parts[1] + _logit((box[..., 2:] - lo) / (hi - lo))
             parts[2] = parts[2] + (box[..., :2] - position_prev)
             parts[3] = parts[3] + what
-        return FileStats(torch.cat(parts, -1), stats.scale, stats.vis_logits)
+        return FileStats(torch.cat(parts, -1), scale, stats.vis_logits)
 
     # --------------------------------------------------------------------------- filtering
     def filter_step(self, belief: TensorDict, pixels, action=None, *, alpha: float | None = None,
@@ -378,7 +384,7 @@ class SWBWorldModel(nn.Module):
         ids, active = files[keys.ID], files[keys.ID] > 0
         # 2. slots, shared by the K particles of an env
         cells = self.encoder(x)
-        slots = select_top_m(cells, c.num_slots)  # u [*B, M+1, Du], box [*B, M+1, 4]
+        slots = select_top_m(cells, c.num_slots, c.slot_nms_radius)  # u [*B, M+1, Du], box [*B, M+1, 4]
         top = slots.cell_index[..., 1:, None].expand(*slots.cell_index.shape[:-1], c.num_slots, c.what_dim)
         slot_what = F.pad(cells.what_loc.gather(-2, top), (0, 0, 1, 0))  # [*B, M+1, Dw], null row 0
         # 3. match

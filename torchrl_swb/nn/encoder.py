@@ -25,7 +25,7 @@ from torch import nn
 from ._checks import check_float, check_shape
 from .renderer import GlimpseDecoder, composite_glimpses, gaussian_log_likelihood
 
-__all__ = ["GridCells", "Slots", "SpaceLoss", "select_top_m", "GridEncoder"]
+__all__ = ["GridCells", "Slots", "SpaceLoss", "select_top_m", "suppress_overlapping_cells", "GridEncoder"]
 
 
 class GridCells(NamedTuple):
@@ -78,25 +78,68 @@ class SpaceLoss(NamedTuple):
     reconstruction: torch.Tensor
 
 
-def select_top_m(cells: GridCells, num_slots: int) -> Slots:
+def suppress_overlapping_cells(cells: GridCells, radius: float) -> torch.Tensor:
+    """Cells kept by one-pass non-maximum suppression of box centres: mask ``[*B, C]`` bool.
+
+    A cell is suppressed when a cell of higher presence (ties: lower index) has its box centre
+    closer than ``radius``. One pass over all pairs, so a cell suppressed only by a suppressed
+    cell is suppressed too (greedy NMS would keep it); with sprites far apart relative to the
+    radius the two agree. Not in the paper: SelectTopM takes the top-M cells as they are, and
+    an object straddling a cell border then gives two slots on one object (measured: 1.9
+    slots of presence > 0.5 per visible sprite), which the files follow as duplicates.
+
+    Args:
+        cells: the encoder's :class:`GridCells`.
+        radius: in image coordinates ([-1, 1] across the image); ``<= 0`` keeps every cell.
+
+    Example:
+        >>> C = 3
+        >>> cells = GridCells(torch.tensor([2.0, 1.0, 3.0]), torch.tensor([[0.0, 0.0], [0.05, 0.0], [0.5, 0.0]]),
+        ...                   *([torch.zeros(C, 1)] * 8))
+        >>> suppress_overlapping_cells(cells, 0.1).tolist()   # cell 1 is 0.05 from the stronger cell 0
+        [True, False, True]
+    """
+    logits, pos = cells.pres_logits, cells.position
+    if radius <= 0:
+        return torch.ones_like(logits, dtype=torch.bool)
+    C = logits.shape[-1]
+    idx = torch.arange(C, device=logits.device)
+    close = (pos.unsqueeze(-2) - pos.unsqueeze(-3)).norm(dim=-1) < radius  # [*B, C, C]: i, j
+    li, lj = logits.unsqueeze(-1), logits.unsqueeze(-2)
+    stronger = (lj > li) | ((lj == li) & (idx.view(1, C) < idx.view(C, 1)))  # j beats i
+    return ~(close & stronger).any(-1)
+
+
+def select_top_m(cells: GridCells, num_slots: int, nms_radius: float = 0.0) -> Slots:
     """SelectTopM: the ``num_slots`` cells of highest presence (descending), after a null slot.
 
     Args:
         cells: the encoder's :class:`GridCells`.
         num_slots: M (at most G * G).
+        nms_radius: ``> 0``: cells suppressed by :func:`suppress_overlapping_cells` rank after
+            every kept cell and, if picked to fill M, enter with presence 0 (not in the paper;
+            see there). ``0`` is the paper's SelectTopM.
 
     Returns:
         :class:`Slots` with M + 1 rows. ``u`` and ``box`` are differentiable w.r.t. the encoder
         (the choice of cells is not).
 
     Raises:
-        ValueError: if ``num_slots`` is not in ``[1, G * G]``.
+        ValueError: if ``num_slots`` is not in ``[1, G * G]`` or ``nms_radius`` is negative.
     """
     n_cells = cells.pres_logits.shape[-1]
     if not 1 <= num_slots <= n_cells:
         raise ValueError(f"num_slots must be in [1, {n_cells}] (G * G cells), got {num_slots}")
-    top = cells.pres_logits.topk(num_slots, dim=-1, sorted=True).indices  # [*B, M]
-    presence = torch.sigmoid(cells.pres_logits.gather(-1, top))  # [*B, M]
+    if not nms_radius >= 0:
+        raise ValueError(f"nms_radius must be >= 0, got {nms_radius}")
+    presence_all = torch.sigmoid(cells.pres_logits)  # [*B, C]
+    key = cells.pres_logits.detach()
+    if nms_radius > 0:
+        kept = suppress_overlapping_cells(cells, nms_radius)  # [*B, C]
+        presence_all = presence_all * kept
+        key = torch.where(kept, key, key - 1e6)  # suppressed cells after every kept one, same order
+    top = key.topk(num_slots, dim=-1, sorted=True).indices  # [*B, M]
+    presence = presence_all.gather(-1, top)  # [*B, M]
 
     def pick(t: torch.Tensor) -> torch.Tensor:  # [*B, C, D] -> [*B, M, D]
         return t.gather(-2, top.unsqueeze(-1).expand(*top.shape, t.shape[-1]))
