@@ -53,3 +53,32 @@ def test_pretrain_curve_reads_a_history_and_finds_the_time_to_quality(tmp_path):
     assert result["minutes_to_bars_1_3"] == 6.0 and result["minutes_to_all_bars"] is None
     assert [r["iteration"] for r in result["heldout"]] == [20, 30] and len(result["elbo"]) == 2
     assert out.with_suffix(".png").exists()
+
+
+@pytest.mark.parametrize("script", ["tracking.py", "mot.py", "spawn.py", "ablation.py"])
+def test_belief_benchmarks_quick(script, tmp_path):
+    """Each belief benchmark runs on a tiny model and writes finite figures for its rows."""
+    import math
+
+    from torchrl_swb.config import SWBConfig
+    from torchrl_swb.model import SWBWorldModel
+
+    ckpt = SWBWorldModel(SWBConfig.tiny()).save(tmp_path / "tiny.pt")
+    out = tmp_path / "result.json"
+    res = subprocess.run([sys.executable, str(ROOT / "benchmarks" / script), "--quick", "--swb", str(ckpt),
+                          "--out", str(out)], capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr[-4000:]
+    result = json.loads(out.read_text())
+    assert result["settings"]["quick"] is True and result["rows"]
+    first = next(iter(result["rows"].values()))
+    if script == "tracking.py":
+        ll = first["tracking"]["position_log_lik"]
+        assert math.isfinite(ll) and len(first["generation"]["position_log_lik_per_step"]) == 12
+    elif script == "mot.py":
+        assert result["rows"]["SWB K=1"]["normalised"]["num_switches"] in (1.0, None)
+    elif script == "spawn.py":
+        assert len(first["id_count_error_per_step"]) == 12 and math.isfinite(first["id_count_error"])
+    else:
+        assert math.isfinite(result["rows"]["SWB"]["tracking/position_log_lik"])
+    if script != "ablation.py":
+        assert out.with_suffix(".png").exists()

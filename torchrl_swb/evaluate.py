@@ -29,7 +29,12 @@ HELDOUT_SEED = 10_000  #: first seed of held-out episodes (training data never r
 
 
 def heldout_episodes(env_id: str, *, num_episodes: int, steps: int, seed: int = HELDOUT_SEED, **env_kwargs) -> TensorDict:
-    """Fresh episodes ``[E, T]`` (random actions) with pixels and ground truth, seeds ``seed + e``."""
+    """Fresh episodes ``[E, T]`` (random actions) with pixels and ground truth, seeds ``seed + e``.
+
+    Entries: ``pixels`` uint8 ``[E, T, S, S, 3]``, ``action`` ``[E, T]`` (a_{t-1}; 0 at t = 0),
+    ``gt_position`` ``[E, T, J, 2]``, ``gt_visible`` / ``gt_present`` ``[E, T, J]`` and, with the
+    env kwarg ``segments=True``, ``gt_segments`` uint8 ``[E, T, J, S, S, 3]``.
+    """
     env = gym.make(env_id, max_steps=steps + 1, **env_kwargs)
     rng = np.random.default_rng(seed)
     rows = []
@@ -44,37 +49,138 @@ def heldout_episodes(env_id: str, *, num_episodes: int, steps: int, seed: int = 
                 break
         if len(frames) < steps:
             continue  # an episode that ended early is skipped (none does in Branching Sprites)
+        gt_keys = ("gt_position", "gt_visible", "gt_present") + (("gt_segments",) if "gt_segments" in info else ())
         rows.append({"pixels": np.stack(frames), "action": np.array([0] + actions),
-                     **{k: np.stack([i[k] for i in infos]) for k in ("gt_position", "gt_visible", "gt_present")}})
+                     **{k: np.stack([i[k] for i in infos]) for k in gt_keys}})
     data = {k: torch.as_tensor(np.stack([r[k] for r in rows])) for k in rows[0]}
     return TensorDict(data, batch_size=data["pixels"].shape[:2])
 
 
+def render_file_segments(model, files: TensorDict) -> torch.Tensor:
+    """Each active file rendered alone on black: ``[*B, N, 3, S, S]`` floats in [0, 1].
+
+    Hidden files are rendered too (their imagined appearance at their believed position), as
+    the segment metric of the appendix asks; an inactive file's segment is black.
+
+    Args:
+        model: an :class:`~torchrl_swb.model.SWBWorldModel`.
+        files: the belief's ``files`` TensorDict, batch ``[*B, N]`` (e.g. ``[E, K, N]``).
+    """
+    N = files.batch_size[-1]
+    where = torch.cat((files[keys.POSITION], files[keys.SCALE], files[keys.DEPTH]), -1)  # [*B, N, 5]
+    alone = torch.eye(N, dtype=torch.bool, device=where.device) & (files[keys.ID] > 0).unsqueeze(-2)  # [*B, N, N]
+    expand = lambda t: t.unsqueeze(-3).expand(*t.shape[:-2], N, *t.shape[-2:])  # noqa: E731  [*B, N(img), N, D]
+    with torch.no_grad():
+        return model.renderer(expand(files[keys.WHAT]), expand(where), alone).clamp(0, 1)
+
+
 @torch.no_grad()
 def filter_episodes(model, pixels, actions=None, *, num_particles: int = 10, num_files: int | None = None,
-                    seed: int = 0) -> dict:
+                    seed: int = 0, generate_from: int | None = None, segments: bool = False) -> dict:
     """Filter ``pixels [E, T, ...]`` with K particles (eval mode, plain resampling).
 
-    Returns numpy-able tensors: ``log_weights [E, T, K]``, ``ids``/``visible [E, T, K, N]``,
-    ``position [E, T, K, N, 2]``, ``ancestors [E, T, K]``, ``elbo_terms [E, T]``.
+    Keyword Args:
+        generate_from: ``t0``: observe only x_{0:t0-1}, then roll the belief forward with
+            :meth:`~torchrl_swb.model.SWBWorldModel.generate` for the remaining ``T - t0``
+            steps (the paper's generation setting: every particle draws one roll-out, weights
+            and particles are then fixed). ``None`` filters every step.
+        segments: also return ``file_segments`` uint8 ``[E, T, K, N, S, S, 3]``
+            (:func:`render_file_segments`); memory grows as E T K N S^2.
+
+    Returns:
+        numpy-able tensors: ``log_weights [E, T, K]``, ``ids``/``visible [E, T, K, N]``,
+        ``position [E, T, K, N, 2]``, ``ancestors [E, T, K]``, ``elbo_terms [E, T]`` (0 on
+        generated steps).
+
+    Raises:
+        ValueError: if ``generate_from`` is not in ``[1, T]``.
     """
+    E, T = pixels.shape[:2]
+    if generate_from is not None and not 1 <= generate_from <= T:
+        raise ValueError(f"generate_from must be in [1, T = {T}] (steps observed first), got {generate_from!r}")
+    t_obs = T if generate_from is None else generate_from
     was_training = model.training
     model.eval()
     g = torch.Generator().manual_seed(seed)
-    E, T = pixels.shape[:2]
     belief = model.init_belief([E], num_particles, num_files)
     out = {k: [] for k in ("log_weights", "ids", "visible", "position", "ancestors", "elbo_terms")}
-    for t in range(T):
+    if segments:
+        out["file_segments"] = []
+    identity = torch.arange(num_particles).expand(E, num_particles)
+
+    def record(b, ancestors, elbo_term):
+        out["log_weights"].append(b[keys.LOG_WEIGHTS])
+        out["ids"].append(b[keys.FILES, keys.ID])
+        out["visible"].append(b[keys.FILES, keys.VISIBLE])
+        out["position"].append(b[keys.FILES, keys.POSITION])
+        out["ancestors"].append(ancestors)
+        out["elbo_terms"].append(elbo_term)
+        if segments:
+            seg = render_file_segments(model, b[keys.FILES])  # [E, K, N, 3, S, S]
+            out["file_segments"].append((seg * 255).round().to(torch.uint8).permute(0, 1, 2, 4, 5, 3))
+
+    for t in range(t_obs):
         a = None if actions is None or model.config.num_actions == 0 else actions[:, t]
         belief, step = model.filter_step(belief, pixels[:, t], a, generator=g)
-        out["log_weights"].append(belief[keys.LOG_WEIGHTS])
-        out["ids"].append(belief[keys.FILES, keys.ID])
-        out["visible"].append(belief[keys.FILES, keys.VISIBLE])
-        out["position"].append(belief[keys.FILES, keys.POSITION])
-        out["ancestors"].append(step.ancestors if t else torch.arange(num_particles).expand(E, num_particles))
-        out["elbo_terms"].append(step.elbo_term)
+        record(belief, step.ancestors if t else identity, step.elbo_term)
+    if t_obs < T:
+        future = None if actions is None or model.config.num_actions == 0 else actions[:, t_obs:]
+        rolled, _ = model.generate(belief, T - t_obs, future, generator=g)  # [E, T - t0, K]
+        for t in range(T - t_obs):
+            b = rolled[:, t]
+            record(b, identity, torch.zeros(E))
     model.train(was_training)
     return {k: torch.stack(v, 1) for k, v in out.items()}
+
+
+def belief_metrics(model, episodes: TensorDict, *, num_particles: int = 10, num_files: int | None = None,
+                   seed: int = 0, generate_from: int | None = None, segments: bool | None = None,
+                   chunk: int = 10, **metric_kwargs) -> dict:
+    """The paper's belief metrics (:func:`torchrl_swb.metrics.episode_metrics`) over ``episodes``.
+
+    Filters (or filters then generates, see :func:`filter_episodes`) ``chunk`` episodes at a
+    time and aggregates per-episode figures with :func:`torchrl_swb.metrics.aggregate`
+    (means, standard errors, per-step curves).
+
+    Args:
+        model: the world model.
+        episodes: from :func:`heldout_episodes`.
+
+    Keyword Args:
+        num_particles, num_files, seed, generate_from: as :func:`filter_episodes`.
+        segments: score segments too; default: when ``episodes`` hold ``gt_segments``.
+        chunk: episodes filtered together (bounds the memory of the segments).
+        **metric_kwargs: passed to :func:`~torchrl_swb.metrics.episode_metrics` (bandwidths, ...).
+
+    Example:
+        >>> from torchrl_swb import SWBConfig, SWBWorldModel
+        >>> eps = heldout_episodes("swb/BranchingSprites-NoSpawn2-v0", num_episodes=2, steps=5,
+        ...                        image_size=32, segments=True)
+        >>> m = belief_metrics(SWBWorldModel(SWBConfig.tiny()), eps, num_particles=2, generate_from=3)
+        >>> m["position_log_lik_per_step"].shape, "segment_log_lik" in m, m["num_episodes"]
+        ((5,), True, 2)
+    """
+    from .metrics import aggregate as aggregate_metrics
+    from .metrics import episode_metrics
+
+    if segments is None:
+        segments = "gt_segments" in episodes.keys()
+    per_episode = []
+    E = episodes.shape[0]
+    for start in range(0, E, chunk):
+        part = episodes[start:start + chunk]
+        traj = filter_episodes(model, part["pixels"], part.get("action", None), num_particles=num_particles,
+                               num_files=num_files, seed=seed + start, generate_from=generate_from,
+                               segments=segments)
+        for e in range(part.shape[0]):
+            belief = {k: traj[k][e].numpy() for k in ("log_weights", "ids", "visible", "position", "ancestors")}
+            gt = {k: part[k][e].numpy() for k in ("gt_position", "gt_visible", "gt_present")}
+            seg = {}
+            if segments:
+                seg = dict(file_segments=traj["file_segments"][e].float().div(255),
+                           gt_segments=part["gt_segments"][e].float().div(255))
+            per_episode.append(episode_metrics(belief, gt, **seg, **metric_kwargs))
+    return aggregate_metrics(per_episode)
 
 
 def tracking_figures(model, episodes: TensorDict, *, num_particles: int = 10, num_files: int | None = None,

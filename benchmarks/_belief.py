@@ -1,0 +1,77 @@
+"""Shared by the belief benchmarks (tracking, mot, spawn, ablation): models, episodes, rows, plots.
+
+A *row* is one model evaluated one way: a label, the world model, K (and N) at test. SWB-family
+checkpoints (SWB, GSWM-like, ablations) are :class:`~torchrl_swb.model.SWBWorldModel` files; an
+AESMC row needs :mod:`torchrl_swb.baselines.aesmc` and its position probe.
+"""
+from __future__ import annotations
+
+import json
+import platform
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from torchrl_swb.evaluate import HELDOUT_SEED, belief_metrics, heldout_episodes
+from torchrl_swb.model import SWBWorldModel
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "benchmarks" / "results"
+CHECKPOINTS = ROOT / "checkpoints"
+
+
+def load_swb(path: str | None, name: str = "branching_sprites") -> SWBWorldModel | None:
+    """A checkpoint file, or the shipped ``name`` when ``path`` is None; None if neither exists."""
+    if path:
+        return SWBWorldModel.load(path)
+    if (CHECKPOINTS / f"{name}.pt").exists():
+        return SWBWorldModel.from_pretrained(name)
+    return None
+
+
+def episodes_for(env_id: str, num_episodes: int, steps: int, image_size: int, segments: bool = True):
+    return heldout_episodes(env_id, num_episodes=num_episodes, steps=steps, image_size=image_size,
+                            segments=segments)
+
+
+def evaluate_row(model, episodes, *, num_particles: int, num_files: int | None = None,
+                 generate_from: int | None = None, seed: int = 0) -> dict:
+    """Belief metrics of one row; adds the wall time it took."""
+    t0 = time.time()
+    if getattr(model, "is_aesmc", False):
+        out = model.belief_metrics(episodes, num_particles=num_particles, generate_from=generate_from, seed=seed)
+    else:
+        out = belief_metrics(model, episodes, num_particles=num_particles, num_files=num_files,
+                             generate_from=generate_from, seed=seed)
+    out["seconds"] = round(time.time() - t0, 1)
+    return out
+
+
+def settings(args, **extra) -> dict:
+    return {"quick": bool(args.quick), "episodes": args.episodes, "steps": args.steps,
+            "heldout_seeds": [HELDOUT_SEED, HELDOUT_SEED + args.episodes - 1],
+            "torch_threads": torch.get_num_threads(), "machine": platform.processor() or platform.machine(),
+            **extra}
+
+
+def to_json(obj):
+    if isinstance(obj, np.ndarray):
+        return [None if np.isnan(v) else float(v) for v in obj.ravel()] if obj.ndim == 1 else obj.tolist()
+    if isinstance(obj, (np.floating, float)):
+        return None if np.isnan(obj) else float(obj)
+    if isinstance(obj, np.integer):
+        return int(obj)
+    raise TypeError(type(obj))
+
+
+def write(result: dict, out: str | Path) -> Path:
+    """Write the json atomically (a temporary file renamed over the target)."""
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_suffix(out.suffix + ".tmp")
+    tmp.write_text(json.dumps(result, indent=2, default=to_json))
+    tmp.replace(out)
+    print(f"wrote {out}")
+    return out
