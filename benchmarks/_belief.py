@@ -31,6 +31,29 @@ def load_swb(path: str | None, name: str = "branching_sprites") -> SWBWorldModel
     return None
 
 
+class AESMCRow:
+    """An AESMC model with its position probe, evaluated through the probe's read-out."""
+
+    def __init__(self, path: str | Path):
+        from torchrl_swb.baselines.aesmc import AESMCWorldModel, load_probe
+
+        self.model = AESMCWorldModel.load(path)
+        self.probe = load_probe(probe_path(path))
+        self.config = self.model.config
+
+
+def probe_path(path: str | Path) -> Path:
+    """Where the probe of an AESMC checkpoint lives: ``NAME_probe.pt`` beside ``NAME.pt``."""
+    path = Path(path)
+    return path.with_name(path.stem + "_probe.pt")
+
+
+def load_aesmc(path: str | None, name: str = "aesmc_sprites") -> AESMCRow | None:
+    """An AESMC checkpoint and its probe, or the shipped ``name``; None if absent."""
+    path = Path(path) if path else CHECKPOINTS / f"{name}.pt"
+    return AESMCRow(path) if path.exists() else None
+
+
 def episodes_for(env_id: str, num_episodes: int, steps: int, image_size: int, segments: bool = True):
     return heldout_episodes(env_id, num_episodes=num_episodes, steps=steps, image_size=image_size,
                             segments=segments)
@@ -40,8 +63,9 @@ def evaluate_row(model, episodes, *, num_particles: int, num_files: int | None =
                  generate_from: int | None = None, seed: int = 0) -> dict:
     """Belief metrics of one row; adds the wall time it took."""
     t0 = time.time()
-    if getattr(model, "is_aesmc", False):
-        out = model.belief_metrics(episodes, num_particles=num_particles, generate_from=generate_from, seed=seed)
+    if isinstance(model, AESMCRow):
+        out = belief_metrics(model.model, episodes, num_particles=num_particles, generate_from=generate_from,
+                             seed=seed, files_of=model.probe.as_files)
     else:
         out = belief_metrics(model, episodes, num_particles=num_particles, num_files=num_files,
                              generate_from=generate_from, seed=seed)

@@ -24,7 +24,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _belief import RESULTS, episodes_for, evaluate_row, load_swb, settings, write  # noqa: E402
+from _belief import RESULTS, episodes_for, evaluate_row, load_aesmc, load_swb, settings, write  # noqa: E402
 
 ENV = "swb/BranchingSprites-NoSpawn2-v0"
 
@@ -39,10 +39,9 @@ def load_rows(args) -> list[tuple[str, object, int]]:
         if gswm.config.object_permanence:
             raise ValueError(f"--gswm must be a model with object_permanence=False, got {args.gswm}")
         rows.append(("GSWM-like", gswm, 1))
-    if args.aesmc or (RESULTS.parent.parent / "checkpoints" / "aesmc_sprites.pt").exists():
-        from torchrl_swb.baselines.aesmc import load_for_evaluation
-
-        rows.append(("AESMC K=10", load_for_evaluation(args.aesmc or "aesmc_sprites"), 10))
+    aesmc = load_aesmc(args.aesmc)
+    if aesmc is not None:
+        rows.append(("AESMC K=10", aesmc, 10))
     if not rows:
         raise SystemExit("no model found: pass --swb PATH (or ship checkpoints/branching_sprites.pt)")
     return rows
@@ -86,7 +85,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--swb", default=None, help="SWB checkpoint (default: the shipped branching_sprites)")
     parser.add_argument("--gswm", default=None, help="GSWM-like checkpoint (default: checkpoints/gswm_like_sprites.pt if present)")
-    parser.add_argument("--aesmc", default=None, help="AESMC checkpoint with its probe (default: checkpoints/aesmc_sprites.pt if present)")
+    parser.add_argument("--aesmc", default=None, help="AESMC checkpoint, its probe in NAME_probe.pt beside it "
+                        "(default: checkpoints/aesmc_sprites.pt if present)")
     parser.add_argument("--ks", type=int, nargs="+", default=[10, 3, 1])
     parser.add_argument("--episodes", type=int, default=50)
     parser.add_argument("--steps", type=int, default=50)

@@ -3,6 +3,12 @@
     python examples/pretrain.py                                   # the embedded default
     python examples/pretrain.py resume=true                       # continue a killed run
     python examples/pretrain.py train.iterations=20 data.num_episodes=4 out=/tmp/p   # smoke run
+    python examples/pretrain.py model.kind=aesmc out=outputs/aesmc   # the AESMC baseline, same data
+
+``model.kind=aesmc`` trains :class:`~torchrl_swb.baselines.aesmc.AESMCWorldModel` with a capacity
+matched to the preset's SWB (``AESMCConfig.matched_to``; SWB's overrides set only the SWB sizes
+it is matched to), the same ELBO loop without the SPACE curriculum, then fits its position probe
+on ``probe.episodes`` training episodes (frozen model) and writes OUT/model_probe.pt.
 
 Writes OUT/model.pt (the world model, `SWBWorldModel.load`), OUT/train_state.pt (resumable),
 OUT/history.json (the training curve), OUT/eval.json (held-out tracking figures) and the
@@ -66,6 +72,29 @@ def heldout_progress(model, cfg: DictConfig, out: Path, logger, space_iterations
     return on_log
 
 
+def fit_aesmc_probe(model, dataset, cfg: DictConfig, out: Path) -> None:
+    """Fit AESMC's position probe on training episodes (frozen model), save it, and print the
+    held-out position log-likelihood (K = 10) through it."""
+    from torchrl_swb.baselines.aesmc import fit_probe, save_probe
+    from torchrl_swb.evaluate import belief_metrics
+
+    E = min(cfg.probe.episodes, dataset.shape[0])
+    part = dataset[:E]
+    t0 = time.time()
+    fit = fit_probe(model, part["pixels"], part["gt_position"], part["gt_visible"], gt_present=part["gt_present"],
+                    iterations=cfg.probe.iterations, lr=cfg.probe.lr, num_particles=10,
+                    batch_size=cfg.probe.batch_size, generator=torch.Generator().manual_seed(0))
+    path = save_probe(fit.probe, out / "model_probe.pt")
+    print(f"probe fitted on {E} episodes in {time.time() - t0:.0f} s (final loss {float(fit.loss[-1]):.4f}); wrote {path}")
+    if cfg.eval.episodes > 0:
+        episodes = heldout_episodes(cfg.data.env_id, num_episodes=cfg.eval.episodes, steps=cfg.eval.steps,
+                                    image_size=model.config.image_size)
+        m = belief_metrics(model, episodes, num_particles=10, files_of=fit.probe.as_files)
+        figures = {k: m[k] for k in ("position_log_lik", "position_log_lik_visible", "position_log_lik_invisible")}
+        (out / "eval.json").write_text(json.dumps(figures, indent=2, default=float))
+        print("held-out: " + ", ".join(f"{k} {v:.3f}" for k, v in figures.items()))
+
+
 @hydra.main(config_path=".", config_name="pretrain", version_base="1.3")
 def main(cfg: DictConfig) -> None:
     torch.set_num_threads(cfg.threads)
@@ -73,7 +102,15 @@ def main(cfg: DictConfig) -> None:
     out.mkdir(parents=True, exist_ok=True)
     # --- model --------------------------------------------------------------------------------
     config = getattr(SWBConfig, cfg.model.preset)(**OmegaConf.to_container(cfg.model.overrides))
-    model = SWBWorldModel(config)
+    kind = cfg.model.get("kind", "swb")
+    if kind == "swb":
+        model = SWBWorldModel(config)
+    elif kind == "aesmc":
+        from torchrl_swb.baselines.aesmc import AESMCConfig, AESMCWorldModel
+
+        model = AESMCWorldModel(AESMCConfig.matched_to(config))
+    else:
+        raise ValueError(f"model.kind must be 'swb' or 'aesmc', got {kind!r}")
     # --- data ---------------------------------------------------------------------------------
     path = Path(cfg.data.path)
     if not path.exists():
@@ -86,15 +123,21 @@ def main(cfg: DictConfig) -> None:
                          f"{config.image_size}: record a dataset at that size or choose another preset")
     # --- train --------------------------------------------------------------------------------
     tcfg = TrainConfig(**OmegaConf.to_container(cfg.train))
+    if kind == "aesmc" and tcfg.space_iterations:
+        print(f"model.kind=aesmc: no SPACE curriculum (train.space_iterations {tcfg.space_iterations} -> 0)")
+        tcfg = TrainConfig(**{**OmegaConf.to_container(cfg.train), "space_iterations": 0})
     logger = make_logger(cfg.logger, out)
     t0 = time.time()
-    on_log = heldout_progress(model, cfg, out, logger, tcfg.space_iterations)
+    on_log = heldout_progress(model, cfg, out, logger, tcfg.space_iterations) if kind == "swb" else None
     history = train(model, dataset, tcfg, state_path=out / "train_state.pt", resume=cfg.resume,
                     logger=logger, progress=cfg.progress, on_log=on_log)
     model.save(out / "model.pt")
     (out / "history.json").write_text(json.dumps(history))
     print(f"trained {history[-1]['iteration'] if history else 0} iterations in {time.time() - t0:.0f} s; "
           f"wrote {out / 'model.pt'}")
+    if kind == "aesmc":
+        fit_aesmc_probe(model, dataset, cfg, out)
+        return
     # --- held-out tracking figures --------------------------------------------------------------
     if cfg.eval.episodes > 0:
         episodes = heldout_episodes(cfg.data.env_id, num_episodes=cfg.eval.episodes, steps=cfg.eval.steps,

@@ -7,6 +7,7 @@ data:
   num_envs: 2
   seed: 1000                     # held-out evaluation uses reset seeds 10000+ (never these)
 model:
+  kind: swb                      # swb | aesmc (the unstructured baseline, capacity matched to the preset)
   preset: sprites                # sprites | maze | foodchase | tiny
   overrides:                     # any SWBConfig field; a new one on the command line: +model.overrides.num_files=4
     # departures from the paper that measured better here (README "Pretraining"; docs/ARCHITECTURE.md)
@@ -29,6 +30,11 @@ train:
   log_every: 10
   checkpoint_every_s: 300
   max_minutes: 55                # wall-clock cap (checkpointed); null = none
+probe:                           # model.kind=aesmc only: the supervised position read-out
+  episodes: 200
+  iterations: 2000
+  lr: 0.001
+  batch_size: 256
 eval:
   episodes: 20                   # held-out tracking figures at the end (K = 10)
   steps: 50

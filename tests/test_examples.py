@@ -4,7 +4,9 @@ import subprocess
 import sys
 from pathlib import Path
 
+from torchrl_swb.config import SWBConfig
 from torchrl_swb.data import load_dataset
+from torchrl_swb.model import SWBWorldModel
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -32,6 +34,33 @@ def test_record_example(tmp_path):
     assert "(3, 6) [episodes, T]" in out
     assert load_dataset(tmp_path / "ds")["gt_position"].shape == (3, 6, 3, 2)
     assert (tmp_path / "ep.png").exists() and (tmp_path / "ep.gif").exists()
+
+
+def test_pretrain_example_trains_the_aesmc_baseline_and_its_probe(tmp_path):
+    """model.kind=aesmc: no curriculum, a matched AESMC model, a probe beside it; the tracking
+    benchmark then scores it through the probe."""
+    from torchrl_swb.baselines.aesmc import AESMCWorldModel, load_probe
+
+    out = run(
+        "pretrain.py", "model.kind=aesmc", "model.preset=tiny", f"data.path={tmp_path}/ds", "data.num_episodes=2",
+        "data.max_steps=8", "data.num_envs=1", "train.iterations=3", "train.batch_size=2", "train.seq_len=3",
+        "train.num_particles=2", "train.log_every=1", "probe.episodes=2", "probe.iterations=5", "probe.batch_size=8",
+        "eval.episodes=1", "eval.steps=4", f"out={tmp_path}/run", "progress=false", "logger=none",
+        f"hydra.run.dir={tmp_path}/hydra", cwd=tmp_path,
+    )
+    assert "no SPACE curriculum" in out and "trained 3 iterations" in out and "held-out: position_log_lik" in out
+    model = AESMCWorldModel.load(tmp_path / "run" / "model.pt")
+    probe = load_probe(tmp_path / "run" / "model_probe.pt")
+    assert probe.num_objects == 2 and probe.latent_dim == model.config.latent_dim
+    history = json.loads((tmp_path / "run" / "history.json").read_text())
+    assert [row["phase"] for row in history] == ["elbo"] * 3
+    res = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "tracking.py"), "--quick", "--swb",
+                          str(SWBWorldModel(SWBConfig.tiny()).save(tmp_path / "swb.pt")), "--aesmc",
+                          str(tmp_path / "run" / "model.pt"), "--out", str(tmp_path / "tr.json")],
+                         capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr[-4000:]
+    rows = json.loads((tmp_path / "tr.json").read_text())["rows"]
+    assert "AESMC K=10" in rows and "segment_log_lik" not in rows["AESMC K=10"]["tracking"]
 
 
 def test_pretrain_example_smoke(tmp_path):

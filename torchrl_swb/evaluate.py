@@ -76,8 +76,12 @@ def render_file_segments(model, files: TensorDict) -> torch.Tensor:
 
 @torch.no_grad()
 def filter_episodes(model, pixels, actions=None, *, num_particles: int = 10, num_files: int | None = None,
-                    seed: int = 0, generate_from: int | None = None, segments: bool = False) -> dict:
+                    seed: int = 0, generate_from: int | None = None, segments: bool = False,
+                    files_of=None) -> dict:
     """Filter ``pixels [E, T, ...]`` with K particles (eval mode, plain resampling).
+
+    ``model`` is any world model with SWB's ``init_belief`` / ``filter_step`` / ``generate``
+    (also :class:`~torchrl_swb.baselines.aesmc.AESMCWorldModel`).
 
     Keyword Args:
         generate_from: ``t0``: observe only x_{0:t0-1}, then roll the belief forward with
@@ -86,6 +90,9 @@ def filter_episodes(model, pixels, actions=None, *, num_particles: int = 10, num
             and particles are then fixed). ``None`` filters every step.
         segments: also return ``file_segments`` uint8 ``[E, T, K, N, S, S, 3]``
             (:func:`render_file_segments`); memory grows as E T K N S^2.
+        files_of: maps a belief to its object files ``[E, K, N]`` (``id``, ``visible``,
+            ``position``); default ``belief["files"]``. An unstructured belief passes its
+            read-out, e.g. AESMC's ``PositionProbe.as_files``.
 
     Returns:
         numpy-able tensors: ``log_weights [E, T, K]``, ``ids``/``visible [E, T, K, N]``,
@@ -96,6 +103,9 @@ def filter_episodes(model, pixels, actions=None, *, num_particles: int = 10, num
         ValueError: if ``generate_from`` is not in ``[1, T]``.
     """
     E, T = pixels.shape[:2]
+    if segments and files_of is not None:
+        raise ValueError("segments need SWB files (render_file_segments); files_of gives positions only")
+    files_of = files_of or (lambda b: b[keys.FILES])
     if generate_from is not None and not 1 <= generate_from <= T:
         raise ValueError(f"generate_from must be in [1, T = {T}] (steps observed first), got {generate_from!r}")
     t_obs = T if generate_from is None else generate_from
@@ -109,14 +119,15 @@ def filter_episodes(model, pixels, actions=None, *, num_particles: int = 10, num
     identity = torch.arange(num_particles).expand(E, num_particles)
 
     def record(b, ancestors, elbo_term):
+        files = files_of(b)
         out["log_weights"].append(b[keys.LOG_WEIGHTS])
-        out["ids"].append(b[keys.FILES, keys.ID])
-        out["visible"].append(b[keys.FILES, keys.VISIBLE])
-        out["position"].append(b[keys.FILES, keys.POSITION])
+        out["ids"].append(files[keys.ID])
+        out["visible"].append(files[keys.VISIBLE])
+        out["position"].append(files[keys.POSITION])
         out["ancestors"].append(ancestors)
         out["elbo_terms"].append(elbo_term)
         if segments:
-            seg = render_file_segments(model, b[keys.FILES])  # [E, K, N, 3, S, S]
+            seg = render_file_segments(model, files)  # [E, K, N, 3, S, S]
             out["file_segments"].append((seg * 255).round().to(torch.uint8).permute(0, 1, 2, 4, 5, 3))
 
     for t in range(t_obs):
@@ -135,7 +146,7 @@ def filter_episodes(model, pixels, actions=None, *, num_particles: int = 10, num
 
 def belief_metrics(model, episodes: TensorDict, *, num_particles: int = 10, num_files: int | None = None,
                    seed: int = 0, generate_from: int | None = None, segments: bool | None = None,
-                   chunk: int = 10, **metric_kwargs) -> dict:
+                   chunk: int = 10, files_of=None, **metric_kwargs) -> dict:
     """The paper's belief metrics (:func:`torchrl_swb.metrics.episode_metrics`) over ``episodes``.
 
     Filters (or filters then generates, see :func:`filter_episodes`) ``chunk`` episodes at a
@@ -148,7 +159,9 @@ def belief_metrics(model, episodes: TensorDict, *, num_particles: int = 10, num_
 
     Keyword Args:
         num_particles, num_files, seed, generate_from: as :func:`filter_episodes`.
-        segments: score segments too; default: when ``episodes`` hold ``gt_segments``.
+        segments: score segments too; default: when ``episodes`` hold ``gt_segments`` and the
+            model has files of its own (``files_of`` is None).
+        files_of: as :func:`filter_episodes` (the read-out of an unstructured belief).
         chunk: episodes filtered together (bounds the memory of the segments).
         **metric_kwargs: passed to :func:`~torchrl_swb.metrics.episode_metrics` (bandwidths, ...).
 
@@ -164,14 +177,14 @@ def belief_metrics(model, episodes: TensorDict, *, num_particles: int = 10, num_
     from .metrics import episode_metrics
 
     if segments is None:
-        segments = "gt_segments" in episodes.keys()
+        segments = "gt_segments" in episodes.keys() and files_of is None
     per_episode = []
     E = episodes.shape[0]
     for start in range(0, E, chunk):
         part = episodes[start:start + chunk]
         traj = filter_episodes(model, part["pixels"], part.get("action", None), num_particles=num_particles,
                                num_files=num_files, seed=seed + start, generate_from=generate_from,
-                               segments=segments)
+                               segments=segments, files_of=files_of)
         for e in range(part.shape[0]):
             belief = {k: traj[k][e].numpy() for k in ("log_weights", "ids", "visible", "position", "ancestors")}
             gt = {k: part[k][e].numpy() for k in ("gt_position", "gt_visible", "gt_present")}

@@ -34,6 +34,7 @@ Choices the paper leaves open:
 """
 from __future__ import annotations
 
+import logging
 from collections.abc import Mapping, Sequence
 
 import motmetrics as mm
@@ -382,8 +383,13 @@ def mot_counts_per_particle(
     """
     ep = _episode(belief, gt, max_distance)
     accs = _accumulators(ep)
-    summary = mm.metrics.create().compute_many(accs, metrics=list(metrics),
-                                               names=[str(k) for k in range(len(accs))])
+    previous = logging.root.manager.disable
+    logging.disable(max(previous, logging.INFO))  # py-motmetrics logs timings on the root logger at INFO
+    try:
+        summary = mm.metrics.create().compute_many(accs, metrics=list(metrics),
+                                                   names=[str(k) for k in range(len(accs))])
+    finally:
+        logging.disable(previous)
     return {name: summary[name].to_numpy(dtype=np.float64) for name in metrics}
 
 

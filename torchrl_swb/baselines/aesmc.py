@@ -73,6 +73,8 @@ __all__ = [
     "AESMCStepOutput",
     "AESMCWorldModel",
     "PositionProbe",
+    "save_probe",
+    "load_probe",
     "ProbeOutput",
     "ProbeLoss",
     "ProbeFit",
@@ -872,3 +874,47 @@ def fit_probe(model: AESMCWorldModel, pixels, gt_position: torch.Tensor, gt_visi
         opt.step()
         history[it] = torch.stack([v.detach() for v in terms]).cpu()
     return ProbeFit(probe, history[:, 0], history[:, 1], history[:, 2])
+
+
+PROBE_FORMAT = "torchrl_swb.PositionProbe"
+
+
+def save_probe(probe: PositionProbe, path) -> Path:
+    """Write a fitted :class:`PositionProbe` (sizes, input statistics, weights) atomically.
+
+    Example:
+        >>> import tempfile
+        >>> probe = PositionProbe(4, 3, 2, width=8)
+        >>> path = save_probe(probe, Path(tempfile.mkdtemp()) / "probe.pt")
+        >>> again = load_probe(path)
+        >>> all(torch.equal(a, b) for a, b in zip(probe.state_dict().values(), again.state_dict().values()))
+        True
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    sizes = {"latent_dim": probe.latent_dim, "hidden_dim": probe.hidden_dim, "num_objects": probe.num_objects,
+             "width": probe.mlp[0].out_features}
+    torch.save({"format": PROBE_FORMAT, "sizes": sizes, "state_dict": probe.state_dict()}, tmp)
+    os.replace(tmp, path)
+    return path
+
+
+def load_probe(path, *, map_location="cpu") -> PositionProbe:
+    """Load a probe written by :func:`save_probe` (weights only).
+
+    Raises:
+        FileNotFoundError: if ``path`` does not exist.
+        ValueError: if the file is not a probe written by :func:`save_probe`.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"no probe at {path} (fit one with fit_probe and save_probe)")
+    blob = torch.load(path, map_location=map_location, weights_only=True)
+    if not isinstance(blob, dict) or blob.get("format") != PROBE_FORMAT:
+        raise ValueError(f"{path} is not a PositionProbe file written by save_probe")
+    sizes = dict(blob["sizes"])
+    width = sizes.pop("width")
+    probe = PositionProbe(sizes["latent_dim"], sizes["hidden_dim"], sizes["num_objects"], width=width)
+    probe.load_state_dict(blob["state_dict"])
+    return probe
