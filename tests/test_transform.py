@@ -184,3 +184,28 @@ def test_encoder_as_first_module_of_a_flat_agent(model):
     assert out["logits"].shape == (1, 9)
     out["logits"].sum().backward()
     assert enc.file_mlp[0].weight.grad is not None
+
+
+def test_aesmc_belief_through_the_transform_equals_filter_steps():
+    """The unstructured baseline's belief is carried like SWB's: specs pass and the rolled-out
+    beliefs are the model's own filter_step with the transform's seed."""
+    from torchrl_swb.baselines.aesmc import AESMCConfig, AESMCWorldModel
+
+    torch.manual_seed(0)
+    aesmc = AESMCWorldModel(AESMCConfig.tiny())
+    env = TransformedEnv(env_factory()(), SWBTransform(aesmc, num_particles=K, seed=3))
+    check_env_specs(env)
+    env.set_seed(0)
+    td = env.rollout(4, break_when_any_done=False)
+    assert td["belief", "latent"].shape == (4, K, aesmc.config.latent_dim)
+    g = torch.Generator().manual_seed(3)
+    env2 = TransformedEnv(env_factory()(), SWBTransform(aesmc, num_particles=K, seed=3))
+    env2.set_seed(0)
+    td2 = env2.rollout(4, break_when_any_done=False)  # a fresh transform: check_env_specs drew from env's
+    belief = aesmc.init_belief([], K)
+    with torch.no_grad():
+        for t in range(4):
+            belief, _ = aesmc.filter_step(belief, td2["pixels"][t], alpha=1.0, generator=g)
+            torch.testing.assert_close(belief["latent"], td2["belief", "latent"][t])
+    with pytest.raises(ValueError, match="num_files"):
+        SWBTransform(aesmc, num_files=4)

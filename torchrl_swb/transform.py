@@ -49,7 +49,9 @@ class SWBTransform(Transform):
     """Maintain a Structured World Belief per env (paper §5: the belief is the agent's state).
 
     Args:
-        model: a pretrained :class:`~torchrl_swb.model.SWBWorldModel`.
+        model: a pretrained :class:`~torchrl_swb.model.SWBWorldModel`, or the unstructured
+            baseline :class:`~torchrl_swb.baselines.aesmc.AESMCWorldModel` (its belief holds
+            ``log_weights``, ``latent`` and ``hidden`` instead of ``files``).
 
     Keyword Args:
         num_particles: K at test time (default 10).
@@ -62,7 +64,7 @@ class SWBTransform(Transform):
         frozen: put the model in eval mode without gradients (default True).
 
     Raises:
-        TypeError: if ``model`` is not an SWBWorldModel.
+        TypeError: if ``model`` is neither an SWBWorldModel nor an AESMCWorldModel.
         ValueError: for more than one in_key, a missing pixel key, or pixels whose shape or dtype
             the model cannot read (raised when the transform is attached to an env).
     """
@@ -70,8 +72,12 @@ class SWBTransform(Transform):
     def __init__(self, model: SWBWorldModel, *, num_particles: int = 10, num_files: int | None = None,
                  in_keys: Sequence = ("pixels",), out_key=keys.BELIEF, action_key="action", alpha: float = 1.0,
                  seed: int | None = None, frozen: bool = True):
-        if not isinstance(model, SWBWorldModel):
-            raise TypeError(f"model must be an SWBWorldModel, got {type(model).__name__}")
+        from .baselines.aesmc import AESMCWorldModel
+
+        if not isinstance(model, (SWBWorldModel, AESMCWorldModel)):
+            raise TypeError(f"model must be an SWBWorldModel (or an AESMCWorldModel), got {type(model).__name__}")
+        if isinstance(model, AESMCWorldModel) and num_files is not None:
+            raise ValueError(f"num_files applies to SWB's object files; an AESMC belief has none (got {num_files})")
         in_keys = list(in_keys)
         if len(in_keys) != 1:
             raise ValueError(f"in_keys must name one pixel key, got {in_keys}")
