@@ -82,3 +82,14 @@ def test_belief_benchmarks_quick(script, tmp_path):
         assert math.isfinite(result["rows"]["SWB"]["tracking/position_log_lik"])
     if script != "ablation.py":
         assert out.with_suffix(".png").exists()
+
+
+def test_collector_speed_quick(tmp_path):
+    out = tmp_path / "cs.json"
+    res = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "collector_speed.py"), "--quick", "--threads", "1",
+                          "--out", str(out)], capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr[-4000:]
+    result = json.loads(out.read_text())
+    assert set(result["frames_per_s"]) == {"pixels", "SWB", "AESMC"}
+    assert all(len(v["runs"]) == 2 and v["median"] > 0 for v in result["frames_per_s"].values())
+    assert result["ratio_to_pixels"]["pixels"] == 1.0
