@@ -195,11 +195,19 @@ def _atomic(path: Path, write) -> Path:
 
 
 def save_checkpoint(path, *, actor, critic, optimizer, frames: int, world_model_config: SWBConfig,
-                    settings: dict) -> Path:
-    """Write actor, critic and optimizer state atomically (a temporary file, then ``os.replace``)."""
+                    settings: dict, extra: dict | None = None) -> Path:
+    """Write actor, critic and optimizer state atomically (a temporary file, then ``os.replace``).
+
+    ``extra``: more entries for the same file (``examples/dvrl.py`` adds the trained world model's
+    ``state_dict``); they may not replace the standard ones.
+    """
     state = {"format": "torchrl_swb.rl_agent", "frames": frames, "actor": actor.state_dict(),
              "critic": critic.state_dict(), "optimizer": optimizer.state_dict(),
              "world_model_config": world_model_config.to_dict(), "settings": settings}
+    clash = sorted(set(extra or {}) & set(state))
+    if clash:
+        raise ValueError(f"save_checkpoint: extra entries {clash} would replace standard ones")
+    state.update(extra or {})
     return _atomic(Path(path), lambda tmp: torch.save(state, tmp))
 
 

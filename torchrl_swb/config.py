@@ -43,6 +43,7 @@ class SWBConfig:
     match_dim: int = 64  #: width of the file-slot matching MLPs
     prior_init_std: float = 1.0  #: std of the prior at initialisation (its means start at residual 0)
     prior_velocity_init_std: float = 0.1  #: ... except velocity: a broad one makes imagined files fly away
+    prior_velocity_max: float = 0.0  #: > 0: the prior's velocity mean is squashed into (-c, c) per axis, c tanh(v / c) (not in the paper)
     prior_velocity_max_std: float = 0.0  #: > 0: the prior's velocity std is softly capped here, s c / (s + c) (not in the paper)
     posterior_init_std: float = 0.1  #: std of the posterior at initialisation (its means start at residual 0)
     # --- background (appendix "Background") -----------------------------------------------------
@@ -81,6 +82,8 @@ class SWBConfig:
             raise ValueError(f"compositing must be 'depth' or 'sum', got {self.compositing!r}")
         if self.visibility_signal not in ("vimco", "flip"):
             raise ValueError(f"visibility_signal must be 'vimco' or 'flip', got {self.visibility_signal!r}")
+        if not self.prior_velocity_max >= 0:
+            raise ValueError(f"prior_velocity_max must be >= 0, got {self.prior_velocity_max!r}")
         if not self.prior_velocity_max_std >= 0:
             raise ValueError(f"prior_velocity_max_std must be >= 0, got {self.prior_velocity_max_std!r}")
         if not self.slot_nms_radius >= 0:

@@ -342,6 +342,8 @@ class SWBWorldModel(nn.Module):
             parts[0] = parts[0] + files[keys.DEPTH]
             parts[1] = parts[1] + _logit((files[keys.SCALE] - lo) / (hi - lo))
             parts[2] = parts[2] + files[keys.VELOCITY]
+            if c.prior_velocity_max > 0:  # a bounded mean: imagined files cannot accelerate without end
+                parts[2] = c.prior_velocity_max * torch.tanh(parts[2] / c.prior_velocity_max)
             parts[3] = parts[3] + files[keys.WHAT]
         else:
             parts[1] = parts[1] + _logit((box[..., 2:] - lo) / (hi - lo))

@@ -1,0 +1,54 @@
+# examples/dvrl.py: DVRL (A2C with an AESMC world model trained jointly, "task-aware") on the Branching
+# Sprites Game. Same env, batch sizes and A2C settings as a2c.yaml, so the two compare directly. Costlier
+# than a2c.py per frame: every update re-filters its batch with gradients and back-propagates through it.
+env:
+  id: swb/BranchingSpritesGame-v0
+  num_envs: 4
+  batched: parallel              # parallel (ParallelEnv, spawned workers) | serial (SerialEnv, in process)
+  max_steps: 100                 # episode length (the game truncates, never terminates)
+  image_size: null               # null: the world model's; any other value must equal it
+  observable: false              # true: hidden sprites drawn hollow (the fully observable game)
+  seed: 0
+model:                           # the AESMC world model, trained with the agent
+  preset: sprites                # sprites: AESMCConfig.matched_to(SWBConfig.sprites()) (64 px) | tiny: AESMCConfig.tiny() (32 px, smoke runs)
+  checkpoint: null               # start from this AESMC model.pt (pretrain.py model.kind=aesmc); wins over preset
+  overrides: {}                  # AESMCConfig fields for the preset, e.g. +model.overrides.num_actions=9
+  num_particles: 10              # K, in collection and in the update
+  alpha: 1.0                     # resampling alpha of the filter (1: plain resampling, as DVRL)
+agent:                           # actor and critic: AESMCBeliefEncoder -> MLP, one each
+  embedding_dim: 128
+  hidden_dim: 128
+  aggregation: mean              # mean | weighted: how the encoder pools the particles
+collector:
+  frames_per_batch: 80           # num_envs x 20 steps per update (the re-filtered, back-propagated window)
+  total_frames: 100_000
+optim:
+  lr: 0.0003                     # Adam, actor + critic
+  world_model_lr: null           # Adam, world model; null: lr
+  eps: 1.0e-5
+  max_grad_norm: 0.5             # clip of the actor's and critic's gradients (as a2c.yaml)
+  world_model_max_grad_norm: 10.0  # separate clip of the world model's gradients (as pretrain's grad_clip)
+loss:
+  gamma: 0.99
+  gae_lambda: 0.95
+  average_gae: true              # normalise advantages per batch
+  critic_coeff: 0.5
+  entropy_coeff: 0.01
+  loss_critic_type: l2
+  elbo_coeff: 1.0                # lambda of lambda * (-ELBO); 0: only the RL loss trains the world model
+  elbo_per_pixel: true           # lambda multiplies the ELBO per pixel value (ELBO / 3 S^2); false: per frame
+logger:
+  backend: csv                   # csv | tensorboard (needs `pip install tensorboard`) | none
+  out: outputs/dvrl/${now:%Y-%m-%d_%H-%M-%S}
+  exp_name: dvrl
+  test_interval: 10_000          # frames between evaluations (also one at 0 and one at the end)
+  num_test_episodes: 4           # greedy episodes per evaluation (a SerialEnv of that many)
+  checkpoint_interval: 20_000    # frames between checkpoints (also one at the end)
+  progress: true
+threads: 2                       # torch threads; use 1 when another job shares the 2 cores
+
+hydra:
+  run:
+    dir: ${logger.out}/hydra
+  job:
+    chdir: false
