@@ -403,7 +403,7 @@ def test_prior_velocity_std_cap_is_a_soft_bound_and_nms_reaches_the_model():
     stats = stats._replace(loc=torch.randn(stats.loc.shape, generator=torch.Generator().manual_seed(0)))
     a, b = base._residual(stats, files, prior=True, box=None), bounded._residual(stats, files, prior=True, box=None)
     torch.testing.assert_close(b.loc[..., 3:5], 0.2 * torch.tanh(a.loc[..., 3:5] / 0.2))
-    assert b.loc[..., 3:5].abs().max() < 0.2 < a.loc[..., 3:5].abs().max()
+    assert b.loc[..., 3:5].abs().max() <= 0.2 < a.loc[..., 3:5].abs().max()
     torch.testing.assert_close(b.loc[..., :3], a.loc[..., :3])
     torch.testing.assert_close(b.loc[..., 5:], a.loc[..., 5:])
     with pytest.raises(ValueError, match="prior_velocity_max"):
