@@ -93,3 +93,18 @@ def test_collector_speed_quick(tmp_path):
     assert set(result["frames_per_s"]) == {"pixels", "SWB", "AESMC"}
     assert all(len(v["runs"]) == 2 and v["median"] > 0 for v in result["frames_per_s"].values())
     assert result["ratio_to_pixels"]["pixels"] == 1.0
+
+
+def test_rl_benchmark_quick_runs_the_grid_and_resumes(tmp_path):
+    cmd = [sys.executable, str(ROOT / "benchmarks" / "rl.py"), "--quick", "--no-dvrl", "--runs", str(tmp_path / "runs"),
+           "--out", str(tmp_path / "rl.json")]
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr[-4000:] + res.stdout[-2000:]
+    result = json.loads((tmp_path / "rl.json").read_text())
+    assert [r["status"] for r in result["runs"]] == ["ran"] * 4
+    assert set(result["curves"]) == {"SWB K=3 (partially observable)", "SWB K=3 (fully observable)"}
+    assert all(c["seeds"] == 2 and c["frames"][-1] == 40 for c in result["curves"].values())
+    again = subprocess.run(cmd, capture_output=True, text=True, timeout=600)  # every summary exists: nothing reruns
+    assert again.returncode == 0
+    assert [r["status"] for r in json.loads((tmp_path / "rl.json").read_text())["runs"]] == ["done before"] * 4
+    assert (tmp_path / "rl.png").exists()

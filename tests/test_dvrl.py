@@ -119,11 +119,13 @@ def test_encoder_errors_and_gradients():
 
 
 # -------------------------------------------------------------------------------- refilter ---
-def test_refilter_replays_the_collector_beliefs_with_gradients():
+@pytest.mark.parametrize("num_actions", [0, 9])
+def test_refilter_replays_the_collector_beliefs_with_gradients(num_actions):
     """With unchanged weights and the transform's recorded draws, re-filtering a Collector batch
     reproduces every stored belief (root and next, across episode boundaries that fall at different
-    steps per env), and the re-filtered beliefs carry gradients (except the detached first one)."""
-    model = AESMCWorldModel(AESMCConfig.tiny())
+    steps per env; with an action-conditioned model too), and the re-filtered beliefs carry
+    gradients (except the detached first one)."""
+    model = AESMCWorldModel(AESMCConfig.tiny(num_actions=num_actions))
     env, transform = game_env(model)
     collector = Collector(env, None, frames_per_batch=20, total_frames=60, auto_register_policy_transforms=False)
     transform.pop_draw_states()
@@ -144,7 +146,9 @@ def test_refilter_replays_the_collector_beliefs_with_gradients():
         saw_partial_reset |= bool((out.resets[0] != out.resets[1]).any())
         assert out.elbo_terms.shape == (batch.numel() + int(out.resets.sum()),)
         torch.testing.assert_close(out.elbo, out.elbo_terms.mean())
-        assert not out.batch["belief", "latent"][:, 0].requires_grad  # b_0: stored and detached
+        first = torch.autograd.grad(out.batch["belief", "latent"][:, 0].sum(), list(model.parameters()),
+                                    allow_unused=True, retain_graph=True)
+        assert all(g is None or not g.any() for g in first)  # b_0: the stored belief, detached
         assert out.batch["belief", "latent"].requires_grad and out.batch["next", "belief", "latent"].requires_grad
         assert not batch["belief", "latent"].requires_grad  # the input batch is not modified
     collector.shutdown()
@@ -224,7 +228,7 @@ def test_rl_loss_alone_trains_every_world_model_parameter_and_the_collector_foll
                                        rtol=1e-6, atol=1e-6)
             break
         out = loss(batch, draw_states=states)
-        assert float(out["loss_elbo"]) == 0.0 and math.isfinite(float(out["elbo"]))
+        assert float(out["loss_elbo"].detach()) == 0.0 and math.isfinite(float(out["elbo"]))
         optimizer.zero_grad()
         sum(out[k] for k in out.keys() if k.startswith("loss_")).backward()
         no_grad = [k for k, p in model.named_parameters() if p.grad is None or not p.grad.abs().sum() > 0]

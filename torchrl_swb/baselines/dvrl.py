@@ -32,6 +32,16 @@ as the transform's ``_reset`` does, so with unchanged weights the re-filtered be
 collected ones (the policy gradient stays on-policy) and carry gradients. Without it the draws are
 fresh: the beliefs are another sample of the same filter.
 
+Sync. The transform holds the very module the optimizer trains and sits outside the batched env
+(``TransformedEnv(ParallelEnv(...), DVRLTransform(model))``), so every batch is collected with the
+latest weights. Multi-process collectors (``MultiSyncCollector``, ...) copy the env: unsupported.
+
+Gradient window and what it leaves out (written down here): back-propagation is truncated at the
+batch (T steps, from the stored b_0); when a batch starts with the first frame of an episode,
+that frame's belief is the stored one, so its ELBO term and its gradient are left out (the
+belief was computed with the previous update's weights, so a re-filtered one would differ from
+what the policy saw). Ancestor indices carry no gradient (the usual AESMC bias).
+
 Example:
     >>> import torch
     >>> from torchrl.envs import TransformedEnv

@@ -1,0 +1,151 @@
+"""Average episode reward against frames on the Branching Sprites Game (the seed's Fig. 7, left).
+
+    python benchmarks/rl.py                      # full grid (sizes below), resumable
+    python benchmarks/rl.py --jobs 2             # two runs at a time (one thread each)
+    python benchmarks/rl.py --quick              # tiny untrained models, a few hundred frames (smoke run)
+
+Rows: SWB K = 10, 3, 1 (``examples/a2c.py`` over the shipped world model, frozen) and DVRL
+(``examples/dvrl.py``: AESMC trained with the A2C loss) when that script exists; each on the
+partially observable game and the fully observable one (``env.observable=true``), ``--seeds``
+seeds each. Every run writes its ``summary.json`` under ``--runs`` (an ignored folder); a run
+whose summary exists is not run again, so the grid resumes after an interruption. The curve of a
+row is the greedy evaluation reward (``logger.num_test_episodes`` episodes per point) averaged
+over seeds, shaded by the standard error. Writes benchmarks/results/rl.json and rl.png with the
+frame budget and every setting used.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _belief import RESULTS, ROOT, write  # noqa: E402
+
+EXAMPLES = ROOT / "examples"
+
+
+def grid(args) -> list[dict]:
+    rows = [{"label": f"SWB K={k}", "script": "a2c.py", "overrides": [f"world_model.num_particles={k}"]}
+            for k in args.ks]
+    if (EXAMPLES / "dvrl.py").exists() and not args.no_dvrl:
+        rows.append({"label": "DVRL", "script": "dvrl.py", "overrides": []})
+    runs = []
+    for row in rows:
+        for observable in (False, True):
+            for seed in range(args.seeds):
+                name = f"{row['label'].replace(' ', '_').replace('=', '')}/{'full' if observable else 'partial'}/seed{seed}"
+                runs.append({**row, "observable": observable, "seed": seed, "name": name})
+    return runs
+
+
+def command(run: dict, args) -> list[str]:
+    out = Path(args.runs) / run["name"]
+    cmd = [sys.executable, str(EXAMPLES / run["script"]), *run["overrides"], f"env.observable={str(run['observable']).lower()}",
+           f"env.seed={run['seed']}", f"collector.total_frames={args.frames}", f"logger.test_interval={args.test_interval}",
+           f"logger.out={out}", "logger.progress=false", "logger.backend=csv", f"threads={args.threads}"]
+    if args.quick:
+        cmd += ["world_model.random_init=true", "world_model.random_init_preset=tiny", "env.batched=serial",
+                "env.num_envs=2", "env.max_steps=10", "collector.frames_per_batch=20", "logger.num_test_episodes=2"]
+        if run["script"] == "dvrl.py":
+            cmd = [c for c in cmd if not c.startswith("world_model.")] + ["model.preset=tiny"]
+    return cmd
+
+
+def run_one(run: dict, args) -> dict:
+    out = Path(args.runs) / run["name"]
+    summary = out / "summary.json"
+    if summary.exists():
+        return {"name": run["name"], "status": "done before"}
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.time()
+    with open(out / "stdout.log", "w") as log:
+        rc = subprocess.run(command(run, args), stdout=log, stderr=subprocess.STDOUT, cwd=ROOT).returncode
+    status = "ran" if rc == 0 and summary.exists() else f"failed (rc {rc}, see {out / 'stdout.log'})"
+    print(f"{run['name']}: {status} in {time.time() - t0:.0f} s", flush=True)
+    return {"name": run["name"], "status": status, "seconds": round(time.time() - t0, 1)}
+
+
+def curves(runs: list[dict], args) -> dict:
+    rows: dict = {}
+    for run in runs:
+        summary = Path(args.runs) / run["name"] / "summary.json"
+        if not summary.exists():
+            continue
+        evals = json.loads(summary.read_text())["eval_rewards"]
+        key = f"{run['label']} ({'fully' if run['observable'] else 'partially'} observable)"
+        rows.setdefault(key, []).append({e["frames"]: e["mean"] for e in evals})
+    out = {}
+    for key, seeds in rows.items():
+        frames = sorted(set.intersection(*(set(s) for s in seeds)))
+        values = np.array([[s[f] for f in frames] for s in seeds])  # [seeds, points]
+        se = values.std(0, ddof=1) / np.sqrt(len(seeds)) if len(seeds) > 1 else np.full(len(frames), np.nan)
+        out[key] = {"frames": frames, "mean": values.mean(0), "se": se, "seeds": len(seeds),
+                    "final_mean": float(values[:, -1].mean())}
+    return out
+
+
+def plot(result: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6), sharey=True)
+    for ax, kind in zip(axes, ("partially", "fully")):
+        for key, c in result["curves"].items():
+            if f"({kind} observable)" not in key:
+                continue
+            x, y, se = np.array(c["frames"]), np.array(c["mean"], float), np.array(c["se"], float)
+            ax.plot(x, y, label=f"{key.split(' (')[0]} ({c['seeds']} seeds)")
+            ax.fill_between(x, y - se, y + se, alpha=0.2)
+        ax.set_title(f"Branching Sprites Game, {kind} observable")
+        ax.set_xlabel("frames")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    axes[0].set_ylabel("average episode reward (greedy)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    print(f"wrote {path}")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--ks", type=int, nargs="+", default=[10, 3, 1])
+    parser.add_argument("--seeds", type=int, default=3)
+    parser.add_argument("--frames", type=int, default=100_000, help="frames per run")
+    parser.add_argument("--test-interval", type=int, default=10_000)
+    parser.add_argument("--jobs", type=int, default=1, help="runs at a time")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads per run")
+    parser.add_argument("--no-dvrl", action="store_true")
+    parser.add_argument("--runs", default=str(ROOT / "outputs" / "rl_benchmark"), help="folder of the runs (resumable)")
+    parser.add_argument("--quick", action="store_true")
+    parser.add_argument("--out", default=str(RESULTS / "rl.json"))
+    args = parser.parse_args()
+    if args.quick:
+        args.ks, args.seeds, args.frames, args.test_interval = [3], 2, 40, 20
+    runs = grid(args)
+    with ThreadPoolExecutor(max_workers=args.jobs) as pool:
+        statuses = list(pool.map(lambda r: run_one(r, args), runs))
+    result = {"settings": {"quick": args.quick, "ks": args.ks, "seeds": args.seeds, "frames_per_run": args.frames,
+                           "test_interval": args.test_interval, "jobs": args.jobs, "threads": args.threads,
+                           "env": "swb/BranchingSpritesGame-v0", "commands": {r["name"]: command(r, args) for r in runs}},
+              "runs": statuses, "curves": curves(runs, args)}
+    for key, c in result["curves"].items():
+        print(f"{key:40s}: final eval reward {c['final_mean']:+.2f} over {c['seeds']} seeds")
+    out = write(result, args.out)
+    plot(result, out.with_suffix(".png"))
+    failed = [s for s in statuses if s["status"].startswith("failed")]
+    if failed:
+        raise SystemExit(f"{len(failed)} runs failed: {[s['name'] for s in failed]}")
+
+
+if __name__ == "__main__":
+    main()
