@@ -425,3 +425,30 @@ def test_prior_velocity_std_cap_is_a_soft_bound_and_nms_reaches_the_model():
     with torch.no_grad():
         capped.filter_step(capped.init_belief([2], 3), sprite_frames(1)[:, 0], generator=torch.Generator().manual_seed(0))
     assert ((seen["presence"][..., 1:] > 0).sum(-1) == 1).all()
+
+
+def test_exclusive_matching_gives_a_shared_slot_to_one_file_only(monkeypatch):
+    """Every file draws slot 1: with match_exclusive only the file of highest logit keeps it, the
+    others get the null slot (so, with null_slot_invisible, they are invisible); log q(m) is the draw's."""
+    torch.manual_seed(0)
+    m = SWBWorldModel(CFG.replace(match_exclusive=True, null_slot_invisible=True))
+    real = m.matcher.forward
+    bonus = torch.tensor([0.0, 2.0, 1.0])  # file 1 likes slot 1 most
+
+    def forced(fvec, u):
+        logits = real(fvec, u)
+        forced = torch.full_like(logits, -1e3)
+        forced[..., 1] = 1e3 + bonus
+        return forced
+
+    monkeypatch.setattr(m.matcher, "forward", forced)
+    with torch.no_grad():
+        m.posterior.mlp[-1].bias[-1] = 30.0  # the posterior wants every file visible
+    new, out = m.filter_step(m.init_belief([2], 3), sprite_frames(1)[:, 0], generator=torch.Generator().manual_seed(0))
+    assert new["files", "visible"].tolist() == [[[False, True, False]] * 3] * 2
+    # the three draws of slot 1 are all scored by q (the draw), none as the null slot
+    assert torch.allclose(out.log_q_match_files, torch.zeros_like(out.log_q_match_files), atol=1e-4)
+    from torchrl_swb.model import exclusive_matches
+    ms = torch.tensor([[1, 1, 1], [0, 0, 0], [1, 2, 1]])
+    lg = torch.zeros(3, 3, CFG.num_slots + 1)
+    assert exclusive_matches(ms, lg).tolist() == [[1, 0, 0], [0, 0, 0], [1, 2, 0]]

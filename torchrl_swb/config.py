@@ -64,6 +64,7 @@ class SWBConfig:
     visibility_signal: str = "vimco"  #: REINFORCE signal of z^vis: "vimco" (leave-one-out) or "flip" (re-render flipped)
     match_collision_penalty: float = 0.0  #: > 0: nats off log p(m) of a visible file per other visible file on its slot (not in the paper)
     match_collision_radius: float = 0.0  #: > 0: visible files closer than this also collide (same object, other slot)
+    match_exclusive: bool = False  #: a slot drawn by several files goes to the one of highest q; the others get the null slot (not in the paper)
     null_slot_invisible: bool = False  #: a file matched to the null slot is invisible, q(z^vis=1 | m=0) = 0 (not in the paper)
 
     def __post_init__(self) -> None:

@@ -205,6 +205,35 @@ def _logsumexp_without_each(v: torch.Tensor) -> torch.Tensor:
     return torch.logsumexp(v.unsqueeze(-2).expand(*v.shape, K).masked_fill(eye, float("-inf")), -1)
 
 
+def exclusive_matches(m: torch.Tensor, logits: torch.Tensor) -> torch.Tensor:
+    """One file per slot: where several files drew the same non-null slot, the file whose logit
+    for it is highest keeps it (ties: the lower index) and the others get the null slot 0.
+
+    Not in the paper (``SWBConfig.match_exclusive``). It is a deterministic function g of the
+    draw m ~ q, so the model's latent stays m: the weight keeps p(m) / q(m) of the draw and
+    REINFORCE keeps ∇ log q(m), both still exact for E_q[f(g(m))]; the files are updated from
+    g(m). Two files on one object (the same slot) then cannot both be visible when the null slot
+    makes a file invisible (``null_slot_invisible``).
+
+    Args:
+        m: drawn slots ``[*B, N]`` (long, 0 = null).
+        logits: the matcher's logits ``[*B, N, M + 1]``.
+
+    Example:
+        >>> m = torch.tensor([2, 2, 0, 2, 1])
+        >>> logits = torch.tensor([[0, 0, 1.0], [0, 0, 3.0], [0, 0, 9.0], [0, 0, 3.0], [0, 5.0, 0]])
+        >>> exclusive_matches(m, logits).tolist()        # file 1 wins slot 2 (ties with file 3)
+        [0, 2, 0, 0, 1]
+    """
+    score = logits.gather(-1, m.unsqueeze(-1)).squeeze(-1)  # [*B, N]: each file's logit for its slot
+    N = m.shape[-1]
+    idx = torch.arange(N, device=m.device)
+    same = (m.unsqueeze(-1) == m.unsqueeze(-2)) & (m > 0).unsqueeze(-1)  # [*B, N (n), N (j)]
+    si, sj = score.unsqueeze(-1), score.unsqueeze(-2)
+    beaten = same & ((sj > si) | ((sj == si) & (idx.view(1, N) < idx.view(N, 1))))
+    return m.masked_fill(beaten.any(-1), 0)
+
+
 class SWBWorldModel(nn.Module):
     """Structured World Belief world model (paper §4).
 
@@ -396,6 +425,8 @@ class SWBWorldModel(nn.Module):
         m = m.view(logits.shape[:-1])  # [*B, K, N]
         log_q_m = logits.log_softmax(-1).gather(-1, m.unsqueeze(-1)).squeeze(-1)  # [*B, K, N]
         log_p_m = torch.full_like(log_q_m, -math.log(logits.shape[-1]))  # uniform prior (paper §4.2.2)
+        if c.match_exclusive:  # a deterministic function of the draw: log q(m) and log p(m) stay those of the draw
+            m = exclusive_matches(m, logits.detach())
         # 4. glimpse
         prev_box = torch.cat((files[keys.POSITION], files[keys.SCALE]), -1)
         box = self.proposal(fvec, slots.box, m, file_box=prev_box)  # [*B, K, N, 4]
