@@ -452,3 +452,26 @@ def test_exclusive_matching_gives_a_shared_slot_to_one_file_only(monkeypatch):
     ms = torch.tensor([[1, 1, 1], [0, 0, 0], [1, 2, 1]])
     lg = torch.zeros(3, 3, CFG.num_slots + 1)
     assert exclusive_matches(ms, lg).tolist() == [[1, 0, 0], [0, 0, 0], [1, 2, 0]]
+
+
+def test_imagination_velocity_keeps_a_hidden_files_velocity_with_a_fixed_std():
+    torch.manual_seed(0)
+    base = SWBWorldModel(CFG)
+    imag = SWBWorldModel(CFG.replace(imagination_velocity_std=0.02, prior_velocity_max=0.2))
+    imag.load_state_dict(base.state_dict())
+    files = base.init_belief([2], 3)["files"].clone()
+    g = torch.Generator().manual_seed(1)
+    files["id"] = torch.tensor([1, 2, 0]).expand(2, 3, 3).clone()              # file 2 inactive
+    files["visible"] = torch.tensor([True, False, False]).expand(2, 3, 3).clone()  # file 1 hidden at t-1
+    files["velocity"] = torch.randn(2, 3, 3, 2, generator=g) * 0.5
+    stats = base.prior(torch.randn(2, 3, 3, base.prior.in_dim, generator=g))
+    stats = stats._replace(loc=torch.randn(stats.loc.shape, generator=g))
+    a, b = base._residual(stats, files, prior=True, box=None), imag._residual(stats, files, prior=True, box=None)
+    torch.testing.assert_close(b.loc[:, :, 1, 3:5], files["velocity"][:, :, 1])      # hidden: v_{t-1} exactly
+    assert (b.scale[:, :, 1, 3:5] == 0.02).all()
+    for n in (0, 2):                                                                   # visible / inactive: the learned prior
+        torch.testing.assert_close(b.loc[:, :, n, 3:5], 0.2 * torch.tanh(a.loc[:, :, n, 3:5] / 0.2))
+        torch.testing.assert_close(b.scale[:, :, n], a.scale[:, :, n])
+    torch.testing.assert_close(b.loc[..., 5:], a.loc[..., 5:])
+    with pytest.raises(ValueError, match="imagination_velocity_std"):
+        CFG.replace(imagination_velocity_std=-0.1)

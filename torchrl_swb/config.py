@@ -44,6 +44,7 @@ class SWBConfig:
     prior_init_std: float = 1.0  #: std of the prior at initialisation (its means start at residual 0)
     prior_velocity_init_std: float = 0.1  #: ... except velocity: a broad one makes imagined files fly away
     prior_velocity_max: float = 0.0  #: > 0: the prior's velocity mean is squashed into (-c, c) per axis, c tanh(v / c) (not in the paper)
+    imagination_velocity_std: float = 0.0  #: > 0: a file hidden at t-1 keeps its velocity plus N(0, s^2) per step, not the learned prior's (not in the paper)
     prior_velocity_max_std: float = 0.0  #: > 0: the prior's velocity std is softly capped here, s c / (s + c) (not in the paper)
     posterior_init_std: float = 0.1  #: std of the posterior at initialisation (its means start at residual 0)
     # --- background (appendix "Background") -----------------------------------------------------
@@ -83,6 +84,8 @@ class SWBConfig:
             raise ValueError(f"compositing must be 'depth' or 'sum', got {self.compositing!r}")
         if self.visibility_signal not in ("vimco", "flip"):
             raise ValueError(f"visibility_signal must be 'vimco' or 'flip', got {self.visibility_signal!r}")
+        if not self.imagination_velocity_std >= 0:
+            raise ValueError(f"imagination_velocity_std must be >= 0, got {self.imagination_velocity_std!r}")
         if not self.prior_velocity_max >= 0:
             raise ValueError(f"prior_velocity_max must be >= 0, got {self.prior_velocity_max!r}")
         if not self.prior_velocity_max_std >= 0:

@@ -367,12 +367,19 @@ class SWBWorldModel(nn.Module):
             s_parts = list(scale.split((3, 2, scale.shape[-1] - 5), -1))
             s_parts[1] = s_parts[1] * cap / (s_parts[1] + cap)
             scale = torch.cat(s_parts, -1)
+        if prior and c.imagination_velocity_std > 0:  # hidden at t-1: constant velocity, fixed std (below)
+            hidden = (~files[keys.VISIBLE] & (files[keys.ID] > 0)).unsqueeze(-1)  # [*B, K, N, 1]
+            s_parts = list(scale.split((3, 2, scale.shape[-1] - 5), -1))
+            s_parts[1] = torch.where(hidden, torch.full_like(s_parts[1], c.imagination_velocity_std), s_parts[1])
+            scale = torch.cat(s_parts, -1)
         if prior:
             parts[0] = parts[0] + files[keys.DEPTH]
             parts[1] = parts[1] + _logit((files[keys.SCALE] - lo) / (hi - lo))
             parts[2] = parts[2] + files[keys.VELOCITY]
             if c.prior_velocity_max > 0:  # a bounded mean: imagined files cannot accelerate without end
                 parts[2] = c.prior_velocity_max * torch.tanh(parts[2] / c.prior_velocity_max)
+            if c.imagination_velocity_std > 0:  # a file hidden at t-1 moves on at its velocity
+                parts[2] = torch.where(hidden, files[keys.VELOCITY], parts[2])
             parts[3] = parts[3] + files[keys.WHAT]
         else:
             parts[1] = parts[1] + _logit((box[..., 2:] - lo) / (hi - lo))
