@@ -308,9 +308,9 @@ def _capture_flip_inputs(monkeypatch, model):
     seen = {}
     real = SWBWorldModel._flip_signal
 
-    def spy(self, *args):
-        seen["args"] = args
-        seen["signal"] = real(self, *args)
+    def spy(self, *args, **kwargs):
+        seen["args"], seen["kwargs"] = args, kwargs
+        seen["signal"] = real(self, *args, **kwargs)
         return seen["signal"]
 
     monkeypatch.setattr(SWBWorldModel, "_flip_signal", spy)
@@ -320,15 +320,15 @@ def _capture_flip_inputs(monkeypatch, model):
     return seen, out
 
 
-@pytest.mark.parametrize("background", [False, True])
-def test_flip_counterfactual_with_nothing_flipped_is_the_step_increment(monkeypatch, background):
+@pytest.mark.parametrize("background, new_id_log_prior", [(False, 0.0), (True, 0.0), (False, -7.0)])
+def test_flip_counterfactual_with_nothing_flipped_is_the_step_increment(monkeypatch, background, new_id_log_prior):
     torch.manual_seed(0)
     m = SWBWorldModel(CFG.replace(visibility_signal="flip", background=background, match_collision_penalty=3.0,
-                                  null_slot_invisible=True))
+                                  null_slot_invisible=True, new_id_log_prior=new_id_log_prior))
     seen, out = _capture_flip_inputs(monkeypatch, m)
     x, prior, post, position_prev, eps, s, m_idx, log_ratio_match, log_ratio_bg, bg_image, log_w, increment = seen["args"]
     same = m._counterfactual_increments(x, prior, post, position_prev, eps, s.visible.unsqueeze(-2), m_idx,
-                                        log_ratio_match, log_ratio_bg, bg_image)[..., 0]
+                                        log_ratio_match, log_ratio_bg, bg_image, **seen["kwargs"])[..., 0]
     torch.testing.assert_close(same, out.log_increment.detach(), rtol=1e-5, atol=1e-2)
 
 
@@ -475,3 +475,26 @@ def test_imagination_velocity_keeps_a_hidden_files_velocity_with_a_fixed_std():
     torch.testing.assert_close(b.loc[..., 5:], a.loc[..., 5:])
     with pytest.raises(ValueError, match="imagination_velocity_std"):
         CFG.replace(imagination_velocity_std=-0.1)
+
+
+def test_new_id_log_prior_charges_each_birth_once():
+    """Same draws with and without the id prior: the match term differs by log p(new id) exactly
+    for the files that take a new id (inactive before, visible now), and nowhere else."""
+    px = sprite_frames(2)
+    torch.manual_seed(0)
+    plain = SWBWorldModel(CFG)
+    birth = SWBWorldModel(CFG.replace(new_id_log_prior=-7.0))
+    birth.load_state_dict(plain.state_dict())
+    b0 = plain.init_belief([2], 3)
+    with torch.no_grad():
+        b0, _ = plain.filter_step(b0, px[:, 0], generator=torch.Generator().manual_seed(0))
+        active = b0["files", "id"] > 0
+        _, a = plain.filter_step(b0, px[:, 1], generator=torch.Generator().manual_seed(1))
+        nb, b = birth.filter_step(b0, px[:, 1], generator=torch.Generator().manual_seed(1))
+    active = active.gather(1, b.ancestors.unsqueeze(-1).expand_as(active))  # the resampled parents
+    born = nb["files", "visible"] & ~active
+    assert born.any() and (~born).any()
+    torch.testing.assert_close(b.log_ratio_match - a.log_ratio_match, -7.0 * born.float())
+    torch.testing.assert_close(b.log_increment - a.log_increment, -7.0 * born.sum(-1).float())
+    with pytest.raises(ValueError, match="new_id_log_prior"):
+        CFG.replace(new_id_log_prior=1.0)

@@ -65,6 +65,7 @@ class SWBConfig:
     visibility_signal: str = "vimco"  #: REINFORCE signal of z^vis: "vimco" (leave-one-out) or "flip" (re-render flipped)
     match_collision_penalty: float = 0.0  #: > 0: nats off log p(m) of a visible file per other visible file on its slot (not in the paper)
     match_collision_radius: float = 0.0  #: > 0: visible files closer than this also collide (same object, other slot)
+    new_id_log_prior: float = 0.0  #: <= 0: log p(i) of a file taking a new id (a birth), carried ids 0 (w^ID; the paper leaves p(i) open)
     match_exclusive: bool = False  #: a slot drawn by several files goes to the one of highest q; the others get the null slot (not in the paper)
     null_slot_invisible: bool = False  #: a file matched to the null slot is invisible, q(z^vis=1 | m=0) = 0 (not in the paper)
 
@@ -84,6 +85,8 @@ class SWBConfig:
             raise ValueError(f"compositing must be 'depth' or 'sum', got {self.compositing!r}")
         if self.visibility_signal not in ("vimco", "flip"):
             raise ValueError(f"visibility_signal must be 'vimco' or 'flip', got {self.visibility_signal!r}")
+        if not self.new_id_log_prior <= 0:
+            raise ValueError(f"new_id_log_prior must be <= 0 (a log prior), got {self.new_id_log_prior!r}")
         if not self.imagination_velocity_std >= 0:
             raise ValueError(f"imagination_velocity_std must be >= 0, got {self.imagination_velocity_std!r}")
         if not self.prior_velocity_max >= 0:

@@ -472,7 +472,7 @@ class SWBWorldModel(nn.Module):
                                  background=None if bg is None else bg.image)  # [*B, K, 3, H, W]
         log_lik = self.renderer.log_likelihood(x, rendered)  # [*B, K]
         base_ratio_match = log_p_m - log_q_m  # [*B, K, N]
-        log_ratio_match = base_ratio_match + self._collision_term(m, s.visible, s.position)
+        log_ratio_match = base_ratio_match + self._collision_term(m, s.visible, s.position, active_prev=active)
         log_ratio_bg = torch.zeros_like(log_lik) if bg is None else bg.log_ratio
         increment = log_lik + (s.log_ratio_obj + s.log_ratio_vis + log_ratio_match).sum(-1) + log_ratio_bg
         elbo_term = torch.logsumexp(log_w + increment, -1)  # [*B]
@@ -486,22 +486,32 @@ class SWBWorldModel(nn.Module):
         vis_signal = None
         if flip:
             vis_signal = self._flip_signal(x, prior, post, position_prev, eps, s, m, base_ratio_match, log_ratio_bg,
-                                           None if bg is None else bg.image, log_w, increment)
+                                           None if bg is None else bg.image, log_w, increment, active_prev=active)
         return out, StepOutput(increment, log_w, elbo_term, log_q_files.sum(-1), ancestors, log_lik, rendered,
                                s.log_ratio_obj, s.log_ratio_vis, log_ratio_match, log_ratio_bg, log_q_files,
                                log_q_m, s.log_q_vis, vis_signal)
 
-    def _collision_term(self, m: torch.Tensor, visible: torch.Tensor, position: torch.Tensor) -> torch.Tensor:
-        """The optional collision prior term (``match_collision_penalty``, not in the paper) ``[.., N]``:
-        −λ per other *visible* file of the particle that collides with visible file n — matched to
-        the same non-null slot, or (``match_collision_radius`` > 0) closer than that radius — and 0
-        for invisible files. A hard indicator: no gradient through positions. Broadcasts over
-        leading dims of ``visible``."""
+    def _collision_term(self, m: torch.Tensor, visible: torch.Tensor, position: torch.Tensor, *,
+                        active_prev: torch.Tensor | None = None) -> torch.Tensor:
+        """The optional prior terms of a file's discrete choices ``[.., N]`` (not in the paper):
+
+        - collision (``match_collision_penalty`` λ): −λ per other *visible* file of the particle
+          that collides with visible file n — matched to the same non-null slot, or
+          (``match_collision_radius`` > 0) closer than that radius — and 0 for invisible files. A
+          hard indicator: no gradient through positions;
+        - the id prior w^ID (``new_id_log_prior``, given ``active_prev`` [.., N], the files active
+          at t − 1): log p(i) of a file that takes a new id (inactive before, visible now), 0 for
+          a carried id.
+
+        Broadcasts over leading dims of ``visible``."""
         c = self.config
         lam = c.match_collision_penalty
         m = m.expand_as(visible)
+        birth = torch.zeros(visible.shape, dtype=torch.get_default_dtype(), device=visible.device)
+        if active_prev is not None and c.new_id_log_prior < 0:
+            birth = c.new_id_log_prior * (visible & ~active_prev.expand_as(visible)).to(birth.dtype)
         if lam <= 0:
-            return torch.zeros(visible.shape, dtype=torch.get_default_dtype(), device=visible.device)
+            return birth
         on = visible & (m > 0)  # [.., N]
         same = (m.unsqueeze(-1) == m.unsqueeze(-2)) & on.unsqueeze(-1) & on.unsqueeze(-2)  # [.., N, N]
         if c.match_collision_radius > 0:
@@ -510,11 +520,11 @@ class SWBWorldModel(nn.Module):
             same = same | (near & visible.unsqueeze(-1) & visible.unsqueeze(-2))
         N = visible.shape[-1]
         others = same.masked_fill(torch.eye(N, dtype=torch.bool, device=same.device), False).sum(-1)
-        return -lam * others.to(torch.get_default_dtype())
+        return birth - lam * others.to(torch.get_default_dtype())
 
     @torch.no_grad()
     def _flip_signal(self, x, prior, post, position_prev, eps, s, m, log_ratio_match, log_ratio_bg, bg_image,
-                     log_w, increment) -> torch.Tensor:
+                     log_w, increment, active_prev=None) -> torch.Tensor:
         """Learning signal of each file's visibility by flipping it (``visibility_signal="flip"``).
 
         For a Bernoulli z with the other latents held fixed, E_q[f] has the exact gradient
@@ -530,7 +540,7 @@ class SWBWorldModel(nn.Module):
         eye = torch.eye(N, dtype=torch.bool, device=s.visible.device)
         flipped = torch.where(eye, ~s.visible.unsqueeze(-2), s.visible.unsqueeze(-2))  # [*B, K, N(flip), N]
         inc_cf = self._counterfactual_increments(x, prior, post, position_prev, eps, flipped, m, log_ratio_match,
-                                                 log_ratio_bg, bg_image)  # [*B, K, N]
+                                                 log_ratio_bg, bg_image, active_prev=active_prev)  # [*B, K, N]
         # f with particle k's increment replaced by its flipped one, for every (k, n)
         lw_inc = log_w + increment  # [*B, K]
         full = torch.logsumexp(lw_inc, -1, keepdim=True)  # [*B, 1]
@@ -687,7 +697,7 @@ class SWBWorldModel(nn.Module):
 
     @torch.no_grad()
     def _counterfactual_increments(self, x, prior, post, position_prev, eps, visible_sets, m, log_ratio_match,
-                                   log_ratio_bg, bg_image) -> torch.Tensor:
+                                   log_ratio_bg, bg_image, active_prev=None) -> torch.Tensor:
         """The log-weight increment of each particle under R other visibility sets ``[*B, K, R, N]``
         with the step's noise ``eps`` (visible files from the posterior, others from the prior) and
         matches ``m``: ``[*B, K, R]``. ``log_ratio_match`` is log p(m) − log q(m) without the
@@ -703,7 +713,8 @@ class SWBWorldModel(nn.Module):
         rendered = self.renderer(cf.what, where, cf.visible,
                                  background=None if bg_image is None else bg_image.unsqueeze(-4))
         log_lik = gaussian_log_likelihood(x[..., None, None, :, :, :], rendered, c.sigma)  # [*B, K, R]
-        match = log_ratio_match.unsqueeze(-2) + self._collision_term(m.unsqueeze(-2), cf.visible, cf.position)
+        match = log_ratio_match.unsqueeze(-2) + self._collision_term(
+            m.unsqueeze(-2), cf.visible, cf.position, active_prev=None if active_prev is None else active_prev.unsqueeze(-2))
         own = cf.log_ratio_obj + cf.log_ratio_vis + match  # [*B, K, R, N]
         return log_lik + own.sum(-1) + log_ratio_bg.unsqueeze(-1)
 
