@@ -85,5 +85,5 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    torch.set_num_threads(2)
+    torch.set_num_threads(int(__import__("os").environ.get("SWB_THREADS", "2")))
     main()

@@ -16,6 +16,10 @@ model:
     match_collision_penalty: 30  # nats per pair of visible files on one slot or closer than the radius
     match_collision_radius: 0.1
     prior_velocity_init_std: 0.01
+    slot_nms_radius: 0.25        # one slot per sprite: cells within 0.25 of a stronger cell are no slots
+    match_exclusive: true        # a slot drawn by several files goes to one; the others get the null slot
+    prior_velocity_max: 0.2      # the prior's velocity mean stays within (-0.2, 0.2) per axis
+    prior_velocity_max_std: 0.1  # ... and its std below 0.1
 train:
   iterations: 5000
   space_iterations: 600          # SPACE curriculum (the paper: 3000 on a GPU)
