@@ -20,6 +20,7 @@ model:
     match_exclusive: true        # a slot drawn by several files goes to one; the others get the null slot
     prior_velocity_max: 0.2      # the prior's velocity mean stays within (-0.2, 0.2) per axis
     prior_velocity_max_std: 0.1  # ... and its std below 0.1
+    new_id_log_prior: -20        # the id prior p(i): a new id (a birth) costs 20 nats, a carried id nothing
 train:
   iterations: 5000
   space_iterations: 600          # SPACE curriculum (the paper: 3000 on a GPU)
