@@ -60,6 +60,8 @@ def main() -> None:
     parser.add_argument("--ks", type=int, nargs="+", default=[1, 3, 10])
     parser.add_argument("--episodes", type=int, default=30)
     parser.add_argument("--steps", type=int, default=100)
+    parser.add_argument("--invisibility-counter", action="store_true",
+                        help="test time: free the longest-hidden file when every file is taken (SWBConfig.invisibility_counter)")
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--out", default=str(RESULTS / "mot.json"))
     args = parser.parse_args()
@@ -70,12 +72,14 @@ def main() -> None:
     swb = load_swb(args.swb)
     if swb is None:
         raise SystemExit("no SWB model: pass --swb PATH")
+    if args.invisibility_counter:
+        swb.config = swb.config.replace(invisibility_counter=True)
     rows = [(f"SWB K={k}", swb, k) for k in sorted(args.ks)]
     gswm = load_swb(args.gswm, "gswm_like_sprites")
     if gswm is not None:
         rows.append(("GSWM-like", gswm, 1))
     episodes = episodes_for(ENV, args.episodes, args.steps, swb.config.image_size, segments=False)
-    result = {"env": ENV, "settings": settings(args), "rows": {}}
+    result = {"env": ENV, "settings": settings(args, invisibility_counter=args.invisibility_counter), "rows": {}}
     for label, model, K in rows:
         r = evaluate_row(model, episodes, num_particles=K)
         counts = {c: r[c] for c in COMPONENTS} | {"mota": r["mota"], "num_objects": r["num_objects"]}
