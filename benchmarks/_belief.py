@@ -90,6 +90,42 @@ def to_json(obj):
     raise TypeError(type(obj))
 
 
+def pyplot():
+    """matplotlib's pyplot on the Agg backend (no display needed)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def save_figure(fig, path: str | Path) -> None:
+    """Lay out, write (110 dpi) and close a figure."""
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    print(f"wrote {path}")
+
+
+def parser_with_models(doc: str, *, episodes: int, steps: int, out: str, gswm: bool = True):
+    """The arguments every belief benchmark shares: --swb (and --gswm), --episodes, --steps, --quick, --out."""
+    import argparse
+
+    parser = argparse.ArgumentParser(description=doc.splitlines()[0])
+    parser.add_argument("--swb", default=None, help="SWB checkpoint (default: the shipped branching_sprites)")
+    if gswm:
+        parser.add_argument("--gswm", default=None,
+                            help="GSWM-like checkpoint (default: checkpoints/gswm_like_sprites.pt if present)")
+    parser.add_argument("--episodes", type=int, default=episodes)
+    parser.add_argument("--steps", type=int, default=steps)
+    parser.add_argument("--quick", action="store_true")
+    parser.add_argument("--out", default=str(RESULTS / out))
+    return parser
+
+
 def write(result: dict, out: str | Path) -> Path:
     """Write the json atomically (a temporary file renamed over the target)."""
     out = Path(out)

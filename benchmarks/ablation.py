@@ -13,14 +13,20 @@ The seed's values are written beside ours. Writes benchmarks/results/ablation.js
 """
 from __future__ import annotations
 
-import argparse
 import sys
 from pathlib import Path
 
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _belief import RESULTS, episodes_for, evaluate_row, load_swb, settings, write  # noqa: E402
+from _belief import (  # noqa: E402
+    episodes_for,
+    evaluate_row,
+    load_swb,
+    parser_with_models,
+    settings,
+    write,
+)
 
 ENV = "swb/BranchingSprites-NoSpawn2-v0"
 COLUMNS = {"tracking": ("position_log_lik", "segment_log_lik", "num_false_positives", "num_misses", "num_switches",
@@ -35,15 +41,10 @@ SEED_TABLE = {
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--swb", default=None, help="SWB checkpoint (default: the shipped branching_sprites)")
+    parser = parser_with_models(__doc__, episodes=30, steps=50, out="ablation.json", gswm=False)
     parser.add_argument("--no-match-interaction", default=None, help="default: checkpoints/ablation_no_match_interaction.pt")
     parser.add_argument("--no-glimpse", default=None, help="default: checkpoints/ablation_no_glimpse.pt")
-    parser.add_argument("--episodes", type=int, default=30)
-    parser.add_argument("--steps", type=int, default=50)
     parser.add_argument("--condition", type=int, default=10)
-    parser.add_argument("--quick", action="store_true")
-    parser.add_argument("--out", default=str(RESULTS / "ablation.json"))
     args = parser.parse_args()
     K = 10
     if args.quick:

@@ -10,7 +10,6 @@ NaN where K = 1 counts 0). Writes benchmarks/results/mot.json and mot.png.
 """
 from __future__ import annotations
 
-import argparse
 import sys
 from pathlib import Path
 
@@ -18,7 +17,16 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _belief import RESULTS, episodes_for, evaluate_row, load_swb, settings, write  # noqa: E402
+from _belief import (  # noqa: E402
+    episodes_for,
+    evaluate_row,
+    load_swb,
+    parser_with_models,
+    pyplot,
+    save_figure,
+    settings,
+    write,
+)
 
 ENV = "swb/BranchingSprites-NoSpawn2-v0"
 COMPONENTS = {"num_false_positives": "FP", "num_misses": "Miss", "num_switches": "Switch",
@@ -26,10 +34,7 @@ COMPONENTS = {"num_false_positives": "FP", "num_misses": "Miss", "num_switches":
 
 
 def plot(result: dict, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     labels = list(result["rows"])
     fig, ax = plt.subplots(figsize=(9, 3.6))
@@ -47,23 +52,14 @@ def plot(result: dict, path: Path) -> None:
     ax.set_title(f"MOT-A errors, {result['settings']['episodes']} episodes of {result['settings']['steps']} steps")
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3, axis="y")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    print(f"wrote {path}")
+    save_figure(fig, path)
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--swb", default=None, help="SWB checkpoint (default: the shipped branching_sprites)")
-    parser.add_argument("--gswm", default=None, help="GSWM-like checkpoint (default: checkpoints/gswm_like_sprites.pt if present)")
+    parser = parser_with_models(__doc__, episodes=30, steps=100, out="mot.json")
     parser.add_argument("--ks", type=int, nargs="+", default=[1, 3, 10])
-    parser.add_argument("--episodes", type=int, default=30)
-    parser.add_argument("--steps", type=int, default=100)
     parser.add_argument("--invisibility-counter", action="store_true",
                         help="test time: free the longest-hidden file when every file is taken (SWBConfig.invisibility_counter)")
-    parser.add_argument("--quick", action="store_true")
-    parser.add_argument("--out", default=str(RESULTS / "mot.json"))
     args = parser.parse_args()
     if args.quick:
         args.episodes, args.steps, args.ks = 2, 12, [1, 3]

@@ -13,7 +13,6 @@ and spawn.png.
 """
 from __future__ import annotations
 
-import argparse
 import sys
 from pathlib import Path
 
@@ -21,16 +20,22 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _belief import RESULTS, episodes_for, evaluate_row, load_swb, settings, write  # noqa: E402
+from _belief import (  # noqa: E402
+    episodes_for,
+    evaluate_row,
+    load_swb,
+    parser_with_models,
+    pyplot,
+    save_figure,
+    settings,
+    write,
+)
 
 ENV = "swb/BranchingSprites-Spawn4-v0"
 
 
 def plot(result: dict, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     fig, ax = plt.subplots(figsize=(6.5, 3.6))
     for label, row in result["rows"].items():
@@ -45,20 +50,11 @@ def plot(result: dict, path: Path) -> None:
     ax.set_title("Spawn-4, model trained on two sprites")
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    print(f"wrote {path}")
+    save_figure(fig, path)
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--swb", default=None, help="SWB checkpoint (default: the shipped branching_sprites)")
-    parser.add_argument("--gswm", default=None, help="GSWM-like checkpoint (default: checkpoints/gswm_like_sprites.pt if present)")
-    parser.add_argument("--episodes", type=int, default=30)
-    parser.add_argument("--steps", type=int, default=50)
-    parser.add_argument("--quick", action="store_true")
-    parser.add_argument("--out", default=str(RESULTS / "spawn.json"))
+    parser = parser_with_models(__doc__, episodes=30, steps=50, out="spawn.json")
     args = parser.parse_args()
     settings_rows = [(10, 4), (10, 8), (20, 8), (30, 8)]
     if args.quick:

@@ -16,7 +16,6 @@ Writes benchmarks/results/tracking.json and tracking.png.
 """
 from __future__ import annotations
 
-import argparse
 import sys
 from pathlib import Path
 
@@ -24,7 +23,17 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _belief import RESULTS, episodes_for, evaluate_row, load_aesmc, load_swb, settings, write  # noqa: E402
+from _belief import (  # noqa: E402
+    episodes_for,
+    evaluate_row,
+    load_aesmc,
+    load_swb,
+    parser_with_models,
+    pyplot,
+    save_figure,
+    settings,
+    write,
+)
 
 ENV = "swb/BranchingSprites-NoSpawn2-v0"
 
@@ -48,10 +57,7 @@ def load_rows(args) -> list[tuple[str, object, int]]:
 
 
 def plot(result: dict, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     metrics = [("position_log_lik", "position log-likelihood")]
     if any("segment_log_lik" in r["tracking"] for r in result["rows"].values()):
@@ -75,24 +81,15 @@ def plot(result: dict, path: Path) -> None:
             ax.set_xlabel("step")
             ax.grid(alpha=0.3)
     axes[0, 0].legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    print(f"wrote {path}")
+    save_figure(fig, path)
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--swb", default=None, help="SWB checkpoint (default: the shipped branching_sprites)")
-    parser.add_argument("--gswm", default=None, help="GSWM-like checkpoint (default: checkpoints/gswm_like_sprites.pt if present)")
+    parser = parser_with_models(__doc__, episodes=50, steps=50, out="tracking.json")
     parser.add_argument("--aesmc", default=None, help="AESMC checkpoint, its probe in NAME_probe.pt beside it "
                         "(default: checkpoints/aesmc_sprites.pt if present)")
     parser.add_argument("--ks", type=int, nargs="+", default=[10, 3, 1])
-    parser.add_argument("--episodes", type=int, default=50)
-    parser.add_argument("--steps", type=int, default=50)
     parser.add_argument("--condition", type=int, default=10, help="observed steps before generation")
-    parser.add_argument("--quick", action="store_true")
-    parser.add_argument("--out", default=str(RESULTS / "tracking.json"))
     args = parser.parse_args()
     if args.quick:
         args.episodes, args.steps, args.condition, args.ks = 3, 12, 4, [3, 1]
