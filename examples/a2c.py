@@ -27,6 +27,7 @@ from rl_common import (
     check_finite,
     crossed,
     evaluate,
+    finish_run,
     gradient_step,
     save_checkpoint,
 )
@@ -83,11 +84,7 @@ def main(cfg: DictConfig) -> None:
     collector.shutdown()
 
     # --- final evaluation, checkpoint, summary --------------------------------------------------------
-    if record.eval_rewards[-1]["frames"] != frames:
-        record.evaluation(frames, evaluate(actor, eval_env, max_steps=cfg.env.max_steps))
-    eval_env.close()
-    checkpoint(frames)
-    path = record.finish(frames, wall_s=time.time() - t0)
+    path = finish_run(record, actor, eval_env, frames=frames, max_steps=cfg.env.max_steps, checkpoint=checkpoint, t0=t0)
     print(f"a2c: {frames} frames in {time.time() - t0:.0f} s; eval reward {record.eval_rewards[0]['mean']:.2f} -> "
           f"{record.eval_rewards[-1]['mean']:.2f}; last loss {record.losses[-1]['loss']:.4f}; wrote {path}")
 

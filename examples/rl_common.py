@@ -21,6 +21,7 @@ import functools
 import json
 import math
 import os
+import time
 import warnings
 from pathlib import Path
 
@@ -288,3 +289,13 @@ def check_finite(losses: dict[str, float], frames: int) -> None:
     bad = {k: v for k, v in losses.items() if not math.isfinite(v)}
     if bad:
         raise FloatingPointError(f"non-finite loss at {frames} frames: {bad}")
+
+
+def finish_run(record: "RunRecord", actor, eval_env, *, frames: int, max_steps: int, checkpoint, t0: float) -> Path:
+    """End of a training run: a last evaluation (unless one ran at ``frames``), close the eval env,
+    a last checkpoint (``checkpoint(frames)``) and the summary; returns the summary's path."""
+    if record.eval_rewards[-1]["frames"] != frames:
+        record.evaluation(frames, evaluate(actor, eval_env, max_steps=max_steps))
+    eval_env.close()
+    checkpoint(frames)
+    return record.finish(frames, wall_s=time.time() - t0)
