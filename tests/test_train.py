@@ -61,3 +61,22 @@ def test_sampler_windows_stay_inside_episodes(dataset):
         assert matches
     with pytest.raises(ValueError, match="seq_len"):
         SequenceSampler(dataset, 9, 2, torch.Generator())
+
+
+def test_sampler_gives_the_action_that_led_to_each_frame(tmp_path):
+    """Frame t comes with a_{t-1} (the dataset stores a_t beside x_t), and 0 at an episode's start."""
+    path = record_dataset("swb/Maze-v0", tmp_path / "maze", num_episodes=2, max_steps=12, num_envs=1,
+                          env_kwargs={"image_size": 32}, progress=False, seed=3)
+    data = load_dataset(path)
+    assert data["action"].unique().numel() > 1
+    s = SequenceSampler(data, 4, 64, torch.Generator().manual_seed(0))
+    batch = s.sample()
+    seen_start = False
+    for b in range(64):
+        (e, t), = [(e, t) for e in range(2) for t in range(9)
+                   if torch.equal(data["pixels"][e, t : t + 4], batch["pixels"][b])][:1]
+        expected = torch.cat([data["action"][e, t - 1 : t] if t > 0 else torch.zeros(1, dtype=data["action"].dtype),
+                              data["action"][e, t : t + 3]])
+        assert torch.equal(batch["action"][b], expected), (e, t)
+        seen_start |= t == 0
+    assert seen_start

@@ -46,6 +46,9 @@ class TrainConfig:
 class SequenceSampler:
     """Random windows ``[B, L]`` of a dataset ``[E, T]`` (only windows inside valid steps).
 
+    A window holds ``pixels`` x_t and, when the dataset has actions, ``action`` a_{t-1} (the action
+    that led to x_t; 0 at the first frame of an episode), the alignment of :meth:`SWBWorldModel.elbo`.
+
     Args:
         dataset: TensorDict ``[E, T]`` from :func:`torchrl_swb.data.load_dataset`.
         seq_len: L.
@@ -70,8 +73,13 @@ class SequenceSampler:
         start = (torch.rand(self.batch_size, generator=g) * self.num_starts[pick]).long()
         idx_t = start[:, None] + torch.arange(self.seq_len)  # [B, L]
         ep = self.episodes[pick][:, None].expand_as(idx_t)
-        keys_ = [k for k in ("pixels", "action") if k in self.dataset.keys()]
-        return self.dataset.select(*keys_)[ep, idx_t].to_tensordict()  # [B, L] in memory
+        batch = self.dataset.select("pixels")[ep, idx_t].to_tensordict()  # [B, L] in memory
+        if "action" in self.dataset.keys():
+            # the dataset stores at step t the action taken after x_t; the model reads a_{t-1} with
+            # frame t (SWBWorldModel.elbo), and 0 at an episode's first frame
+            prev = self.dataset["action"][ep, (idx_t - 1).clamp(min=0)]
+            batch["action"] = torch.where(idx_t == 0, torch.zeros_like(prev), prev)
+        return batch
 
     def frames(self, n: int) -> torch.Tensor:
         """``n`` random single frames uint8 ``[n, H, W, 3]`` (for the SPACE curriculum)."""

@@ -446,7 +446,8 @@ def belief_figure_from_model(model, episode, num_particles: int = 10, path="outp
     Args:
         model: an :class:`~torchrl_swb.model.SWBWorldModel`.
         episode: a TensorDict ``[T]`` with ``pixels`` (and ``gt_*``, ``action`` when present), e.g.
-            ``heldout_episodes(...)[e]`` or a dataset episode (padding steps, ``valid`` False, dropped).
+            ``heldout_episodes(...)[e]`` (``action`` a_{t-1} beside x_t) or a dataset episode (``action``
+            a_t beside x_t, shifted here; padding steps, ``valid`` False, dropped).
         num_particles: K. path: output prefix (``PATH.png``, ``PATH.gif``).
 
     Keyword Args:
@@ -465,7 +466,12 @@ def belief_figure_from_model(model, episode, num_particles: int = 10, path="outp
 
     valid = torch.as_tensor(_as_numpy(episode["valid"])).bool() if "valid" in episode.keys() else slice(None)
     pixels = episode["pixels"][valid]
-    actions = episode["action"][valid][None] if "action" in episode.keys() else None
+    actions = None
+    if "action" in episode.keys():
+        actions = torch.as_tensor(_as_numpy(episode["action"]))
+        if "valid" in episode.keys():  # a dataset episode stores a_t beside x_t; the filter reads a_{t-1}
+            actions = torch.cat([torch.zeros_like(actions[:1]), actions[:-1]])
+        actions = actions[valid][None]
     traj = filter_episodes(model, pixels[None], actions, num_particles=num_particles, seed=seed)
     traj = {k: v[0].numpy() for k, v in traj.items()}
     gt = None
