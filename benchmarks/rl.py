@@ -7,8 +7,10 @@
 Rows: SWB K = 10, 3, 1 (``examples/a2c.py`` over the shipped world model, frozen) and DVRL
 (``examples/dvrl.py``: AESMC trained with the A2C loss) when that script exists; each on the
 partially observable game and the fully observable one (``env.observable=true``), ``--seeds``
-seeds each. Every run writes its ``summary.json`` under ``--runs`` (an ignored folder); a run
-whose summary exists is not run again, so the grid resumes after an interruption. The curve of a
+seeds each. Every run writes its outputs under ``--runs`` (an ignored folder) and its
+``summary.json`` is copied to ``--keep`` (``benchmarks/results/rl_runs/``, committed, a few KB a
+run); a run whose kept summary exists is not run again, so the grid resumes after an
+interruption, also on a fresh clone in a later session. The curve of a
 row is the greedy evaluation reward (``logger.num_test_episodes`` episodes per point) averaged
 over seeds, shaded by the standard error. Writes benchmarks/results/rl.json and rl.png with the
 frame budget and every setting used.
@@ -58,16 +60,26 @@ def command(run: dict, args) -> list[str]:
     return cmd
 
 
+def kept(run: dict, args) -> Path:
+    """Where the run's summary is kept across sessions."""
+    return Path(args.keep) / f"{run['name'].replace('/', '__')}.json"
+
+
 def run_one(run: dict, args) -> dict:
     out = Path(args.runs) / run["name"]
-    summary = out / "summary.json"
-    if summary.exists():
+    summary, keep = out / "summary.json", kept(run, args)
+    if keep.exists():
         return {"name": run["name"], "status": "done before"}
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.time()
     with open(out / "stdout.log", "w") as log:
         rc = subprocess.run(command(run, args), stdout=log, stderr=subprocess.STDOUT, cwd=ROOT).returncode
     status = "ran" if rc == 0 and summary.exists() else f"failed (rc {rc}, see {out / 'stdout.log'})"
+    if status == "ran":
+        keep.parent.mkdir(parents=True, exist_ok=True)
+        tmp = keep.with_name(f".{keep.name}.tmp")
+        tmp.write_text(summary.read_text())
+        tmp.replace(keep)  # atomic: a kept summary is always whole
     print(f"{run['name']}: {status} in {time.time() - t0:.0f} s", flush=True)
     return {"name": run["name"], "status": status, "seconds": round(time.time() - t0, 1)}
 
@@ -75,7 +87,7 @@ def run_one(run: dict, args) -> dict:
 def curves(runs: list[dict], args) -> dict:
     rows: dict = {}
     for run in runs:
-        summary = Path(args.runs) / run["name"] / "summary.json"
+        summary = kept(run, args)
         if not summary.exists():
             continue
         evals = json.loads(summary.read_text())["eval_rewards"]
@@ -120,6 +132,7 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1, help="torch threads per run")
     parser.add_argument("--no-dvrl", action="store_true")
     parser.add_argument("--runs", default=str(ROOT / "outputs" / "rl_benchmark"), help="folder of the runs (resumable)")
+    parser.add_argument("--keep", default=str(RESULTS / "rl_runs"), help="folder of the kept summaries (committed)")
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--out", default=str(RESULTS / "rl.json"))
     args = parser.parse_args()

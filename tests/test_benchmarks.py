@@ -97,14 +97,18 @@ def test_collector_speed_quick(tmp_path):
 
 def test_rl_benchmark_quick_runs_the_grid_and_resumes(tmp_path):
     cmd = [sys.executable, str(ROOT / "benchmarks" / "rl.py"), "--quick", "--no-dvrl", "--runs", str(tmp_path / "runs"),
-           "--out", str(tmp_path / "rl.json")]
+           "--keep", str(tmp_path / "kept"), "--out", str(tmp_path / "rl.json")]
     res = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     assert res.returncode == 0, res.stderr[-4000:] + res.stdout[-2000:]
     result = json.loads((tmp_path / "rl.json").read_text())
     assert [r["status"] for r in result["runs"]] == ["ran"] * 4
     assert set(result["curves"]) == {"SWB K=3 (partially observable)", "SWB K=3 (fully observable)"}
     assert all(c["seeds"] == 2 and c["frames"][-1] == 40 for c in result["curves"].values())
-    again = subprocess.run(cmd, capture_output=True, text=True, timeout=600)  # every summary exists: nothing reruns
+    assert len(list((tmp_path / "kept").glob("*.json"))) == 4
+    # a fresh clone has the kept summaries but no run folders: nothing reruns, the curves are the same
+    cmd[cmd.index("--runs") + 1] = str(tmp_path / "fresh_runs")
+    again = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     assert again.returncode == 0
+    assert json.loads((tmp_path / "rl.json").read_text())["curves"] == result["curves"]
     assert [r["status"] for r in json.loads((tmp_path / "rl.json").read_text())["runs"]] == ["done before"] * 4
     assert (tmp_path / "rl.png").exists()

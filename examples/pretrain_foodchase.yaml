@@ -1,0 +1,16 @@
+# examples/pretrain_foodchase.yaml: SWB on 3D Food Chase (MuJoCo; seed appendix C and its hyper-parameter table:
+# N = 8, G = 16, background module on, the agent's 9 accelerations as an action input to the dynamics).
+#   python examples/pretrain.py --config-name pretrain_foodchase [key=value ...]
+# Everything not set here is examples/pretrain.yaml's (hydra merges the two; overrides add to its list).
+defaults:
+  - pretrain
+  - _self_
+data:
+  path: data/foodchase_train
+  env_id: swb/FoodChase3D-v0
+  num_episodes: 500
+  max_steps: 100                 # hidden phases last 10-25 steps: episodes hold several cycles
+model:
+  preset: foodchase
+  overrides: {}                  # movers advance 0.05 m a step: pretrain.yaml's velocity bound 0.2 holds
+out: outputs/pretrain_foodchase
