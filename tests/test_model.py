@@ -320,11 +320,14 @@ def _capture_flip_inputs(monkeypatch, model):
     return seen, out
 
 
-@pytest.mark.parametrize("background, new_id_log_prior", [(False, 0.0), (True, 0.0), (False, -7.0)])
-def test_flip_counterfactual_with_nothing_flipped_is_the_step_increment(monkeypatch, background, new_id_log_prior):
+@pytest.mark.parametrize("background, new_id_log_prior, reentry", [(False, 0.0, 0.0), (True, 0.0, 0.0), (False, -7.0, 0.0),
+                                                                    (False, 0.0, 0.5)])
+def test_flip_counterfactual_with_nothing_flipped_is_the_step_increment(monkeypatch, background, new_id_log_prior,
+                                                                        reentry):
     torch.manual_seed(0)
     m = SWBWorldModel(CFG.replace(visibility_signal="flip", background=background, match_collision_penalty=3.0,
-                                  null_slot_invisible=True, new_id_log_prior=new_id_log_prior))
+                                  null_slot_invisible=True, new_id_log_prior=new_id_log_prior,
+                                  reentry_velocity_std=reentry))
     seen, out = _capture_flip_inputs(monkeypatch, m)
     x, prior, post, position_prev, eps, s, m_idx, log_ratio_match, log_ratio_bg, bg_image, log_w, increment = seen["args"]
     same = m._counterfactual_increments(x, prior, post, position_prev, eps, s.visible.unsqueeze(-2), m_idx,
@@ -498,3 +501,30 @@ def test_new_id_log_prior_charges_each_birth_once():
     torch.testing.assert_close(b.log_increment - a.log_increment, -7.0 * born.sum(-1).float())
     with pytest.raises(ValueError, match="new_id_log_prior"):
         CFG.replace(new_id_log_prior=1.0)
+
+
+def test_reentry_velocity_std_changes_only_files_that_re_emerge():
+    """Same draws with and without ``reentry_velocity_std``: the object term differs exactly for the
+    files hidden at t-1 and visible at t, by the velocity part of log N(v; mu, max(s, c)) - log N(v; mu, s)
+    (so it is 0 where s >= c already), and nowhere else; the sampled belief is the same."""
+    px = sprite_frames(2)
+    torch.manual_seed(0)
+    plain = SWBWorldModel(CFG.replace(null_slot_invisible=False))
+    wide = SWBWorldModel(CFG.replace(null_slot_invisible=False, reentry_velocity_std=5.0))
+    wide.load_state_dict(plain.state_dict())
+    b0 = plain.init_belief([2], 3)
+    with torch.no_grad():
+        b0, _ = plain.filter_step(b0, px[:, 0], generator=torch.Generator().manual_seed(0))
+        b0["files", "id"] = torch.arange(1, CFG.num_files + 1).expand_as(b0["files", "id"]).clone()  # all active
+        b0["files", "visible"] = torch.rand(b0["files", "visible"].shape, generator=torch.Generator().manual_seed(2)) < 0.5
+        na, a = plain.filter_step(b0, px[:, 1], generator=torch.Generator().manual_seed(1))
+        nb, b = wide.filter_step(b0, px[:, 1], generator=torch.Generator().manual_seed(1))
+    assert torch.equal(na["files", "position"], nb["files", "position"])
+    hidden_prev = ~b0["files", "visible"].gather(1, a.ancestors.unsqueeze(-1).expand_as(b0["files", "visible"]))
+    reemerge = hidden_prev & na["files", "visible"]
+    assert reemerge.any() and (~reemerge & na["files", "visible"]).any()
+    diff = b.log_ratio_obj - a.log_ratio_obj
+    assert torch.all(diff[~reemerge] == 0)
+    assert torch.all(diff[reemerge] != 0)
+    with pytest.raises(ValueError, match="reentry_velocity_std"):
+        CFG.replace(reentry_velocity_std=-1.0)

@@ -226,6 +226,27 @@ def test_generation_mode_samples_the_prior():
     assert torch.equal(s.log_ratio_obj, torch.zeros(B, K, N)) and torch.equal(s.log_ratio_vis, torch.zeros(B, K, N))
 
 
+def test_prior_visible_is_the_density_of_visible_files_and_what_generation_draws_them_from():
+    """p(z | z^vis = 1) = prior_visible, p(z | z^vis = 0) = prior: visible files are weighed under
+    prior_visible (torch.distributions oracle), imagined ones keep ratio 0 and the prior's draw."""
+    p = _stats((B, K, N), 0.0, loc=-1.0, std=0.5)
+    pv = p._replace(scale=p.scale * 3.0)
+    q = _stats((B, K, N), 0.0, loc=0.5, std=0.2)
+    eps, u = torch.randn(B, K, N, DOBJ), torch.rand(B, K, N)
+    s = sample_files(p, q, torch.zeros(B, K, N, 2), what_dim=WHAT, eps=eps, uniform=u, prior_visible=pv)
+    assert s.visible.any() and (~s.visible).any()
+    lp = torch.distributions.Normal(pv.loc, pv.scale).log_prob(s.z_obj).sum(-1)
+    lq = torch.distributions.Normal(q.loc, q.scale).log_prob(s.z_obj).sum(-1)
+    torch.testing.assert_close(s.log_ratio_obj, torch.where(s.visible, lp - lq, torch.zeros_like(lp)))
+    assert torch.equal(s.z_obj[~s.visible], (p.loc + p.scale * eps)[~s.visible])
+    g = sample_files(p, None, torch.zeros(B, K, N, 2), what_dim=WHAT, eps=eps, uniform=u, prior_visible=pv)
+    vis = (u < torch.sigmoid(p.vis_logits)).unsqueeze(-1)
+    assert torch.equal(g.z_obj, torch.where(vis, pv.loc + pv.scale * eps, p.loc + p.scale * eps))
+    with pytest.raises(ValueError, match="prior_visible"):
+        sample_files(p, q, torch.zeros(B, K, N, 2), what_dim=WHAT,
+                     prior_visible=FileStats(pv.loc[..., :3], pv.scale[..., :3], pv.vis_logits))
+
+
 def test_gradients_reparameterised_z_but_not_through_visibility_sample():
     torch.manual_seed(1)
     prior_head = PriorHead(6, what_dim=WHAT, dynamics_dim=DYN, hidden=8)

@@ -46,6 +46,7 @@ class SWBConfig:
     prior_velocity_max: float = 0.0  #: > 0: the prior's velocity mean is squashed into (-c, c) per axis, c tanh(v / c) (not in the paper)
     imagination_velocity_std: float = 0.0  #: > 0: a file hidden at t-1 keeps its velocity plus N(0, s^2) per step, not the learned prior's (not in the paper)
     prior_velocity_max_std: float = 0.0  #: > 0: the prior's velocity std is softly capped here, s c / (s + c) (not in the paper)
+    reentry_velocity_std: float = 0.0  #: > 0: a file hidden at t-1 and visible at t has velocity std max(s, c) in p(z | z^vis = 1): it may re-emerge away from its imagined place (not in the paper)
     posterior_init_std: float = 0.1  #: std of the posterior at initialisation (its means start at residual 0)
     # --- background (appendix "Background") -----------------------------------------------------
     background: bool = False  #: the background module (off for sprites, on for maze and 3D)
@@ -91,6 +92,8 @@ class SWBConfig:
             raise ValueError(f"imagination_velocity_std must be >= 0, got {self.imagination_velocity_std!r}")
         if not self.prior_velocity_max >= 0:
             raise ValueError(f"prior_velocity_max must be >= 0, got {self.prior_velocity_max!r}")
+        if not self.reentry_velocity_std >= 0:
+            raise ValueError(f"reentry_velocity_std must be >= 0, got {self.reentry_velocity_std!r}")
         if not self.prior_velocity_max_std >= 0:
             raise ValueError(f"prior_velocity_max_std must be >= 0, got {self.prior_velocity_max_std!r}")
         if not self.slot_nms_radius >= 0:

@@ -387,6 +387,17 @@ class SWBWorldModel(nn.Module):
             parts[3] = parts[3] + what
         return FileStats(torch.cat(parts, -1), scale, stats.vis_logits)
 
+    def _prior_visible(self, prior: FileStats, files: TensorDict) -> FileStats | None:
+        """p(z^obj | z^vis = 1) when ``reentry_velocity_std`` > 0: the prior with the velocity std of
+        files hidden at t-1 raised to at least that value (``None``: the prior itself)."""
+        c = self.config
+        if c.reentry_velocity_std <= 0:
+            return None
+        hidden = (~files[keys.VISIBLE] & (files[keys.ID] > 0)).unsqueeze(-1)  # [*B, K, N, 1]
+        s_parts = list(prior.scale.split((3, 2, prior.scale.shape[-1] - 5), -1))
+        s_parts[1] = torch.where(hidden, s_parts[1].clamp(min=c.reentry_velocity_std), s_parts[1])
+        return prior._replace(scale=torch.cat(s_parts, -1))
+
     # --------------------------------------------------------------------------- filtering
     def filter_step(self, belief: TensorDict, pixels, action=None, *, alpha: float | None = None,
                     generator: torch.Generator | None = None) -> tuple[TensorDict, StepOutput]:
@@ -463,8 +474,9 @@ class SWBWorldModel(nn.Module):
             eps = torch.randn(prior.loc.shape, generator=generator, dtype=prior.loc.dtype, device=prior.loc.device)
             uniform = torch.rand(prior.vis_logits.shape, generator=generator, dtype=prior.loc.dtype,
                                  device=prior.loc.device)
+        prior_vis = self._prior_visible(prior, files)
         s = sample_files(prior, post, position_prev, what_dim=c.what_dim, scale_range=(c.min_scale, c.max_scale),
-                         eps=eps, uniform=uniform, generator=generator)
+                         eps=eps, uniform=uniform, generator=generator, prior_visible=prior_vis)
         new_files, next_id = self._commit(files, s, prev[NEXT_ID])
         # 8. render and weigh
         where = torch.cat((new_files[keys.POSITION], new_files[keys.SCALE], new_files[keys.DEPTH]), -1)
@@ -486,7 +498,8 @@ class SWBWorldModel(nn.Module):
         vis_signal = None
         if flip:
             vis_signal = self._flip_signal(x, prior, post, position_prev, eps, s, m, base_ratio_match, log_ratio_bg,
-                                           None if bg is None else bg.image, log_w, increment, active_prev=active)
+                                           None if bg is None else bg.image, log_w, increment, active_prev=active,
+                                           prior_visible=prior_vis)
         return out, StepOutput(increment, log_w, elbo_term, log_q_files.sum(-1), ancestors, log_lik, rendered,
                                s.log_ratio_obj, s.log_ratio_vis, log_ratio_match, log_ratio_bg, log_q_files,
                                log_q_m, s.log_q_vis, vis_signal)
@@ -524,7 +537,7 @@ class SWBWorldModel(nn.Module):
 
     @torch.no_grad()
     def _flip_signal(self, x, prior, post, position_prev, eps, s, m, log_ratio_match, log_ratio_bg, bg_image,
-                     log_w, increment, active_prev=None) -> torch.Tensor:
+                     log_w, increment, active_prev=None, prior_visible=None) -> torch.Tensor:
         """Learning signal of each file's visibility by flipping it (``visibility_signal="flip"``).
 
         For a Bernoulli z with the other latents held fixed, E_q[f] has the exact gradient
@@ -540,7 +553,8 @@ class SWBWorldModel(nn.Module):
         eye = torch.eye(N, dtype=torch.bool, device=s.visible.device)
         flipped = torch.where(eye, ~s.visible.unsqueeze(-2), s.visible.unsqueeze(-2))  # [*B, K, N(flip), N]
         inc_cf = self._counterfactual_increments(x, prior, post, position_prev, eps, flipped, m, log_ratio_match,
-                                                 log_ratio_bg, bg_image, active_prev=active_prev)  # [*B, K, N]
+                                                 log_ratio_bg, bg_image, active_prev=active_prev,
+                                                 prior_visible=prior_visible)  # [*B, K, N]
         # f with particle k's increment replaced by its flipped one, for every (k, n)
         lw_inc = log_w + increment  # [*B, K]
         full = torch.logsumexp(lw_inc, -1, keepdim=True)  # [*B, 1]
@@ -620,7 +634,8 @@ class SWBWorldModel(nn.Module):
                              bg_context=None if bg is None else bg.context, action=a)
         prior = self._residual(self.prior(e), files, prior=True, box=None)
         s = sample_files(prior, None, files[keys.POSITION], what_dim=c.what_dim,
-                         scale_range=(c.min_scale, c.max_scale), generator=generator)
+                         scale_range=(c.min_scale, c.max_scale), generator=generator,
+                         prior_visible=self._prior_visible(prior, files))
         new_files, next_id = self._commit(files, s, belief[NEXT_ID])
         where = torch.cat((new_files[keys.POSITION], new_files[keys.SCALE], new_files[keys.DEPTH]), -1)
         frame = self.renderer(new_files[keys.WHAT], where, new_files[keys.VISIBLE],
@@ -697,7 +712,7 @@ class SWBWorldModel(nn.Module):
 
     @torch.no_grad()
     def _counterfactual_increments(self, x, prior, post, position_prev, eps, visible_sets, m, log_ratio_match,
-                                   log_ratio_bg, bg_image, active_prev=None) -> torch.Tensor:
+                                   log_ratio_bg, bg_image, active_prev=None, prior_visible=None) -> torch.Tensor:
         """The log-weight increment of each particle under R other visibility sets ``[*B, K, R, N]``
         with the step's noise ``eps`` (visible files from the posterior, others from the prior) and
         matches ``m``: ``[*B, K, R]``. ``log_ratio_match`` is log p(m) − log q(m) without the
@@ -708,7 +723,8 @@ class SWBWorldModel(nn.Module):
         grow = lambda t: t.unsqueeze(-3).expand(*t.shape[:-2], R, *t.shape[-2:])  # noqa: E731  [.., N, X] -> [.., R, N, X]
         grow_stats = lambda f: FileStats(grow(f.loc), grow(f.scale), grow(f.vis_logits.unsqueeze(-1)).squeeze(-1))  # noqa: E731
         cf = sample_files(grow_stats(prior), grow_stats(post), grow(position_prev), what_dim=c.what_dim,
-                          scale_range=(c.min_scale, c.max_scale), eps=grow(eps), uniform=uniform)
+                          scale_range=(c.min_scale, c.max_scale), eps=grow(eps), uniform=uniform,
+                          prior_visible=None if prior_visible is None else grow_stats(prior_visible))
         where = torch.cat((cf.position, cf.scale, cf.depth), -1)  # [*B, K, R, N, 5]
         rendered = self.renderer(cf.what, where, cf.visible,
                                  background=None if bg_image is None else bg_image.unsqueeze(-4))

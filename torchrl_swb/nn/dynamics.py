@@ -416,6 +416,7 @@ def sample_files(
     eps: torch.Tensor | None = None,
     uniform: torch.Tensor | None = None,
     generator: torch.Generator | None = None,
+    prior_visible: FileStats | None = None,
 ) -> FileSample:
     """Sample z^vis, then z^obj from the posterior where visible and from the prior elsewhere.
 
@@ -438,6 +439,9 @@ def sample_files(
         eps: standard normal noise ``[*B, K, N, Dobj]``; drawn if ``None``.
         uniform: U[0, 1) noise ``[*B, K, N]`` for z^vis; drawn if ``None``.
         generator: for the drawn noise.
+        prior_visible: p(z^obj | z^vis = 1) when it differs from p(z^obj | z^vis = 0) (``prior``):
+            the density of the weight for visible files, and what generation draws them from
+            (``vis_logits`` are always ``prior``'s). ``None``: ``prior`` for both (the paper).
 
     Returns:
         :class:`FileSample`.
@@ -483,13 +487,17 @@ def sample_files(
     vis_f = visible.to(like.dtype)
     log_q_vis = _bernoulli_log_prob(vis_f, src.vis_logits)  # [*B, K, N]
     z_prior = prior.loc + prior.scale * eps  # [*B, K, N, Dobj]
+    pv = prior if prior_visible is None else prior_visible
+    if prior_visible is not None:
+        _expect_shape("prior_visible.loc", pv.loc, tuple(prior.loc.shape), "[*B, K, N, Dobj] of prior.loc")
     zero = torch.zeros(dims, dtype=like.dtype, device=like.device)
     if posterior is None:
-        z, log_ratio_obj, log_ratio_vis = z_prior, zero, zero
+        z = z_prior if prior_visible is None else torch.where(visible.unsqueeze(-1), pv.loc + pv.scale * eps, z_prior)
+        log_ratio_obj, log_ratio_vis = zero, zero
     else:
         z_post = posterior.loc + posterior.scale * eps  # [*B, K, N, Dobj]
         z = torch.where(visible.unsqueeze(-1), z_post, z_prior)
-        diff = _normal_log_prob(z, prior.loc, prior.scale) - _normal_log_prob(z, posterior.loc, posterior.scale)
+        diff = _normal_log_prob(z, pv.loc, pv.scale) - _normal_log_prob(z, posterior.loc, posterior.scale)
         log_ratio_obj = torch.where(visible, diff, zero)  # exactly 0 where imagined
         log_ratio_vis = _bernoulli_log_prob(vis_f, prior.vis_logits) - log_q_vis
     depth, scale, velocity, what, dynamics = z.split((1, 2, 2, what_dim, dyn_dim), dim=-1)
