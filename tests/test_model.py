@@ -10,6 +10,7 @@ import torchrl_swb  # noqa: F401
 from torchrl_swb import keys
 from torchrl_swb.config import SWBConfig
 from torchrl_swb.model import NEXT_ID, SWBWorldModel, as_image, vimco_signal
+from torchrl_swb.nn.dynamics import FileStats
 
 CFG = SWBConfig.tiny()
 
@@ -528,3 +529,20 @@ def test_reentry_velocity_std_changes_only_files_that_re_emerge():
     assert torch.all(diff[reemerge] != 0)
     with pytest.raises(ValueError, match="reentry_velocity_std"):
         CFG.replace(reentry_velocity_std=-1.0)
+
+
+@pytest.mark.parametrize("wrap", [False, True])
+def test_wrap_x_posterior_velocity_takes_the_short_way_round(wrap):
+    """A file at x = 0.98 whose glimpse box is at x = -0.98: with wrap_x its posterior velocity
+    mean is +0.04 (it moved on past the border), without it -1.96 (a jump back)."""
+    m = SWBWorldModel(CFG.replace(wrap_x=wrap))
+    files = m.init_belief([1], 1)["files"]
+    files["position"] = torch.tensor([0.98, 0.1]).expand_as(files["position"]).clone()
+    D = 5 + CFG.what_dim + CFG.dynamics_dim
+    stats = FileStats(torch.zeros(1, 1, CFG.num_files, D), torch.ones(1, 1, CFG.num_files, D),
+                      torch.zeros(1, 1, CFG.num_files))
+    box = torch.tensor([-0.98, 0.1, 0.1, 0.1]).expand(1, 1, CFG.num_files, 4)
+    post = m._residual(stats, files, prior=False, box=box, what=torch.zeros(1, 1, CFG.num_files, CFG.what_dim),
+                       position_prev=files["position"])
+    expected = torch.tensor([0.04 if wrap else -1.96, 0.0]).expand(1, 1, CFG.num_files, 2)
+    torch.testing.assert_close(post.loc[..., 3:5], expected)

@@ -247,6 +247,19 @@ def test_prior_visible_is_the_density_of_visible_files_and_what_generation_draws
                      prior_visible=FileStats(pv.loc[..., :3], pv.scale[..., :3], pv.vis_logits))
 
 
+def test_wrap_x_puts_positions_on_a_circle_in_x_only():
+    p, q = _stats((B, K, N), 0.0), _stats((B, K, N), 0.0)
+    eps, u = torch.randn(B, K, N, DOBJ), torch.rand(B, K, N)
+    prev = torch.randn(B, K, N, 2) * 2
+    plain = sample_files(p, q, prev, what_dim=WHAT, eps=eps, uniform=u)
+    wrapped = sample_files(p, q, prev, what_dim=WHAT, eps=eps, uniform=u, wrap_x=True)
+    x, y = wrapped.position[..., 0], wrapped.position[..., 1]
+    assert ((x >= -1) & (x < 1)).all() and torch.equal(y, plain.position[..., 1])
+    k = torch.round((plain.position[..., 0] - x) / 2)  # whole turns only
+    torch.testing.assert_close(plain.position[..., 0] - x, 2 * k)
+    assert torch.equal(wrapped.velocity, plain.velocity)
+
+
 def test_gradients_reparameterised_z_but_not_through_visibility_sample():
     torch.manual_seed(1)
     prior_head = PriorHead(6, what_dim=WHAT, dynamics_dim=DYN, hidden=8)

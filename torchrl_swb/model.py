@@ -57,6 +57,7 @@ from .nn.dynamics import (
     file_state_dim,
     free_longest_invisible,
     sample_files,
+    wrap_coordinate,
     update_invisible_steps,
 )
 from .nn.encoder import GridEncoder, select_top_m
@@ -383,7 +384,10 @@ class SWBWorldModel(nn.Module):
             parts[3] = parts[3] + files[keys.WHAT]
         else:
             parts[1] = parts[1] + _logit((box[..., 2:] - lo) / (hi - lo))
-            parts[2] = parts[2] + (box[..., :2] - position_prev)
+            step = box[..., :2] - position_prev
+            if c.wrap_x:  # the shortest way round: a sprite passing the border moves on, it does not jump back
+                step = torch.cat((wrap_coordinate(step[..., :1]), step[..., 1:]), -1)
+            parts[2] = parts[2] + step
             parts[3] = parts[3] + what
         return FileStats(torch.cat(parts, -1), scale, stats.vis_logits)
 
@@ -476,7 +480,7 @@ class SWBWorldModel(nn.Module):
                                  device=prior.loc.device)
         prior_vis = self._prior_visible(prior, files)
         s = sample_files(prior, post, position_prev, what_dim=c.what_dim, scale_range=(c.min_scale, c.max_scale),
-                         eps=eps, uniform=uniform, generator=generator, prior_visible=prior_vis)
+                         eps=eps, uniform=uniform, generator=generator, prior_visible=prior_vis, wrap_x=c.wrap_x)
         new_files, next_id = self._commit(files, s, prev[NEXT_ID])
         # 8. render and weigh
         where = torch.cat((new_files[keys.POSITION], new_files[keys.SCALE], new_files[keys.DEPTH]), -1)
@@ -635,7 +639,7 @@ class SWBWorldModel(nn.Module):
         prior = self._residual(self.prior(e), files, prior=True, box=None)
         s = sample_files(prior, None, files[keys.POSITION], what_dim=c.what_dim,
                          scale_range=(c.min_scale, c.max_scale), generator=generator,
-                         prior_visible=self._prior_visible(prior, files))
+                         prior_visible=self._prior_visible(prior, files), wrap_x=c.wrap_x)
         new_files, next_id = self._commit(files, s, belief[NEXT_ID])
         where = torch.cat((new_files[keys.POSITION], new_files[keys.SCALE], new_files[keys.DEPTH]), -1)
         frame = self.renderer(new_files[keys.WHAT], where, new_files[keys.VISIBLE],
@@ -724,7 +728,7 @@ class SWBWorldModel(nn.Module):
         grow_stats = lambda f: FileStats(grow(f.loc), grow(f.scale), grow(f.vis_logits.unsqueeze(-1)).squeeze(-1))  # noqa: E731
         cf = sample_files(grow_stats(prior), grow_stats(post), grow(position_prev), what_dim=c.what_dim,
                           scale_range=(c.min_scale, c.max_scale), eps=grow(eps), uniform=uniform,
-                          prior_visible=None if prior_visible is None else grow_stats(prior_visible))
+                          prior_visible=None if prior_visible is None else grow_stats(prior_visible), wrap_x=c.wrap_x)
         where = torch.cat((cf.position, cf.scale, cf.depth), -1)  # [*B, K, R, N, 5]
         rendered = self.renderer(cf.what, where, cf.visible,
                                  background=None if bg_image is None else bg_image.unsqueeze(-4))

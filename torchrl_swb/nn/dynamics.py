@@ -406,6 +406,17 @@ def _check_stats(name: str, s: FileStats) -> tuple[int, ...]:
     return dims
 
 
+def wrap_coordinate(x: torch.Tensor) -> torch.Tensor:
+    """``x`` wrapped into [-1, 1) (period 2); the gradient is 1 everywhere but at the seam.
+
+    Also the shortest signed difference on the circle when applied to a difference.
+
+    >>> wrap_coordinate(torch.tensor([0.5, 1.0, 1.3, -1.2, 2.0])).tolist()
+    [0.5, -1.0, -0.7000000476837158, 0.7999999523162842, 0.0]
+    """
+    return torch.remainder(x + 1.0, 2.0) - 1.0
+
+
 def sample_files(
     prior: FileStats,
     posterior: FileStats | None,
@@ -417,6 +428,7 @@ def sample_files(
     uniform: torch.Tensor | None = None,
     generator: torch.Generator | None = None,
     prior_visible: FileStats | None = None,
+    wrap_x: bool = False,
 ) -> FileSample:
     """Sample z^vis, then z^obj from the posterior where visible and from the prior elsewhere.
 
@@ -442,6 +454,8 @@ def sample_files(
         prior_visible: p(z^obj | z^vis = 1) when it differs from p(z^obj | z^vis = 0) (``prior``):
             the density of the weight for visible files, and what generation draws them from
             (``vis_logits`` are always ``prior``'s). ``None``: ``prior`` for both (the paper).
+        wrap_x: the x coordinate lives on a circle: position x is wrapped into [-1, 1)
+            (:func:`wrap_coordinate`).
 
     Returns:
         :class:`FileSample`.
@@ -505,6 +519,8 @@ def sample_files(
         lo, hi = scale_range
         scale = lo + (hi - lo) * torch.sigmoid(scale)
     position = position_prev + velocity  # velocity offset
+    if wrap_x:
+        position = torch.cat((wrap_coordinate(position[..., :1]), position[..., 1:]), -1)
     return FileSample(
         visible, z, depth, scale, velocity, what, dynamics, position, log_ratio_obj, log_ratio_vis, log_q_vis
     )
