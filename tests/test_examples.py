@@ -63,6 +63,23 @@ def test_pretrain_example_trains_the_aesmc_baseline_and_its_probe(tmp_path):
     assert "AESMC K=10" in rows and "segment_log_lik" not in rows["AESMC K=10"]["tracking"]
 
 
+def test_pretrain_maze_config_trains_an_action_conditioned_model(tmp_path):
+    """--config-name pretrain_maze: the maze preset (background, N = 8, 5 actions) on recorded maze data."""
+    out = run(
+        "pretrain.py", "--config-name", "pretrain_maze", f"data.path={tmp_path}/ds", "data.num_episodes=2",
+        "data.max_steps=10", "data.num_envs=1", "train.iterations=3", "train.space_iterations=1", "train.batch_size=1",
+        "train.seq_len=3", "train.space_batch=2", "train.num_particles=2", "train.log_every=1", "eval.episodes=1",
+        "eval.steps=4", "eval.every_minutes=100", f"out={tmp_path}/run", "progress=false", "logger=none", "threads=1",
+        f"hydra.run.dir={tmp_path}/hydra", cwd=tmp_path,
+    )
+    assert "trained 3 iterations" in out and "held-out:" in out
+    model = SWBWorldModel.load(tmp_path / "run" / "model.pt")
+    c = model.config
+    assert (c.num_files, c.grid_size, c.background, c.num_actions) == (8, 16, True, 5)
+    assert c.prior_velocity_max == 0.5 and c.match_exclusive  # the maze yaml's value and pretrain.yaml's switch
+    assert json.loads((tmp_path / "ds" / "dataset.json").read_text())["env_id"] == "swb/Maze-v0"
+
+
 def test_pretrain_example_smoke(tmp_path):
     from torchrl_swb.model import SWBWorldModel
 
