@@ -126,8 +126,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--ks", type=int, nargs="+", default=[10, 3, 1])
     parser.add_argument("--seeds", type=int, default=3)
-    parser.add_argument("--frames", type=int, default=100_000, help="frames per run")
-    parser.add_argument("--test-interval", type=int, default=10_000)
+    # 24 runs (4 rows x 2 observabilities x 3 seeds) at ~30 frames/s, two at a time: ~4 hours here
+    parser.add_argument("--frames", type=int, default=30_000, help="frames per run")
+    parser.add_argument("--test-interval", type=int, default=5_000)
     parser.add_argument("--jobs", type=int, default=1, help="runs at a time")
     parser.add_argument("--threads", type=int, default=1, help="torch threads per run")
     parser.add_argument("--no-dvrl", action="store_true")
