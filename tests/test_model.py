@@ -546,3 +546,24 @@ def test_wrap_x_posterior_velocity_takes_the_short_way_round(wrap):
                        position_prev=files["position"])
     expected = torch.tensor([0.04 if wrap else -1.96, 0.0]).expand(1, 1, CFG.num_files, 2)
     torch.testing.assert_close(post.loc[..., 3:5], expected)
+
+
+def test_dynamics_blind_to_visibility_imagines_a_hidden_file_as_if_seen():
+    """dynamics_sees_visibility=False: flipping z^vis of active files at t-1 changes nothing of the
+    prior (the file interaction, heads and RNN read z^vis = 1 for every active file); with the
+    paper's default it does change the prior."""
+    px = sprite_frames(1)
+    for sees in (True, False):
+        torch.manual_seed(0)
+        m = SWBWorldModel(CFG.replace(dynamics_sees_visibility=sees))
+        for w in m.prior.parameters():  # the heads start at residual 0: make the prior depend on its input
+            w.data.normal_(0.0, 0.3)
+        b = m.init_belief([2], 3)
+        with torch.no_grad():
+            b, _ = m.filter_step(b, px[:, 0], generator=torch.Generator().manual_seed(0))
+            b["files", "id"] = torch.arange(1, CFG.num_files + 1).expand_as(b["files", "id"]).clone()
+            flipped = b.clone()
+            flipped["files", "visible"] = ~b["files", "visible"]
+            g1, g2 = (m.generate(x, 1, generator=torch.Generator().manual_seed(5))[0] for x in (b, flipped))
+        same = torch.equal(g1["files", "velocity"], g2["files", "velocity"])
+        assert same == (not sees)

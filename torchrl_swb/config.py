@@ -46,6 +46,7 @@ class SWBConfig:
     prior_velocity_max: float = 0.0  #: > 0: the prior's velocity mean is squashed into (-c, c) per axis, c tanh(v / c) (not in the paper)
     imagination_velocity_std: float = 0.0  #: > 0: a file hidden at t-1 keeps its velocity plus N(0, s^2) per step, not the learned prior's (not in the paper)
     prior_velocity_max_std: float = 0.0  #: > 0: the prior's velocity std is softly capped here, s c / (s + c) (not in the paper)
+    dynamics_sees_visibility: bool = True  #: False: the file interaction, prior / posterior heads and RNN get z^vis = 1 for every active file, so a hidden file is imagined by the dynamics learned on visible steps (matching still sees z^vis; not in the paper)
     wrap_x: bool = False  #: positions wrap in x (period 2, [-1, 1)): a world whose objects leave at the right border and re-enter at the left, as Branching Sprites (not in the paper)
     reentry_velocity_std: float = 0.0  #: > 0: a file hidden at t-1 and visible at t has velocity std max(s, c) in p(z | z^vis = 1): it may re-emerge away from its imagined place (not in the paper)
     posterior_init_std: float = 0.1  #: std of the posterior at initialisation (its means start at residual 0)

@@ -341,6 +341,13 @@ class SWBWorldModel(nn.Module):
         active = (files[keys.ID] > 0).unsqueeze(-1).to(state.dtype)
         return state, torch.cat((state, active, files[keys.HIDDEN]), -1)  # [*B, K, N, Df]
 
+    def _dynamics_state(self, state: torch.Tensor, active: torch.Tensor) -> torch.Tensor:
+        """The file state the dynamics read: ``state`` itself, or with ``dynamics_sees_visibility=False``
+        its z^vis feature (the last) replaced by 1 for active files (0 for inactive ones)."""
+        if self.config.dynamics_sees_visibility:
+            return state
+        return torch.cat((state[..., :-1], active.unsqueeze(-1).to(state.dtype)), -1)
+
     def _action(self, action, batch: tuple[int, ...]) -> torch.Tensor | None:
         A = self.config.num_actions
         if A == 0:
@@ -462,7 +469,8 @@ class SWBWorldModel(nn.Module):
             bg = self.background(prev[keys.BACKGROUND], files[keys.POSITION], files[keys.SCALE],
                                  self.background.encode(x), generator=generator)
         # 6. dynamics, imagination
-        e = self.interaction(state, files[keys.HIDDEN], active, bg_context=None if bg is None else bg.context, action=a)
+        e = self.interaction(self._dynamics_state(state, active), files[keys.HIDDEN], active,
+                             bg_context=None if bg is None else bg.context, action=a)
         prior = self._residual(self.prior(e), files, prior=True, box=None)
         what_base = torch.where((m == 0).unsqueeze(-1), files[keys.WHAT], gather_slots(slot_what, m))  # [*B, K, N, Dw]
         # a file bound at this step has no previous position: its proposal centre stands in for it,
@@ -585,7 +593,8 @@ class SWBWorldModel(nn.Module):
         active = new_ids > 0
         visible = visible & active
         state = file_features(s.position, s.scale, s.depth, s.velocity, s.what, s.dynamics, visible)
-        hidden = self.rnn(state, files[keys.HIDDEN], reset=ids == 0, active=active)  # [*B, K, N, Dh]
+        hidden = self.rnn(self._dynamics_state(state, active), files[keys.HIDDEN], reset=ids == 0,
+                          active=active)  # [*B, K, N, Dh]
         keep = active.unsqueeze(-1).to(state.dtype)
         new = TensorDict(
             {keys.ID: new_ids, keys.VISIBLE: visible, keys.POSITION: s.position * keep, keys.SCALE: s.scale * keep,
@@ -634,7 +643,7 @@ class SWBWorldModel(nn.Module):
         bg = None
         if self.background is not None:
             bg = self.background(belief[keys.BACKGROUND], files[keys.POSITION], files[keys.SCALE], None, generator=generator)
-        e = self.interaction(state, files[keys.HIDDEN], files[keys.ID] > 0,
+        e = self.interaction(self._dynamics_state(state, files[keys.ID] > 0), files[keys.HIDDEN], files[keys.ID] > 0,
                              bg_context=None if bg is None else bg.context, action=a)
         prior = self._residual(self.prior(e), files, prior=True, box=None)
         s = sample_files(prior, None, files[keys.POSITION], what_dim=c.what_dim,
