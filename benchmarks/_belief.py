@@ -22,12 +22,22 @@ RESULTS = ROOT / "benchmarks" / "results"
 CHECKPOINTS = ROOT / "checkpoints"
 
 
-def load_swb(path: str | None, name: str = "branching_sprites") -> SWBWorldModel | None:
-    """A checkpoint file, or the shipped ``name`` when ``path`` is None; None if neither exists."""
+def _same_size(model, name: str, image_size: int | None):
+    """The shipped ``model`` itself, or None (with a note) when its image size is not ``image_size``."""
+    if image_size is not None and model.config.image_size != image_size:
+        print(f"skipping the shipped {name}: its image size {model.config.image_size} is not the "
+              f"{image_size} of the SWB model under test")
+        return None
+    return model
+
+
+def load_swb(path: str | None, name: str = "branching_sprites", *, image_size: int | None = None) -> SWBWorldModel | None:
+    """A checkpoint file, or the shipped ``name`` when ``path`` is None; None if neither exists,
+    or if the shipped one's image size differs from ``image_size`` (the row is then skipped)."""
     if path:
         return SWBWorldModel.load(path)
     if (CHECKPOINTS / f"{name}.pt").exists():
-        return SWBWorldModel.from_pretrained(name)
+        return _same_size(SWBWorldModel.from_pretrained(name), name, image_size)
     return None
 
 
@@ -48,10 +58,13 @@ def probe_path(path: str | Path) -> Path:
     return path.with_name(path.stem + "_probe.pt")
 
 
-def load_aesmc(path: str | None, name: str = "aesmc_sprites") -> AESMCRow | None:
-    """An AESMC checkpoint and its probe, or the shipped ``name``; None if absent."""
-    path = Path(path) if path else CHECKPOINTS / f"{name}.pt"
-    return AESMCRow(path) if path.exists() else None
+def load_aesmc(path: str | None, name: str = "aesmc_sprites", *, image_size: int | None = None) -> AESMCRow | None:
+    """An AESMC checkpoint and its probe, or the shipped ``name``; None if absent (or, shipped, of
+    another image size than ``image_size``)."""
+    if path:
+        return AESMCRow(path)
+    path = CHECKPOINTS / f"{name}.pt"
+    return _same_size(AESMCRow(path), name, image_size) if path.exists() else None
 
 
 def episodes_for(env_id: str, num_episodes: int, steps: int, image_size: int, segments: bool = True):

@@ -49,9 +49,11 @@ def main() -> None:
     K = 10
     if args.quick:
         args.episodes, args.steps, args.condition, K = 2, 12, 4, 3
-    rows = [("SWB", load_swb(args.swb)),
-            ("SWB No-Match-Interaction", load_swb(args.no_match_interaction, "ablation_no_match_interaction")),
-            ("SWB No-Glimpse", load_swb(args.no_glimpse, "ablation_no_glimpse"))]
+    swb = load_swb(args.swb)
+    size = None if swb is None else swb.config.image_size
+    rows = [("SWB", swb),
+            ("SWB No-Match-Interaction", load_swb(args.no_match_interaction, "ablation_no_match_interaction", image_size=size)),
+            ("SWB No-Glimpse", load_swb(args.no_glimpse, "ablation_no_glimpse", image_size=size))]
     missing = [label for label, m in rows if m is None]
     rows = [(label, m) for label, m in rows if m is not None]
     if not rows or rows[0][0] != "SWB":

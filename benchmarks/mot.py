@@ -71,7 +71,7 @@ def main() -> None:
     if args.invisibility_counter:
         swb.config = swb.config.replace(invisibility_counter=True)
     rows = [(f"SWB K={k}", swb, k) for k in sorted(args.ks)]
-    gswm = load_swb(args.gswm, "gswm_like_sprites")
+    gswm = load_swb(args.gswm, "gswm_like_sprites", image_size=None if swb is None else swb.config.image_size)
     if gswm is not None:
         rows.append(("GSWM-like", gswm, 1))
     episodes = episodes_for(ENV, args.episodes, args.steps, swb.config.image_size, segments=False)

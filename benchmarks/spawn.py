@@ -63,7 +63,7 @@ def main() -> None:
     if swb is None:
         raise SystemExit("no SWB model: pass --swb PATH")
     rows = [(f"SWB K={k} N={n}", swb, k, n) for k, n in settings_rows]
-    gswm = load_swb(args.gswm, "gswm_like_sprites")
+    gswm = load_swb(args.gswm, "gswm_like_sprites", image_size=None if swb is None else swb.config.image_size)
     if gswm is not None:
         rows.append(("GSWM-like N=8", gswm, 1, 8))
     episodes = episodes_for(ENV, args.episodes, args.steps, swb.config.image_size)

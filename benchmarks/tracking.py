@@ -43,12 +43,12 @@ def load_rows(args) -> list[tuple[str, object, int]]:
     swb = load_swb(args.swb)
     if swb is not None:
         rows += [(f"SWB K={k}", swb, k) for k in args.ks]
-    gswm = load_swb(args.gswm, "gswm_like_sprites")
+    gswm = load_swb(args.gswm, "gswm_like_sprites", image_size=None if swb is None else swb.config.image_size)
     if gswm is not None:
         if gswm.config.object_permanence:
             raise ValueError(f"--gswm must be a model with object_permanence=False, got {args.gswm}")
         rows.append(("GSWM-like", gswm, 1))
-    aesmc = load_aesmc(args.aesmc)
+    aesmc = load_aesmc(args.aesmc, image_size=None if swb is None else swb.config.image_size)
     if aesmc is not None:
         rows.append(("AESMC K=10", aesmc, 10))
     if not rows:
