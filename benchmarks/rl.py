@@ -38,10 +38,10 @@ def grid(args) -> list[dict]:
             for k in args.ks]
     if (EXAMPLES / "dvrl.py").exists() and not args.no_dvrl:
         rows.append({"label": "DVRL", "script": "dvrl.py", "overrides": []})
-    runs = []
-    for row in rows:
+    runs = []  # seed-major: every row and observability gets seed 0 before any gets seed 1
+    for seed in range(args.seeds):
         for observable in (False, True):
-            for seed in range(args.seeds):
+            for row in rows:
                 name = f"{row['label'].replace(' ', '_').replace('=', '')}/{'full' if observable else 'partial'}/seed{seed}"
                 runs.append({**row, "observable": observable, "seed": seed, "name": name})
     return runs
@@ -65,10 +65,17 @@ def kept(run: dict, args) -> Path:
     return Path(args.keep) / f"{run['name'].replace('/', '__')}.json"
 
 
+def _kept_frames(keep: Path) -> int | None:
+    """The frame budget of a kept summary (``None``: none kept); one of another budget is run again."""
+    if not keep.exists():
+        return None
+    return json.loads(keep.read_text()).get("frames")
+
+
 def run_one(run: dict, args) -> dict:
     out = Path(args.runs) / run["name"]
     summary, keep = out / "summary.json", kept(run, args)
-    if keep.exists():
+    if _kept_frames(keep) == args.frames:
         return {"name": run["name"], "status": "done before"}
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.time()
@@ -88,7 +95,7 @@ def curves(runs: list[dict], args) -> dict:
     rows: dict = {}
     for run in runs:
         summary = kept(run, args)
-        if not summary.exists():
+        if _kept_frames(summary) != args.frames:
             continue
         evals = json.loads(summary.read_text())["eval_rewards"]
         key = f"{run['label']} ({'fully' if run['observable'] else 'partially'} observable)"
@@ -126,9 +133,11 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--ks", type=int, nargs="+", default=[10, 3, 1])
     parser.add_argument("--seeds", type=int, default=3)
-    # 24 runs (4 rows x 2 observabilities x 3 seeds) at ~30 frames/s, two at a time: ~4 hours here
-    parser.add_argument("--frames", type=int, default=30_000, help="frames per run")
-    parser.add_argument("--test-interval", type=int, default=5_000)
+    # 24 runs (4 rows x 2 observabilities x 3 seeds); measured ~125 frames/s a run at one thread beside
+    # another job (30k frames in 190-245 s), so 100k frames take ~14 min a run: ~6 h at one job, ~3 h at two.
+    # At 30k frames no row had learned (greedy evaluation rewards within +-1.75 of 0 at every point).
+    parser.add_argument("--frames", type=int, default=100_000, help="frames per run")
+    parser.add_argument("--test-interval", type=int, default=10_000)
     parser.add_argument("--jobs", type=int, default=1, help="runs at a time")
     parser.add_argument("--threads", type=int, default=1, help="torch threads per run")
     parser.add_argument("--no-dvrl", action="store_true")

@@ -13,4 +13,8 @@ data:
 model:
   preset: foodchase
   overrides: {}                  # movers advance 0.05 m a step: pretrain.yaml's velocity bound 0.2 holds
+train:
+  space_iterations: 850
+  space_background_iterations: 250   # the room to the background first (without it: the background drew
+                                     # the room, every cell turned off, the small movers were drawn by nothing)
 out: outputs/pretrain_foodchase

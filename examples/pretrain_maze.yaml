@@ -15,4 +15,9 @@ model:
   overrides:
     prior_velocity_max: 0.5      # objects step one cell (10 px = 0.31 of the [-1, 1] frame) per step
     prior_velocity_max_std: 0.2
+    background_grid: 8           # a spatial z^bg [4, 8, 8]: a new random maze each episode (16 numbers did not hold it)
+    background_dim: 256
+train:
+  space_iterations: 850
+  space_background_iterations: 250   # the walls to the background first, else the cells draw them
 out: outputs/pretrain_maze

@@ -112,3 +112,11 @@ def test_rl_benchmark_quick_runs_the_grid_and_resumes(tmp_path):
     assert json.loads((tmp_path / "rl.json").read_text())["curves"] == result["curves"]
     assert [r["status"] for r in json.loads((tmp_path / "rl.json").read_text())["runs"]] == ["done before"] * 4
     assert (tmp_path / "rl.png").exists()
+    # a kept summary of another frame budget is neither reused nor plotted: that run runs again
+    other = sorted((tmp_path / "kept").glob("*.json"))[0]
+    other.write_text(json.dumps({**json.loads(other.read_text()), "frames": 999}))
+    third = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert third.returncode == 0
+    statuses = {r["name"].replace("/", "__") + ".json": r["status"] for r in json.loads((tmp_path / "rl.json").read_text())["runs"]}
+    assert statuses.pop(other.name) == "ran" and set(statuses.values()) == {"done before"}
+    assert json.loads(other.read_text())["frames"] == 40

@@ -2,6 +2,7 @@
 import pytest
 import torch
 
+from torchrl_swb.config import SWBConfig
 from torchrl_swb.nn.background import Background
 
 B, K, N, DBG, S = 2, 3, 4, 6, 32
@@ -145,3 +146,73 @@ def test_shape_errors_name_the_argument():
         bg(torch.randn(B, K, DBG), pos, scale[..., :1], enc)
     with pytest.raises(ValueError, match="image_size"):
         Background(image_size=30)
+
+
+# --- spatial z^bg (background_grid > 0; not in the paper) ---------------------------------------
+
+def _spatial(**kw):
+    base = dict(bg_dim=2 * 8 * 8, image_size=32, grid=8, enc_dim=8, hidden_dim=8, context_dim=5, crop_size=8,
+                channels=4, render_channels=(4, 4, 4, 4), context_channels=(4, 4))
+    return Background(**{**base, **kw})
+
+
+def test_spatial_posterior_and_render_are_local():
+    """A spatial z^bg is a map: a change in one image corner moves only nearby latent cells, and a
+    change of one latent cell redraws only its neighbourhood of the image."""
+    torch.manual_seed(0)
+    bg = _spatial()
+    x = torch.rand(1, 3, 32, 32)
+    x2 = x.clone()
+    x2[..., :4, :4] = 1 - x2[..., :4, :4]  # top-left 4 x 4 pixels (latent cell (0, 0))
+    z = torch.zeros(1, 1, bg.bg_dim)
+    loc = lambda img: bg.posterior(z, bg.encode(img)).loc.view(2, 8, 8)  # noqa: E731  [c, s, s]
+    moved = (loc(x2) - loc(x)).abs().amax(0) > 1e-6  # [8, 8]
+    assert moved[0, 0] and not moved[4:, :].any() and not moved[:, 4:].any()
+    # render: one latent cell at (7, 7) changed -> pixels far from the bottom-right corner unchanged
+    z1 = torch.randn(1, 1, bg.bg_dim)
+    z2 = z1.view(2, 8, 8).clone()
+    z2[:, 7, 7] += 3.0
+    diff = (bg.render(z2.view(1, 1, -1)) - bg.render(z1)).abs().amax(2)[0, 0]  # [H, W]
+    assert diff[28:, 28:].max() > 1e-4 and diff[:20, :].max() == 0 and diff[:, :20].max() == 0
+
+
+def test_spatial_background_learns_layouts_a_vector_cannot():
+    """Random per-image block layouts (16 independent bits, like a new maze per episode): the
+    spatial background reconstructs them far better than a 16-number vector state in the same
+    number of steps (150 Adam steps; measured: 0.07 % vs 30 % of pixels off by > 0.3)."""
+    gen = torch.Generator().manual_seed(0)
+    bits = torch.rand(256, 1, 4, 4, generator=gen) > 0.5
+    data = bits.float().repeat_interleave(8, -1).repeat_interleave(8, -2).expand(-1, 3, -1, -1) * 0.6  # [256, 3, 32, 32]
+
+    def fit(bg):
+        opt = torch.optim.Adam(bg.parameters(), lr=3e-3)
+        z0 = torch.zeros(32, 1, bg.bg_dim)
+        box = torch.zeros(32, 1, 1, 2)
+        for step in range(150):
+            x = data[torch.randint(256, (32,), generator=gen)]
+            out = bg(z0, box, box + 0.2, bg.encode(x))
+            loss = -(torch.distributions.Normal(out.image[:, 0], 0.1).log_prob(x).sum((1, 2, 3)) + out.log_ratio[:, 0]).mean()
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        with torch.no_grad():
+            x = data[:64]
+            out = bg(torch.zeros(64, 1, bg.bg_dim), torch.zeros(64, 1, 1, 2), torch.full((64, 1, 1, 2), 0.2), bg.encode(x),
+                     eps=torch.zeros(64, 1, bg.bg_dim))
+            return (out.image[:, 0] - x).abs().gt(0.3).float().mean().item()  # fraction of wrong pixels
+
+    torch.manual_seed(0)
+    wrong_spatial = fit(_spatial(channels=8, hidden_dim=16))
+    torch.manual_seed(0)
+    wrong_vector = fit(Background(bg_dim=16, image_size=32, enc_dim=32, hidden_dim=32, context_dim=5, crop_size=8,
+                                  channels=8, render_channels=(8, 8, 8, 8), context_channels=(4, 4)))
+    assert wrong_spatial < 0.02 and wrong_vector > 3 * wrong_spatial, (wrong_spatial, wrong_vector)
+
+
+def test_spatial_grid_arguments_are_checked():
+    with pytest.raises(ValueError, match="grid must be"):
+        _spatial(grid=6)
+    with pytest.raises(ValueError, match="bg_dim must be a multiple of grid"):
+        _spatial(bg_dim=100)
+    with pytest.raises(ValueError, match="background_dim must be a multiple of background_grid"):
+        SWBConfig.tiny(background=True, background_grid=4, background_dim=20)

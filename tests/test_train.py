@@ -80,3 +80,49 @@ def test_sampler_gives_the_action_that_led_to_each_frame(tmp_path):
         assert torch.equal(batch["action"][b], expected), (e, t)
         seen_start |= t == 0
     assert seen_start
+
+
+def test_episode_medians_are_the_static_background():
+    """A static scene with one square that moves every step: the per-pixel temporal median of the
+    episode is the scene without the square (the warm-up's target)."""
+    from tensordict import TensorDict
+
+    E, T, S = 2, 7, 16
+    static = torch.randint(0, 255, (E, S, S, 3), generator=torch.Generator().manual_seed(1), dtype=torch.uint8)
+    scene = static[:, None].expand(E, T, S, S, 3).clone()
+    for t in range(T):
+        scene[:, t, 2:4, 2 * t : 2 * t + 2] = 255  # the mover covers a pixel at most once in T = 7 steps
+    ds = TensorDict({"pixels": scene, "valid": torch.ones(E, T, dtype=torch.bool)}, batch_size=[E, T])
+    sampler = SequenceSampler(ds, 3, 2, torch.Generator().manual_seed(0))
+    assert torch.equal(sampler.episode_medians(), static)
+    frames, medians = sampler.frames(5, with_median=True)
+    for f, m in zip(frames, medians):  # each frame comes with its own episode's median
+        assert any(torch.equal(m, static[e]) for e in range(E))
+        assert 0 < (f != m).any(-1).sum() <= 4  # they differ exactly on the 2 x 2 square
+
+
+def test_background_warmup_trains_the_background_alone(dataset):
+    """space_background_iterations: the first curriculum steps move only the background's
+    parameters (no foreground cell is drawn), the later SPACE steps the encoder too."""
+    torch.manual_seed(0)
+    model = SWBWorldModel(SWBConfig.tiny(background=True))
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    hist = train(model, dataset, small(iterations=2, space_iterations=2, space_background_iterations=2), progress=False)
+    assert [r["phase"] for r in hist] == ["space", "space"]
+    changed = {k for k, v in model.state_dict().items() if not torch.equal(v, before[k])}
+    assert changed and all(k.startswith("background.") for k in changed), sorted(changed)[:5]
+    assert any(k.startswith("background.render") for k in changed)
+    train(model, dataset, small(iterations=3, space_iterations=3, space_background_iterations=2), progress=False)
+    assert any(k.startswith("encoder.") and not torch.equal(v, before[k]) for k, v in model.state_dict().items())
+
+
+def test_space_loss_background_only_scores_the_target():
+    torch.manual_seed(0)
+    model = SWBWorldModel(SWBConfig.tiny(background=True))
+    x, target = torch.rand(3, 3, 32, 32), torch.rand(3, 3, 32, 32)
+    out = model.space_loss(x, foreground=False, target=target, generator=torch.Generator().manual_seed(0))
+    from torchrl_swb.nn.renderer import gaussian_log_likelihood
+    assert torch.allclose(out.log_likelihood, gaussian_log_likelihood(target, out.reconstruction, model.config.sigma).mean())
+    assert out.kl_pres == 0 and out.kl_what == 0
+    full = model.space_loss(x, generator=torch.Generator().manual_seed(0))
+    assert full.kl_pres > 0  # with the cells

@@ -53,6 +53,7 @@ class SWBConfig:
     # --- background (appendix "Background") -----------------------------------------------------
     background: bool = False  #: the background module (off for sprites, on for maze and 3D)
     background_dim: int = 16  #: background state size
+    background_grid: int = 0  #: 0: z^bg a vector (paper); s > 0: a spatial [background_dim / s², s, s] map with convolutional prior / posterior (not in the paper; the maze's random walls)
     background_context_dim: int = 32  #: per-file background context size
     # --- likelihood and SMC ---------------------------------------------------------------------
     compositing: str = "depth"  #: "depth" (paper: depth-weighted mix) or "sum" (duplicates add up; not the paper's)
@@ -73,6 +74,11 @@ class SWBConfig:
     null_slot_invisible: bool = False  #: a file matched to the null slot is invisible, q(z^vis=1 | m=0) = 0 (not in the paper)
 
     def __post_init__(self) -> None:
+        if not isinstance(self.background_grid, int) or self.background_grid < 0:
+            raise ValueError(f"background_grid must be an int >= 0, got {self.background_grid!r}")
+        if self.background_grid and self.background_dim % self.background_grid**2:
+            raise ValueError(f"background_dim must be a multiple of background_grid**2 = {self.background_grid**2}, "
+                             f"got {self.background_dim}")
         for name in ("image_size", "grid_size", "num_slots", "num_files", "what_dim", "dynamics_dim",
                      "hidden_dim", "glimpse_size", "glimpse_dim", "mlp_dim", "match_dim", "num_particles"):
             value = getattr(self, name)

@@ -60,7 +60,7 @@ from .nn.dynamics import (
     wrap_coordinate,
     update_invisible_steps,
 )
-from .nn.encoder import GridEncoder, select_top_m
+from .nn.encoder import GridEncoder, SpaceLoss, select_top_m
 from .nn.glimpse import GlimpseEncoder, GlimpseProposal
 from .nn.matching import FileSlotMatcher, gather_slots
 from .nn.renderer import GlimpseDecoder, Renderer, gaussian_log_likelihood
@@ -276,7 +276,7 @@ class SWBWorldModel(nn.Module):
         obs_dim = (c.glimpse_dim if c.use_glimpse else self.encoder.slot_dim) + 4  # + proposal box
         self.background = (
             Background(bg_dim=c.background_dim, image_size=c.image_size, context_dim=c.background_context_dim,
-                       crop_size=c.glimpse_size)
+                       crop_size=c.glimpse_size, grid=c.background_grid)
             if c.background else None
         )
         self.interaction = FileInteraction(
@@ -658,6 +658,51 @@ class SWBWorldModel(nn.Module):
         if bg is not None:
             out[keys.BACKGROUND] = bg.z
         return out, frame
+
+    # ------------------------------------------------------------------------------- SPACE curriculum
+    def space_loss(self, x: torch.Tensor, *, foreground: bool = True, target: torch.Tensor | None = None,
+                   generator: torch.Generator | None = None):
+        """The SPACE curriculum objective of single frames ``x [n, 3, H, W]`` (appendix "Curriculum").
+
+        Without the background module this is ``encoder.space_loss(x)`` (cells over black). With
+        it, the cells are composited over the background's posterior image (z^bg_{t-1} = 0, as at
+        an episode's first frame) and the loss adds the background's KL estimate −(log p − log q)
+        of z^bg, so background and encoder learn together and walls or a room are left to the
+        background instead of being drawn by foreground cells (measured on the maze: without it,
+        none of the strongest cells of held-out frames lay on an object).
+
+        Keyword Args:
+            foreground: ``False`` scores the background image alone (no cells; the KL terms of
+                the cells are 0): the background-first warm-up of ``TrainConfig.space_background_iterations``.
+            target: with ``foreground=False``, the image the background is scored against
+                (default ``x``); the warm-up passes each frame's episode median, so the background
+                learns to draw what stays put and to leave the movers out (measured on the maze:
+                scored against ``x`` itself it drew the sprites too and no cell was left present).
+            generator: for the samples' noise.
+
+        Returns:
+            :class:`~torchrl_swb.nn.encoder.SpaceLoss` (``reconstruction`` includes the background).
+
+        Example:
+            >>> m = SWBWorldModel(SWBConfig.tiny(background=True, image_size=32))
+            >>> out = m.space_loss(torch.rand(2, 3, 32, 32))
+            >>> out.loss.shape, out.reconstruction.shape
+            (torch.Size([]), torch.Size([2, 3, 32, 32]))
+        """
+        if self.background is None:
+            return self.encoder.space_loss(x, generator=generator)
+        n = x.shape[0]
+        z0 = x.new_zeros(n, 1, self.config.background_dim)  # [n, K=1, Dbg]
+        box = x.new_zeros(n, 1, 1, 2)  # one dummy file box (the context is not used here)
+        eps = torch.randn(z0.shape, generator=generator, dtype=x.dtype, device=x.device)
+        bg = self.background(z0, box, box + 0.2, self.background.encode(x), eps=eps)
+        if not foreground:
+            recon = bg.image[:, 0]
+            log_lik = gaussian_log_likelihood(x if target is None else target, recon, self.config.sigma).mean()
+            zero = log_lik.new_zeros(())
+            return SpaceLoss(-(log_lik + bg.log_ratio.mean()), log_lik, zero, zero, zero, zero, recon)
+        out = self.encoder.space_loss(x, background=bg.image[:, 0], generator=generator)
+        return out._replace(loss=out.loss - bg.log_ratio.mean())
 
     # ------------------------------------------------------------------------------- ELBO
     def elbo(self, pixels, actions=None, *, num_particles: int | None = None, alpha: float | None = None,

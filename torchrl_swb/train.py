@@ -36,6 +36,7 @@ class TrainConfig:
     num_particles: int = 4  #: K in training (the paper: 10)
     lr: float = 3e-4  #: Adam learning rate of the ELBO phase (the paper: 1e-4, with far more steps)
     space_lr: float = 1e-3  #: Adam learning rate of the SPACE curriculum
+    space_background_iterations: int = 0  #: with the background module: the first curriculum steps train the background alone, to reconstruct each frame's episode median (not in the paper, see SWBWorldModel.space_loss)
     grad_clip: float = 10.0  #: max gradient norm
     seed: int = 0  #: seeds the sampler and the model's noise
     log_every: int = 10  #: iterations between log lines
@@ -81,13 +82,34 @@ class SequenceSampler:
             batch["action"] = torch.where(idx_t == 0, torch.zeros_like(prev), prev)
         return batch
 
-    def frames(self, n: int) -> torch.Tensor:
-        """``n`` random single frames uint8 ``[n, H, W, 3]`` (for the SPACE curriculum)."""
+    def frames(self, n: int, *, with_median: bool = False):
+        """``n`` random single frames uint8 ``[n, H, W, 3]`` (for the SPACE curriculum).
+
+        With ``with_median=True`` returns ``(frames, medians)``: each frame's episode's per-pixel
+        temporal median over its valid steps, uint8 ``[n, H, W, 3]`` — what stays put in the
+        episode (the background-first warm-up's target; computed once, then cached).
+        """
         g = self.generator
         E, T = self.dataset.batch_size
         e = self.episodes[torch.randint(len(self.episodes), (n,), generator=g)]
         t = (torch.rand(n, generator=g) * self.num_starts[torch.searchsorted(self.episodes, e)]).long()
-        return self.dataset["pixels"][e, t].clone()
+        frames = self.dataset["pixels"][e, t].clone()
+        if not with_median:
+            return frames
+        return frames, self.episode_medians()[torch.searchsorted(self.episodes, e)]
+
+    def episode_medians(self) -> torch.Tensor:
+        """Per-pixel temporal median of every sampled episode's valid frames, ``[E', H, W, 3]`` uint8."""
+        if getattr(self, "_medians", None) is None:
+            valid = self.dataset["valid"] if "valid" in self.dataset.keys() else None
+            out = []
+            for e in self.episodes.tolist():
+                px = self.dataset["pixels"][e]  # [T, H, W, 3]
+                if valid is not None:
+                    px = px[valid[e].bool()]
+                out.append(px.median(dim=0).values)
+            self._medians = torch.stack(out)
+        return self._medians
 
 
 def save_training_state(path, model, optimizer, iteration: int, sampler_gen, history: list, cfg: TrainConfig) -> None:
@@ -148,8 +170,12 @@ def train(model: SWBWorldModel, dataset: TensorDict, cfg: TrainConfig, *, state_
             for group in optimizer.param_groups:
                 group["lr"] = cfg.space_lr if it < cfg.space_iterations else cfg.lr
             if it < cfg.space_iterations:  # curriculum: SPACE auto-encoding of single frames
-                x = sampler.frames(cfg.space_batch).movedim(-1, -3).float() / 255.0
-                out = model.encoder.space_loss(x)
+                if it < cfg.space_background_iterations and getattr(model, "background", None) is not None:
+                    x, target = (f.movedim(-1, -3).float() / 255.0 for f in sampler.frames(cfg.space_batch, with_median=True))
+                    out = model.space_loss(x, foreground=False, target=target)
+                else:
+                    x = sampler.frames(cfg.space_batch).movedim(-1, -3).float() / 255.0
+                    out = model.space_loss(x)
                 loss, phase, value = out.loss, "space", -out.loss.item()
             else:
                 batch = sampler.sample()

@@ -279,9 +279,6 @@ class _ConvEncoder(nn.Module):
         lead = x.shape[:-3]
         return self.net(x.reshape(-1, *x.shape[-3:])).reshape(*lead, -1)
 
-    def space_loss(self, x):  # what torchrl_swb.train.train calls in its SPACE curriculum
-        raise RuntimeError("AESMCWorldModel has no SPACE curriculum: train it with TrainConfig(space_iterations=0)")
-
 
 class _DeconvDecoder(nn.Module):
     """Image means ``[*P, 3, S, S]`` in (0, 1) from ``[*P, D]``: Linear, stride-2 4x4 deconvs, sigmoid."""
@@ -377,6 +374,9 @@ class AESMCWorldModel(nn.Module):
         self.proposal = _GaussianHead(c.hidden_dim + A + c.embed_dim, c.latent_dim, c.mlp_dim, c.min_std)
         self.decoder = _DeconvDecoder(c.latent_dim + c.hidden_dim, c.image_size, c.decoder_channels)
         self.rnn = nn.GRUCell(c.latent_dim + A, c.hidden_dim)
+
+    def space_loss(self, x):  # what torchrl_swb.train.train calls in its SPACE curriculum
+        raise RuntimeError("AESMCWorldModel has no SPACE curriculum: train it with TrainConfig(space_iterations=0)")
 
     # ------------------------------------------------------------------------------- belief
     def init_belief(self, batch_shape=(), num_particles: int | None = None, num_files: int | None = None) -> TensorDict:

@@ -86,6 +86,12 @@ class Background(nn.Module):
         render_channels: widths of the renderer's feature maps at H/16, H/8, H/4, H/2 (tapered
             by default: the last, full-resolution layers dominate the cost, see the notes).
         min_std: floor added to softplus for σ.
+        grid: 0 (the paper's vector z^bg) or the side s of a *spatial* z^bg: ``bg_dim = c s²``
+            read as a ``[c, s, s]`` map (channel-major), the encoder stops at ``[channels, s, s]``
+            (``enc_dim`` is then ``channels s²``), prior and posterior are 3x3 convolutions over
+            the map and the renderer starts at s x s. Not in the paper: a random maze per episode
+            has far more layout than 16 numbers hold, and the walls a background cannot draw are
+            left to the foreground cells (measured on the maze, see docs/ARCHITECTURE.md).
 
     Gradients: the posterior sample is reparameterised, so the rendered image, the contexts and
     ``log_ratio`` carry gradients to the posterior MLP and the image encoder (through e^bg_t),
@@ -122,10 +128,19 @@ class Background(nn.Module):
         render_channels: tuple[int, int, int, int] = (32, 32, 16, 8),
         context_channels: tuple[int, int] = (16, 32),
         min_std: float = 1e-3,
+        grid: int = 0,
     ) -> None:
         super().__init__()
         if image_size % 16:
             raise ValueError(f"image_size must be divisible by 16, got {image_size}")
+        self.grid = grid
+        if grid:
+            ups = (image_size // grid).bit_length() - 1
+            if grid < 1 or image_size % grid or image_size != grid * 2**ups or not 1 <= ups <= 4:
+                raise ValueError(f"grid must be image_size / 2**j for j in 1..4 (image_size {image_size}), got {grid}")
+            if bg_dim % (grid * grid):
+                raise ValueError(f"bg_dim must be a multiple of grid**2 = {grid * grid} with a spatial grid, got {bg_dim}")
+            enc_dim = channels * grid * grid
         if crop_size % 4:
             raise ValueError(f"crop_size must be divisible by 4, got {crop_size}")
         self.bg_dim, self.image_size, self.in_channels = bg_dim, image_size, in_channels
@@ -136,6 +151,38 @@ class Background(nn.Module):
             raise ValueError(f"render_channels must have 4 widths, got {render_channels}")
         side = image_size // 16
         c = channels
+        self.enc_dim = enc_dim
+        if grid:
+            self._build_spatial(channels, hidden_dim, ups)
+        else:
+            self._build_vector(channels, hidden_dim, side)
+        # CNN_θ^EncodeBGProposal: crop -> e^bg_n
+        self.context_encoder = nn.Sequential(
+            *_conv_stack(in_channels, tuple(context_channels)), nn.Flatten(),
+            nn.Linear(context_channels[-1] * (crop_size // 4) ** 2, context_dim),
+        )
+
+    def _build_spatial(self, c: int, hidden: int, ups: int) -> None:
+        cz = self.bg_dim // self.grid**2
+        conv = lambda i, o, **kw: nn.Conv2d(i, o, 3, padding=1, **kw)  # noqa: E731
+        self.image_encoder = nn.Sequential(*_conv_stack(self.in_channels, (c,) * ups), nn.Flatten())  # [*, c s s]
+        self.prior_mlp = nn.Sequential(conv(cz, hidden), nn.CELU(), conv(hidden, 2 * cz))
+        self.post_z = conv(cz, hidden)
+        self.post_e = conv(c, hidden, bias=False)
+        self.post_out = conv(hidden, 2 * cz)
+        widths = self.render_channels[-ups:] + (self.in_channels,)
+        self.render_in = nn.Conv2d(cz, widths[0], 1)
+        layers: list[nn.Module] = []
+        for i in range(ups):
+            layers += [nn.CELU(), nn.ConvTranspose2d(widths[i], widths[i + 1], 4, stride=2, padding=1)]
+        self.render_net = nn.Sequential(*layers)
+
+    def _map(self, t: torch.Tensor, channels: int) -> torch.Tensor:
+        """``[*P, channels s s]`` -> ``[prod P, channels, s, s]``."""
+        return t.reshape(-1, channels, self.grid, self.grid)
+
+    def _build_vector(self, c: int, hidden_dim: int, side: int) -> None:
+        bg_dim, in_channels, enc_dim = self.bg_dim, self.in_channels, self.enc_dim
         # CNN_φ^EncodeBG: x -> e^bg_t (4 stride-2 convolutions)
         self.image_encoder = nn.Sequential(
             *_conv_stack(in_channels, (c, c, c, c)), nn.Flatten(), nn.Linear(c * side * side, enc_dim)
@@ -152,11 +199,6 @@ class Background(nn.Module):
         for i in range(4):
             ups += [nn.CELU(), nn.ConvTranspose2d(widths[i], widths[i + 1], 4, stride=2, padding=1)]  # doubles H, W
         self.render_net = nn.Sequential(*ups)
-        # CNN_θ^EncodeBGProposal: crop -> e^bg_n
-        self.context_encoder = nn.Sequential(
-            *_conv_stack(in_channels, tuple(context_channels)), nn.Flatten(),
-            nn.Linear(context_channels[-1] * (crop_size // 4) ** 2, context_dim),
-        )
 
     # --- pieces ---------------------------------------------------------------------------
 
@@ -177,7 +219,10 @@ class Background(nn.Module):
 
     def prior(self, z_prev: torch.Tensor) -> BackgroundStats:
         """p_θ(z^bg_t | z^bg_{t-1}): ``z_prev [*B, K, Dbg]`` -> :class:`BackgroundStats`."""
-        self._check_z(z_prev)
+        dims = self._check_z(z_prev)
+        if self.grid:
+            cz = self.bg_dim // self.grid**2
+            return self._stats(self.prior_mlp(self._map(z_prev, cz)).view(*dims, 2, -1).flatten(-2))
         return self._stats(self.prior_mlp(z_prev))
 
     def posterior(self, z_prev: torch.Tensor, enc: torch.Tensor) -> BackgroundStats:
@@ -192,15 +237,25 @@ class Background(nn.Module):
             raise ValueError(
                 f"enc must have shape [*B, E] = {dims[:-1] + (self.enc_dim,)} (*B of z_prev), got {tuple(enc.shape)}"
             )
+        if self.grid:
+            cz, s = self.bg_dim // self.grid**2, self.grid
+            he = self.post_e(self._map(enc, self.enc_dim // s**2))  # [prod B, H, s, s], once per env
+            hz = self.post_z(self._map(z_prev, cz))  # [prod B * K, H, s, s]
+            h = hz.view(-1, dims[-1], *hz.shape[1:]) + he.unsqueeze(1)  # broadcast over K
+            out = self.post_out(F.celu(h.flatten(0, 1)))  # [prod B * K, 2 cz, s, s]
+            return self._stats(out.view(*dims, 2, -1).flatten(-2))
         h = F.celu(self.post_z(z_prev) + self.post_e(enc).unsqueeze(-2))  # [*B, K, H] (enc part broadcast over K)
         return self._stats(self.post_out(h))
 
     def render(self, z: torch.Tensor) -> torch.Tensor:
         """y^bg = CNN_θ^RenderBG(z): ``[*B, K, Dbg]`` -> ``[*B, K, C, H, W]`` in [0, 1]."""
         dims = self._check_z(z)
-        side = self.image_size // 16
-        h = self.render_in(z.reshape(-1, self.bg_dim))  # [B*K, c0 * side * side]
-        h = h.view(-1, self.render_channels[0], side, side)  # [B*K, c0, H/16, W/16]
+        if self.grid:
+            h = self.render_in(self._map(z, self.bg_dim // self.grid**2))  # [B*K, c0, s, s]
+        else:
+            side = self.image_size // 16
+            h = self.render_in(z.reshape(-1, self.bg_dim))  # [B*K, c0 * side * side]
+            h = h.view(-1, self.render_channels[0], side, side)  # [B*K, c0, H/16, W/16]
         y = torch.sigmoid(self.render_net(h))  # [B*K, C, H, W]
         return y.view(*dims, self.in_channels, self.image_size, self.image_size)
 
