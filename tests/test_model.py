@@ -230,8 +230,11 @@ def test_save_load_round_trip_and_refusals(tmp_path, model):
     (tmp_path / "junk.pt").write_text("not a checkpoint")
     with pytest.raises(ValueError, match="not a torchrl_swb checkpoint"):
         SWBWorldModel.load(tmp_path / "junk.pt")
-    with pytest.raises(ValueError, match="no pretrained model"):
+    with pytest.raises(ValueError, match="no pretrained model") as err:
         SWBWorldModel.from_pretrained("nope")
+    listed = str(err.value).split("available: ")[1]
+    assert "'branching_sprites'" in listed  # the shipped SWB model is offered ...
+    assert "aesmc" not in listed  # ... a baseline's or a probe's file, which load() refuses, is not
 
 
 def test_action_conditioning_is_required_when_configured():

@@ -839,8 +839,17 @@ class SWBWorldModel(nn.Module):
         for folder in folders:
             if (folder / f"{name}.pt").exists():
                 return cls.load(folder / f"{name}.pt", **kwargs)
-        available = sorted({p.stem for f in folders if f.is_dir() for p in f.glob("*.pt")})
+        available = sorted({p.stem for f in folders if f.is_dir() for p in f.glob("*.pt") if _is_swb_checkpoint(p)})
         raise ValueError(f"no pretrained model named {name!r}; available: {available}")
+
+
+def _is_swb_checkpoint(path: Path) -> bool:
+    """Whether ``path`` holds an SWBWorldModel checkpoint (not a baseline's or a probe's)."""
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception:
+        return False
+    return isinstance(ckpt, dict) and ckpt.get("format") == "torchrl_swb.SWBWorldModel"
 
 
 class ElboOutput(NamedTuple):

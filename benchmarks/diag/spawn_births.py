@@ -1,8 +1,8 @@
 """Where do the surplus ids of the Spawn-4 over-count come from? (issue 4, ordering 5)
 
-    python benchmarks/diag/spawn_births.py [--episodes 15] [--ks 10 30]
+    python benchmarks/diag/spawn_births.py [--episodes 15] [--ks 10 30] [--num-files 8]
 
-Filters held-out Spawn-4 episodes with the shipped model at N = 8 and each K, and classifies every
+Filters held-out Spawn-4 episodes with the shipped model at N files (8) and each K, and classifies every
 id birth (an id in particle k at step t that its parent particle did not hold at t − 1), weighted
 by the final particle weights, by what the new file sits on at t (within 0.15 of a ground-truth
 object's centre):
@@ -73,14 +73,15 @@ def main() -> None:
     p.add_argument("--episodes", type=int, default=15)
     p.add_argument("--steps", type=int, default=50)
     p.add_argument("--ks", type=int, nargs="+", default=[10, 30])
+    p.add_argument("--num-files", type=int, default=8)
     args = p.parse_args()
     torch.set_num_threads(1)
     model = SWBWorldModel.from_pretrained("branching_sprites")
     ep = heldout_episodes("swb/BranchingSprites-Spawn4-v0", num_episodes=args.episodes, steps=args.steps, seed=HELDOUT_SEED)
     true_objects = ep["gt_present"].any(1).sum(-1).float().mean().item()
-    print(f"{args.episodes} episodes x {args.steps} steps, N = 8; true objects per episode {true_objects:.2f}")
+    print(f"{args.episodes} episodes x {args.steps} steps, N = {args.num_files}; true objects per episode {true_objects:.2f}")
     for K in args.ks:
-        traj = filter_episodes(model, ep["pixels"], ep.get("action", None), num_particles=K, num_files=8, seed=0)
+        traj = filter_episodes(model, ep["pixels"], ep.get("action", None), num_particles=K, num_files=args.num_files, seed=0)
         rows = [births(traj, ep, e) for e in range(args.episodes)]
         mean = {c: np.mean([r[c] for r in rows]) for c in rows[0]}
         print(f"K = {K:2d}: id births per episode " + ", ".join(f"{c} {v:.2f}" for c, v in mean.items())
