@@ -484,6 +484,64 @@ def test_imagination_velocity_keeps_a_hidden_files_velocity_with_a_fixed_std():
         CFG.replace(imagination_velocity_std=-0.1)
 
 
+def test_velocity_smoothing_is_the_bias_corrected_running_mean_of_visible_steps():
+    """velocity_smooth after a run of visible steps equals Σ_j β^(n-j) v_j / Σ_j β^(n-j) over the n
+    steps j a file was visible at t-1 and t (closed form); the first step of a new file, a step back from
+    hiding and a jump > 0.5 add nothing; an inactive file is reset; a hidden file's prior mean is
+    the smoothed velocity, with the fixed imagination std."""
+    beta = 0.7
+    m = SWBWorldModel(CFG.replace(velocity_smoothing=beta, imagination_velocity_std=0.02))
+    files = m.init_belief([1], 1, 4)["files"][0, 0].clone()  # [N = 4]
+    assert files["velocity_smooth"].shape == (4, 3) and "velocity_smooth" not in SWBWorldModel(CFG).init_belief([1], 1)["files"].keys()
+    g = torch.Generator().manual_seed(0)
+    vs = torch.randn(6, 4, 2, generator=g) * 0.1
+    vs[3, 2] = torch.tensor([-1.9, 0.0])  # file 2 wraps round at step 3 (a jump)
+    #          file 0 always visible; 1 new at step 0; 2 visible but jumps at step 3; 3 hidden at steps 2-3
+    vis = torch.tensor([[1, 1, 1, 1], [1, 1, 1, 1], [1, 1, 1, 0], [1, 1, 1, 0], [1, 1, 1, 1], [1, 1, 1, 1]]).bool()
+    files["id"] = torch.tensor([1, 0, 3, 4])
+    files["visible"] = torch.tensor([True, False, True, True])
+    for t in range(6):
+        active = torch.ones(4, dtype=torch.bool)
+        files["velocity_smooth"] = m._smoothed(files, vs[t], vis[t], active)
+        files["visible"], files["id"] = vis[t], torch.tensor([1, 2, 3, 4])
+
+    def closed(n, steps):  # a skipped step neither adds nor decays: weights β^(later added steps)
+        w = torch.tensor([beta ** (len(steps) - 1 - j) for j in range(len(steps))])
+        return (w[:, None] * vs[steps, n]).sum(0) / w.sum()
+
+    carried = m._carried_velocity(files)
+    torch.testing.assert_close(carried[0], closed(0, [0, 1, 2, 3, 4, 5]))
+    torch.testing.assert_close(carried[1], closed(1, [1, 2, 3, 4, 5]))  # its first step measured nothing
+    torch.testing.assert_close(carried[2], closed(2, [0, 1, 2, 4, 5]))  # the wrap is skipped
+    torch.testing.assert_close(carried[3], closed(3, [0, 1, 5]))  # back from hiding at step 4: skipped
+    # an inactive file is reset
+    assert (m._smoothed(files, vs[0], vis[0], torch.tensor([True, False, True, True]))[1] == 0).all()
+    # the prior of a file hidden at t-1 moves it on at the smoothed velocity
+    files["visible"] = torch.tensor([False, True, True, True])
+    b = files.expand(1, 1, 4)
+    stats = m.prior(torch.randn(1, 1, 4, m.prior.in_dim, generator=g))
+    r = m._residual(stats, b, prior=True, box=None)
+    torch.testing.assert_close(r.loc[0, 0, 0, 3:5], carried[0])
+    assert (r.scale[0, 0, 0, 3:5] == 0.02).all()
+    with pytest.raises(ValueError, match="velocity_smoothing"):
+        CFG.replace(velocity_smoothing=1.0)
+
+
+def test_velocity_smoothing_rides_through_filtering_and_generation():
+    px = sprite_frames(4)
+    torch.manual_seed(0)
+    m = SWBWorldModel(CFG.replace(velocity_smoothing=0.8, imagination_velocity_std=0.02)).eval()
+    b = m.init_belief([2], 3)
+    with torch.no_grad():
+        for t in range(4):
+            b, _ = m.filter_step(b, px[:, t], generator=torch.Generator().manual_seed(t))
+    vsm = b["files", "velocity_smooth"]
+    assert (vsm[..., 2] > 0).any()  # some file was visible on consecutive steps
+    assert (vsm[b["files", "id"] == 0] == 0).all()
+    future, _ = m.generate(b, 3, generator=torch.Generator().manual_seed(9))
+    assert "velocity_smooth" in future["files"].keys()
+
+
 def test_new_id_log_prior_charges_each_birth_once():
     """Same draws with and without the id prior: the match term differs by log p(new id) exactly
     for the files that take a new id (inactive before, visible now), and nowhere else."""

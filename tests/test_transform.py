@@ -35,6 +35,19 @@ def transformed_env(path, max_steps=6):
     return TransformedEnv(env_factory(max_steps)(), SWBTransform(SWBWorldModel.load(path), num_particles=K, seed=0))
 
 
+def test_optional_file_fields_are_in_the_specs():
+    """A config that adds belief entries (the spatial background, velocity_smooth) gets them into
+    the specs too: check_env_specs passes and the rollout carries them."""
+    torch.manual_seed(0)
+    m = SWBWorldModel(SWBConfig.tiny(velocity_smoothing=0.8, imagination_velocity_std=0.02, background=True,
+                                     background_grid=4, background_dim=32))
+    env = TransformedEnv(env_factory()(), SWBTransform(m, num_particles=K, seed=0))
+    check_env_specs(env)
+    td = env.rollout(4, break_when_any_done=False)
+    assert td["belief", "files", "velocity_smooth"].shape == (4, K, 3, 3)
+    assert td["belief", "background"].shape == (4, K, 32)
+
+
 def test_single_env_specs_and_rollout(model):
     env = TransformedEnv(env_factory()(), SWBTransform(model, num_particles=K, seed=0))
     check_env_specs(env)

@@ -48,6 +48,7 @@ class SWBConfig:
     prior_velocity_max_std: float = 0.0  #: > 0: the prior's velocity std is softly capped here, s c / (s + c) (not in the paper)
     dynamics_sees_visibility: bool = True  #: False: the file interaction, prior / posterior heads and RNN get z^vis = 1 for every active file, so a hidden file is imagined by the dynamics learned on visible steps (matching still sees z^vis; not in the paper)
     wrap_x: bool = False  #: positions wrap in x (period 2, [-1, 1)): a world whose objects leave at the right border and re-enter at the left, as Branching Sprites (not in the paper)
+    velocity_smoothing: float = 0.0  #: β in (0, 1): each file keeps a bias-corrected running mean of its velocity over consecutive visible steps (steps > 0.5 per axis skipped as jumps), and with imagination_velocity_std > 0 a hidden file moves on at that mean instead of its last velocity (not in the paper)
     reentry_velocity_std: float = 0.0  #: > 0: a file hidden at t-1 and visible at t has velocity std max(s, c) in p(z | z^vis = 1): it may re-emerge away from its imagined place (not in the paper)
     posterior_init_std: float = 0.1  #: std of the posterior at initialisation (its means start at residual 0)
     # --- background (appendix "Background") -----------------------------------------------------
@@ -74,6 +75,8 @@ class SWBConfig:
     null_slot_invisible: bool = False  #: a file matched to the null slot is invisible, q(z^vis=1 | m=0) = 0 (not in the paper)
 
     def __post_init__(self) -> None:
+        if not 0.0 <= self.velocity_smoothing < 1.0:
+            raise ValueError(f"velocity_smoothing must be in [0, 1), got {self.velocity_smoothing!r}")
         if not isinstance(self.background_grid, int) or self.background_grid < 0:
             raise ValueError(f"background_grid must be an int >= 0, got {self.background_grid!r}")
         if self.background_grid and self.background_dim % self.background_grid**2:

@@ -44,6 +44,7 @@ __all__ = [
     "DYNAMICS",
     "HIDDEN",
     "INVISIBLE_STEPS",
+    "VELOCITY_SMOOTH",
     "FILE_FIELDS",
 ]
 
@@ -80,6 +81,10 @@ DYNAMICS = "dynamics"
 HIDDEN = "hidden"
 #: Number of consecutive steps the file has been invisible, long.
 INVISIBLE_STEPS = "invisible_steps"
+
+#: Optional (``SWBConfig.velocity_smoothing`` > 0): the bias-corrected running mean of the file's
+#: velocity over consecutive visible steps, 3 values (β-weighted sum x, y and its weight; not in the paper).
+VELOCITY_SMOOTH = "velocity_smooth"
 
 #: Every field of an object file, in the order of the tree above.
 FILE_FIELDS: tuple[str, ...] = (

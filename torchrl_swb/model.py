@@ -319,6 +319,8 @@ class SWBWorldModel(nn.Module):
              keys.INVISIBLE_STEPS: torch.zeros(dims, dtype=torch.long, device=dev)},
             batch_size=dims,
         )
+        if c.velocity_smoothing > 0:
+            files[keys.VELOCITY_SMOOTH] = z(3)
         belief = TensorDict(
             {keys.FILES: files, keys.LOG_WEIGHTS: torch.full(B + (K,), -math.log(K), device=dev),
              NEXT_ID: torch.ones(B + (K,), dtype=torch.long, device=dev)},
@@ -386,8 +388,8 @@ class SWBWorldModel(nn.Module):
             parts[2] = parts[2] + files[keys.VELOCITY]
             if c.prior_velocity_max > 0:  # a bounded mean: imagined files cannot accelerate without end
                 parts[2] = c.prior_velocity_max * torch.tanh(parts[2] / c.prior_velocity_max)
-            if c.imagination_velocity_std > 0:  # a file hidden at t-1 moves on at its velocity
-                parts[2] = torch.where(hidden, files[keys.VELOCITY], parts[2])
+            if c.imagination_velocity_std > 0:  # a file hidden at t-1 moves on at its (smoothed) velocity
+                parts[2] = torch.where(hidden, self._carried_velocity(files), parts[2])
             parts[3] = parts[3] + files[keys.WHAT]
         else:
             parts[1] = parts[1] + _logit((box[..., 2:] - lo) / (hi - lo))
@@ -397,6 +399,28 @@ class SWBWorldModel(nn.Module):
             parts[2] = parts[2] + step
             parts[3] = parts[3] + what
         return FileStats(torch.cat(parts, -1), scale, stats.vis_logits)
+
+    def _carried_velocity(self, files: TensorDict) -> torch.Tensor:
+        """The velocity a hidden file moves on at: its running mean over its last visible run when
+        ``velocity_smoothing`` > 0 and it has one, else its last velocity. ``[*B, K, N, 2]``."""
+        if self.config.velocity_smoothing <= 0 or keys.VELOCITY_SMOOTH not in files.keys():
+            return files[keys.VELOCITY]
+        m = files[keys.VELOCITY_SMOOTH]
+        w = m[..., 2:]
+        return torch.where(w > 0, m[..., :2] / w.clamp(min=1e-8), files[keys.VELOCITY])
+
+    def _smoothed(self, files: TensorDict, velocity: torch.Tensor, visible: torch.Tensor,
+                  active: torch.Tensor) -> torch.Tensor:
+        """Update of ``velocity_smooth`` after a step: a file visible at t - 1 and t adds its
+        velocity (β-weighted, unless a step exceeds 0.5 on an axis: a wrap or a jump, not motion);
+        a file new or back from hiding keeps its sum (a new file's first velocity measures nothing,
+        a returning one's holds the imagination error); inactive files are reset."""
+        beta = self.config.velocity_smoothing
+        m = files[keys.VELOCITY_SMOOTH]
+        step = (files[keys.VISIBLE] & visible & active & (files[keys.ID] > 0)).unsqueeze(-1)
+        step = step & (velocity.abs() <= 0.5).all(-1, keepdim=True)
+        added = torch.cat((beta * m[..., :2] + (1 - beta) * velocity, beta * m[..., 2:] + (1 - beta)), -1)
+        return torch.where(step, added, m) * active.unsqueeze(-1).to(m.dtype)
 
     def _prior_visible(self, prior: FileStats, files: TensorDict) -> FileStats | None:
         """p(z^obj | z^vis = 1) when ``reentry_velocity_std`` > 0: the prior with the velocity std of
@@ -603,6 +627,8 @@ class SWBWorldModel(nn.Module):
              keys.INVISIBLE_STEPS: update_invisible_steps(counter, visible, active)},
             batch_size=files.batch_size,
         )
+        if keys.VELOCITY_SMOOTH in files.keys():
+            new[keys.VELOCITY_SMOOTH] = self._smoothed(files, s.velocity, visible, active)
         return new, next_id
 
     # -------------------------------------------------------------------------- generation
