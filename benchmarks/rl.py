@@ -3,6 +3,7 @@
     python benchmarks/rl.py                      # full grid (sizes below), resumable
     python benchmarks/rl.py --jobs 2             # two runs at a time (one thread each)
     python benchmarks/rl.py --quick              # tiny untrained models, a few hundred frames (smoke run)
+    python benchmarks/rl.py --reverse            # a second process beside a first: from the grid's end
 
 Rows: SWB K = 10, 3, 1 (``examples/a2c.py`` over the shipped world model, frozen) and DVRL
 (``examples/dvrl.py``: AESMC trained with the A2C loss) when that script exists; each on the
@@ -143,14 +144,18 @@ def main() -> None:
     parser.add_argument("--no-dvrl", action="store_true")
     parser.add_argument("--runs", default=str(ROOT / "outputs" / "rl_benchmark"), help="folder of the runs (resumable)")
     parser.add_argument("--keep", default=str(RESULTS / "rl_runs"), help="folder of the kept summaries (committed)")
+    parser.add_argument("--reverse", action="store_true",
+                        help="run the grid from its last run backwards (a second process beside a first one)")
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--out", default=str(RESULTS / "rl.json"))
     args = parser.parse_args()
     if args.quick:
         args.ks, args.seeds, args.frames, args.test_interval = [3], 2, 40, 20
     runs = grid(args)
+    order = runs[::-1] if args.reverse else runs
     with ThreadPoolExecutor(max_workers=args.jobs) as pool:
-        statuses = list(pool.map(lambda r: run_one(r, args), runs))
+        done = {s["name"]: s for s in pool.map(lambda r: run_one(r, args), order)}
+    statuses = [done[r["name"]] for r in runs]
     result = {"settings": {"quick": args.quick, "ks": args.ks, "seeds": args.seeds, "frames_per_run": args.frames,
                            "test_interval": args.test_interval, "jobs": args.jobs, "threads": args.threads,
                            "env": "swb/BranchingSpritesGame-v0", "commands": {r["name"]: command(r, args) for r in runs}},

@@ -216,3 +216,20 @@ def test_spatial_grid_arguments_are_checked():
         _spatial(bg_dim=100)
     with pytest.raises(ValueError, match="background_dim must be a multiple of background_grid"):
         SWBConfig.tiny(background=True, background_grid=4, background_dim=20)
+
+
+@pytest.mark.parametrize("grid", [0, 8])
+def test_posterior_without_state_reads_the_image_only(grid):
+    """posterior_reads_state=False: q(z^bg_t | x_t) is the same whatever z^bg_{t-1} (the prior
+    still reads it), so the inferred background cannot drift over an episode."""
+    torch.manual_seed(0)
+    bg = _spatial(posterior_reads_state=False, grid=grid) if grid else Background(
+        bg_dim=4, image_size=16, enc_dim=8, hidden_dim=8, context_dim=5, crop_size=8, channels=4,
+        render_channels=(4, 4, 4, 4), context_channels=(4, 4), posterior_reads_state=False)
+    S = bg.image_size
+    enc = bg.encode(torch.rand(2, 3, S, S))
+    z1, z2 = torch.randn(2, 3, bg.bg_dim), 5 * torch.randn(2, 3, bg.bg_dim)
+    a, b = bg.posterior(z1, enc), bg.posterior(z2, enc)
+    torch.testing.assert_close(a.loc, b.loc)
+    torch.testing.assert_close(a.scale, b.scale)
+    assert not torch.allclose(bg.prior(z1).loc, bg.prior(z2).loc)

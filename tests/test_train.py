@@ -126,3 +126,16 @@ def test_space_loss_background_only_scores_the_target():
     assert out.kl_pres == 0 and out.kl_what == 0
     full = model.space_loss(x, generator=torch.Generator().manual_seed(0))
     assert full.kl_pres > 0  # with the cells
+
+
+def test_space_curriculum_trains_the_background_transition():
+    """The curriculum's background takes two steps on each frame, so the prior's weights on
+    z^bg_{t-1} get a gradient (with one step from z^bg_{-1} = 0 they got none, and the untrained
+    transition cost -1.45e6 nats at the second frame of Food Chase episodes)."""
+    torch.manual_seed(0)
+    model = SWBWorldModel(SWBConfig.tiny(background=True))
+    for foreground in (True, False):
+        model.zero_grad()
+        model.space_loss(torch.rand(3, 3, 32, 32), foreground=foreground).loss.backward()
+        first = model.background.prior_mlp[0].weight.grad  # the layer that reads z^bg_{t-1}
+        assert first is not None and first.abs().sum() > 0

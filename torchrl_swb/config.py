@@ -54,6 +54,7 @@ class SWBConfig:
     # --- background (appendix "Background") -----------------------------------------------------
     background: bool = False  #: the background module (off for sprites, on for maze and 3D)
     background_dim: int = 16  #: background state size
+    background_posterior_reads_state: bool = True  #: False: q(z^bg_t | x_t) without z^bg_{t-1} (the prior keeps it): the inferred background cannot drift over an episode (not in the paper)
     background_grid: int = 0  #: 0: z^bg a vector (paper); s > 0: a spatial [background_dim / s², s, s] map with convolutional prior / posterior (not in the paper; the maze's random walls)
     background_context_dim: int = 32  #: per-file background context size
     # --- likelihood and SMC ---------------------------------------------------------------------

@@ -276,7 +276,8 @@ class SWBWorldModel(nn.Module):
         obs_dim = (c.glimpse_dim if c.use_glimpse else self.encoder.slot_dim) + 4  # + proposal box
         self.background = (
             Background(bg_dim=c.background_dim, image_size=c.image_size, context_dim=c.background_context_dim,
-                       crop_size=c.glimpse_size, grid=c.background_grid)
+                       crop_size=c.glimpse_size, grid=c.background_grid,
+                       posterior_reads_state=c.background_posterior_reads_state)
             if c.background else None
         )
         self.interaction = FileInteraction(
@@ -691,9 +692,11 @@ class SWBWorldModel(nn.Module):
         """The SPACE curriculum objective of single frames ``x [n, 3, H, W]`` (appendix "Curriculum").
 
         Without the background module this is ``encoder.space_loss(x)`` (cells over black). With
-        it, the cells are composited over the background's posterior image (z^bg_{t-1} = 0, as at
-        an episode's first frame) and the loss adds the background's KL estimate −(log p − log q)
-        of z^bg, so background and encoder learn together and walls or a room are left to the
+        it, the cells are composited over the background's posterior image after
+        ``BACKGROUND_CURRICULUM_STEPS`` (4) steps on the same frame (z^bg_0 from z^bg_{-1} = 0, as
+        at an episode's first frame, then z^bg_1 from z^bg_0, ...) and the loss adds every step's
+        KL estimate −(log p − log q) of z^bg, so background
+        (its prior transition included) and encoder learn together and walls or a room are left to the
         background instead of being drawn by foreground cells (measured on the maze: without it,
         none of the strongest cells of held-out frames lay on an object).
 
@@ -720,15 +723,24 @@ class SWBWorldModel(nn.Module):
         n = x.shape[0]
         z0 = x.new_zeros(n, 1, self.config.background_dim)  # [n, K=1, Dbg]
         box = x.new_zeros(n, 1, 1, 2)  # one dummy file box (the context is not used here)
-        eps = torch.randn(z0.shape, generator=generator, dtype=x.dtype, device=x.device)
-        bg = self.background(z0, box, box + 0.2, self.background.encode(x), eps=eps)
+        enc = self.background.encode(x)
+        noise = lambda: torch.randn(z0.shape, generator=generator, dtype=x.dtype, device=x.device)  # noqa: E731
+        # BACKGROUND_CURRICULUM_STEPS steps on the same frame (the background of consecutive frames
+        # is the same), so prior and posterior are trained on the states z^bg_{t-1} they will meet,
+        # not only on z^bg_{-1} = 0 (measured on Food Chase: with one step, log p - log q of the
+        # background was -1.45e6 nats at the second frame of an episode and grew to -7.5e10 by the
+        # sixth; the ELBO phase then collapsed, every file turned off within 15 iterations)
+        bg, kl = None, x.new_zeros(())
+        for _ in range(BACKGROUND_CURRICULUM_STEPS):
+            bg = self.background(z0 if bg is None else bg.z, box, box + 0.2, enc, eps=noise())
+            kl = kl - bg.log_ratio.mean()
         if not foreground:
             recon = bg.image[:, 0]
             log_lik = gaussian_log_likelihood(x if target is None else target, recon, self.config.sigma).mean()
             zero = log_lik.new_zeros(())
-            return SpaceLoss(-(log_lik + bg.log_ratio.mean()), log_lik, zero, zero, zero, zero, recon)
+            return SpaceLoss(kl - log_lik, log_lik, zero, zero, zero, zero, recon)
         out = self.encoder.space_loss(x, background=bg.image[:, 0], generator=generator)
-        return out._replace(loss=out.loss - bg.log_ratio.mean())
+        return out._replace(loss=out.loss + kl)
 
     # ------------------------------------------------------------------------------- ELBO
     def elbo(self, pixels, actions=None, *, num_particles: int | None = None, alpha: float | None = None,
@@ -867,6 +879,10 @@ class SWBWorldModel(nn.Module):
                 return cls.load(folder / f"{name}.pt", **kwargs)
         available = sorted({p.stem for f in folders if f.is_dir() for p in f.glob("*.pt") if _is_swb_checkpoint(p)})
         raise ValueError(f"no pretrained model named {name!r}; available: {available}")
+
+
+#: Steps the SPACE curriculum's background takes on each frame (see SWBWorldModel.space_loss).
+BACKGROUND_CURRICULUM_STEPS = 4
 
 
 def _is_swb_checkpoint(path: Path) -> bool:

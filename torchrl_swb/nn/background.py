@@ -92,6 +92,9 @@ class Background(nn.Module):
             the map and the renderer starts at s x s. Not in the paper: a random maze per episode
             has far more layout than 16 numbers hold, and the walls a background cannot draw are
             left to the foreground cells (measured on the maze, see docs/ARCHITECTURE.md).
+        posterior_reads_state: ``False``: q(z^bg_t | x_t) reads the image only, not z^bg_{t-1}
+            (the prior still does), so the inferred background cannot drift away over an
+            episode; not in the paper (measured on Food Chase, see docs/ARCHITECTURE.md).
 
     Gradients: the posterior sample is reparameterised, so the rendered image, the contexts and
     ``log_ratio`` carry gradients to the posterior MLP and the image encoder (through e^bg_t),
@@ -129,11 +132,12 @@ class Background(nn.Module):
         context_channels: tuple[int, int] = (16, 32),
         min_std: float = 1e-3,
         grid: int = 0,
+        posterior_reads_state: bool = True,
     ) -> None:
         super().__init__()
         if image_size % 16:
             raise ValueError(f"image_size must be divisible by 16, got {image_size}")
-        self.grid = grid
+        self.grid, self.posterior_reads_state = grid, posterior_reads_state
         if grid:
             ups = (image_size // grid).bit_length() - 1
             if grid < 1 or image_size % grid or image_size != grid * 2**ups or not 1 <= ups <= 4:
@@ -241,10 +245,13 @@ class Background(nn.Module):
             cz, s = self.bg_dim // self.grid**2, self.grid
             he = self.post_e(self._map(enc, self.enc_dim // s**2))  # [prod B, H, s, s], once per env
             hz = self.post_z(self._map(z_prev, cz))  # [prod B * K, H, s, s]
+            if not self.posterior_reads_state:
+                hz = hz * 0
             h = hz.view(-1, dims[-1], *hz.shape[1:]) + he.unsqueeze(1)  # broadcast over K
             out = self.post_out(F.celu(h.flatten(0, 1)))  # [prod B * K, 2 cz, s, s]
             return self._stats(out.view(*dims, 2, -1).flatten(-2))
-        h = F.celu(self.post_z(z_prev) + self.post_e(enc).unsqueeze(-2))  # [*B, K, H] (enc part broadcast over K)
+        hz = self.post_z(z_prev) if self.posterior_reads_state else self.post_z.bias.expand(*z_prev.shape[:-1], -1)
+        h = F.celu(hz + self.post_e(enc).unsqueeze(-2))  # [*B, K, H] (enc part broadcast over K)
         return self._stats(self.post_out(h))
 
     def render(self, z: torch.Tensor) -> torch.Tensor:
