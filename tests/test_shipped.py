@@ -1,0 +1,22 @@
+"""The shipped checkpoints load and track what they see on fresh held-out episodes.
+
+Figures measured on 50 episodes (README "Pretraining"): visible position error 0.042 (sprites) and
+0.035 (maze) at K = 10. Here 3 episodes of 20 steps at K = 4 must stay under 0.1, the error of a
+file one sprite-width off; a model that lost its objects scores 0.3 (the cap).
+"""
+import pytest
+import torch
+
+from torchrl_swb.evaluate import heldout_episodes, tracking_figures
+from torchrl_swb.model import SWBWorldModel
+
+
+@pytest.mark.parametrize("name, env_id", [("branching_sprites", "swb/BranchingSprites-NoSpawn2-v0"),
+                                          ("maze", "swb/Maze-v0")])
+def test_shipped_model_tracks_visible_objects(name, env_id):
+    torch.manual_seed(0)
+    model = SWBWorldModel.from_pretrained(name).eval()
+    episodes = heldout_episodes(env_id, num_episodes=3, steps=20, image_size=model.config.image_size)
+    figures = tracking_figures(model, episodes, num_particles=4, seed=0)
+    assert figures["visible_position_error"] < 0.1, figures
+    assert figures["false_files_per_step"] < 0.3, figures
