@@ -115,7 +115,7 @@ def test_rl_benchmark_quick_runs_the_grid_and_resumes(tmp_path):
     # a kept summary of another frame budget is neither reused nor plotted: that run runs again
     other = sorted((tmp_path / "kept").glob("*.json"))[0]
     other.write_text(json.dumps({**json.loads(other.read_text()), "frames": 999}))
-    third = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    third = subprocess.run(cmd + ["--reverse"], capture_output=True, text=True, timeout=600)  # from the grid's end
     assert third.returncode == 0
     statuses = {r["name"].replace("/", "__") + ".json": r["status"] for r in json.loads((tmp_path / "rl.json").read_text())["runs"]}
     assert statuses.pop(other.name) == "ran" and set(statuses.values()) == {"done before"}
