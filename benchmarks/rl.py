@@ -111,22 +111,51 @@ def curves(runs: list[dict], args) -> dict:
     return out
 
 
+def train_curves(runs: list[dict], args) -> dict:
+    """The training episodes' reward (the stochastic policy, every finished episode), averaged per
+    bin of ``--test-interval`` frames and then over seeds: a denser view than the greedy evaluations."""
+    rows: dict = {}
+    for run in runs:
+        summary = kept(run, args)
+        if _kept_frames(summary) != args.frames:
+            continue
+        points = json.loads(summary.read_text()).get("train_reward_curve", [])
+        bins: dict = {}
+        for p in points:
+            end = min(args.frames, -(-int(p["frames"]) // args.test_interval) * args.test_interval)  # bin's right edge
+            bins.setdefault(end, []).append(p["mean"])
+        key = f"{run['label']} ({'fully' if run['observable'] else 'partially'} observable)"
+        rows.setdefault(key, []).append({f: float(np.mean(v)) for f, v in bins.items()})
+    out = {}
+    for key, seeds in rows.items():
+        frames = sorted(set.intersection(*(set(s) for s in seeds)))
+        if not frames:
+            continue
+        values = np.array([[s[f] for f in frames] for s in seeds])
+        se = values.std(0, ddof=1) / np.sqrt(len(seeds)) if len(seeds) > 1 else np.full(len(frames), np.nan)
+        out[key] = {"frames": frames, "mean": values.mean(0), "se": se, "seeds": len(seeds)}
+    return out
+
+
 def plot(result: dict, path: Path) -> None:
     plt = pyplot()
 
-    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6), sharey=True)
-    for ax, kind in zip(axes, ("partially", "fully")):
-        for key, c in result["curves"].items():
-            if f"({kind} observable)" not in key:
-                continue
-            x, y, se = np.array(c["frames"]), np.array(c["mean"], float), np.array(c["se"], float)
-            ax.plot(x, y, label=f"{key.split(' (')[0]} ({c['seeds']} seeds)")
-            ax.fill_between(x, y - se, y + se, alpha=0.2)
-        ax.set_title(f"Branching Sprites Game, {kind} observable")
+    fig, axes = plt.subplots(2, 2, figsize=(10, 7), sharex=True)
+    for row, (name, label) in enumerate((("curves", "greedy evaluation"), ("train_curves", "training episodes"))):
+        for ax, kind in zip(axes[row], ("partially", "fully")):
+            for key, c in result.get(name, {}).items():
+                if f"({kind} observable)" not in key:
+                    continue
+                x, y, se = np.array(c["frames"]), np.array(c["mean"], float), np.array(c["se"], float)
+                ax.plot(x, y, label=f"{key.split(' (')[0]} ({c['seeds']} seeds)")
+                ax.fill_between(x, y - se, y + se, alpha=0.2)
+            ax.set_title(f"{kind} observable: {label}", fontsize=10)
+            ax.grid(alpha=0.3)
+            ax.legend(fontsize=8)
+        axes[row][0].set_ylabel("average episode reward")
+    for ax in axes[1]:
         ax.set_xlabel("frames")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
-    axes[0].set_ylabel("average episode reward (greedy)")
+    fig.suptitle("Branching Sprites Game (shaded: standard error over seeds)")
     save_figure(fig, path)
 
 
@@ -159,7 +188,7 @@ def main() -> None:
     result = {"settings": {"quick": args.quick, "ks": args.ks, "seeds": args.seeds, "frames_per_run": args.frames,
                            "test_interval": args.test_interval, "jobs": args.jobs, "threads": args.threads,
                            "env": "swb/BranchingSpritesGame-v0", "commands": {r["name"]: command(r, args) for r in runs}},
-              "runs": statuses, "curves": curves(runs, args)}
+              "runs": statuses, "curves": curves(runs, args), "train_curves": train_curves(runs, args)}
     for key, c in result["curves"].items():
         print(f"{key:40s}: final eval reward {c['final_mean']:+.2f} over {c['seeds']} seeds")
     out = write(result, args.out)

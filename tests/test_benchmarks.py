@@ -104,6 +104,9 @@ def test_rl_benchmark_quick_runs_the_grid_and_resumes(tmp_path):
     assert [r["status"] for r in result["runs"]] == ["ran"] * 4
     assert set(result["curves"]) == {"SWB K=3 (partially observable)", "SWB K=3 (fully observable)"}
     assert all(c["seeds"] == 2 and c["frames"][-1] == 40 for c in result["curves"].values())
+    # training episodes binned per test interval, one curve per row as for the evaluations
+    assert set(result["train_curves"]) == set(result["curves"])
+    assert all(c["seeds"] == 2 and c["frames"] == [20, 40] for c in result["train_curves"].values())
     assert len(list((tmp_path / "kept").glob("*.json"))) == 4
     # a fresh clone has the kept summaries but no run folders: nothing reruns, the curves are the same
     cmd[cmd.index("--runs") + 1] = str(tmp_path / "fresh_runs")
