@@ -62,6 +62,7 @@ class SequenceSampler:
         if not 1 <= seq_len <= T:
             raise ValueError(f"seq_len must be in [1, {T}] (the dataset's T), got {seq_len}")
         self.dataset, self.seq_len, self.batch_size, self.generator = dataset, seq_len, batch_size, generator
+        self._medians: torch.Tensor | None = None  # episode medians, computed on first use
         valid = dataset["valid"].sum(-1) if "valid" in dataset.keys() else torch.full((E,), T)
         self.episodes = torch.nonzero(valid >= seq_len).squeeze(-1)
         self.num_starts = (valid[self.episodes] - seq_len + 1).long()
@@ -100,7 +101,7 @@ class SequenceSampler:
 
     def episode_medians(self) -> torch.Tensor:
         """Per-pixel temporal median of every sampled episode's valid frames, ``[E', H, W, 3]`` uint8."""
-        if getattr(self, "_medians", None) is None:
+        if self._medians is None:
             valid = self.dataset["valid"] if "valid" in self.dataset.keys() else None
             out = []
             for e in self.episodes.tolist():

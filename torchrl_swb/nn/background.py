@@ -167,7 +167,7 @@ class Background(nn.Module):
         )
 
     def _build_spatial(self, c: int, hidden: int, ups: int) -> None:
-        cz = self.bg_dim // self.grid**2
+        self._cz = cz = self.bg_dim // self.grid**2  # channels of the z^bg map
         conv = lambda i, o, **kw: nn.Conv2d(i, o, 3, padding=1, **kw)  # noqa: E731
         self.image_encoder = nn.Sequential(*_conv_stack(self.in_channels, (c,) * ups), nn.Flatten())  # [*, c s s]
         self.prior_mlp = nn.Sequential(conv(cz, hidden), nn.CELU(), conv(hidden, 2 * cz))
@@ -225,8 +225,7 @@ class Background(nn.Module):
         """p_θ(z^bg_t | z^bg_{t-1}): ``z_prev [*B, K, Dbg]`` -> :class:`BackgroundStats`."""
         dims = self._check_z(z_prev)
         if self.grid:
-            cz = self.bg_dim // self.grid**2
-            return self._stats(self.prior_mlp(self._map(z_prev, cz)).view(*dims, 2, -1).flatten(-2))
+            return self._stats(self.prior_mlp(self._map(z_prev, self._cz)).view(*dims, 2, -1).flatten(-2))
         return self._stats(self.prior_mlp(z_prev))
 
     def posterior(self, z_prev: torch.Tensor, enc: torch.Tensor) -> BackgroundStats:
@@ -242,12 +241,12 @@ class Background(nn.Module):
                 f"enc must have shape [*B, E] = {dims[:-1] + (self.enc_dim,)} (*B of z_prev), got {tuple(enc.shape)}"
             )
         if self.grid:
-            cz, s = self.bg_dim // self.grid**2, self.grid
-            he = self.post_e(self._map(enc, self.enc_dim // s**2))  # [prod B, H, s, s], once per env
-            hz = self.post_z(self._map(z_prev, cz))  # [prod B * K, H, s, s]
-            if not self.posterior_reads_state:
-                hz = hz * 0
-            h = hz.view(-1, dims[-1], *hz.shape[1:]) + he.unsqueeze(1)  # broadcast over K
+            he = self.post_e(self._map(enc, self.enc_dim // self.grid**2)).unsqueeze(1)  # [prod B, 1, H, s, s], once per env
+            if self.posterior_reads_state:
+                hz = self.post_z(self._map(z_prev, self._cz))  # [prod B * K, H, s, s]
+                h = hz.view(-1, dims[-1], *hz.shape[1:]) + he  # broadcast over K
+            else:  # the state's layer contributes its bias only
+                h = (he + self.post_z.bias.view(1, 1, -1, 1, 1)).expand(-1, dims[-1], -1, -1, -1)
             out = self.post_out(F.celu(h.flatten(0, 1)))  # [prod B * K, 2 cz, s, s]
             return self._stats(out.view(*dims, 2, -1).flatten(-2))
         hz = self.post_z(z_prev) if self.posterior_reads_state else self.post_z.bias.expand(*z_prev.shape[:-1], -1)
@@ -258,7 +257,7 @@ class Background(nn.Module):
         """y^bg = CNN_θ^RenderBG(z): ``[*B, K, Dbg]`` -> ``[*B, K, C, H, W]`` in [0, 1]."""
         dims = self._check_z(z)
         if self.grid:
-            h = self.render_in(self._map(z, self.bg_dim // self.grid**2))  # [B*K, c0, s, s]
+            h = self.render_in(self._map(z, self._cz))  # [B*K, c0, s, s]
         else:
             side = self.image_size // 16
             h = self.render_in(z.reshape(-1, self.bg_dim))  # [B*K, c0 * side * side]
