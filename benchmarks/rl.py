@@ -11,7 +11,11 @@ partially observable game and the fully observable one (``env.observable=true``)
 seeds each. Every run writes its outputs under ``--runs`` (an ignored folder) and its
 ``summary.json`` is copied to ``--keep`` (``benchmarks/results/rl_runs/``, committed, a few KB a
 run); a run whose kept summary exists is not run again, so the grid resumes after an
-interruption, also on a fresh clone in a later session. The curve of a
+interruption, also on a fresh clone in a later session, and a run killed half-way goes on from
+its last checkpoint (``resume=true``; written every 20k frames and every 10 minutes) when its
+``--runs`` folder is still there. ``--ks`` (none: no SWB row), ``--no-dvrl`` and
+``--observability`` run part of the grid (rl.json and rl.png then hold that part; a last call
+with the defaults gathers every kept run). The curve of a
 row is the greedy evaluation reward (``logger.num_test_episodes`` episodes per point) averaged
 over seeds, shaded by the standard error. Writes benchmarks/results/rl.json and rl.png with the
 frame budget and every setting used.
@@ -27,6 +31,7 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
+import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _belief import RESULTS, ROOT, pyplot, save_figure, write  # noqa: E402
@@ -40,19 +45,33 @@ def grid(args) -> list[dict]:
     if (EXAMPLES / "dvrl.py").exists() and not args.no_dvrl:
         rows.append({"label": "DVRL", "script": "dvrl.py", "overrides": []})
     runs = []  # seed-major: every row and observability gets seed 0 before any gets seed 1
+    kinds = {"both": (False, True), "partial": (False,), "full": (True,)}[args.observability]
     for seed in range(args.seeds):
-        for observable in (False, True):
+        for observable in kinds:
             for row in rows:
                 name = f"{row['label'].replace(' ', '_').replace('=', '')}/{'full' if observable else 'partial'}/seed{seed}"
                 runs.append({**row, "observable": observable, "seed": seed, "name": name})
     return runs
 
 
-def command(run: dict, args) -> list[str]:
+def resumable(out: Path) -> bool:
+    """Whether a killed run left a checkpoint it can continue from (one holding its curves)."""
+    path = out / "checkpoint.pt"
+    if not path.is_file():
+        return False
+    try:
+        return "record" in torch.load(path, weights_only=True, map_location="cpu")
+    except Exception:  # a torn or foreign file: run again from the start
+        return False
+
+
+def command(run: dict, args, *, resume: bool = False) -> list[str]:
     out = Path(args.runs) / run["name"]
     cmd = [sys.executable, str(EXAMPLES / run["script"]), *run["overrides"], f"env.observable={str(run['observable']).lower()}",
            f"env.seed={run['seed']}", f"collector.total_frames={args.frames}", f"logger.test_interval={args.test_interval}",
            f"logger.out={out}", "logger.progress=false", "logger.backend=csv", f"threads={args.threads}"]
+    if resume:
+        cmd.append("resume=true")
     if args.quick:
         cmd += ["world_model.random_init=true", "world_model.random_init_preset=tiny", "env.batched=serial",
                 "env.num_envs=2", "env.max_steps=10", "collector.frames_per_batch=20", "logger.num_test_episodes=2"]
@@ -80,8 +99,9 @@ def run_one(run: dict, args) -> dict:
         return {"name": run["name"], "status": "done before"}
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.time()
-    with open(out / "stdout.log", "w") as log:
-        rc = subprocess.run(command(run, args), stdout=log, stderr=subprocess.STDOUT, cwd=ROOT).returncode
+    resume = resumable(out)  # a run killed with the session goes on from its last checkpoint
+    with open(out / "stdout.log", "a" if resume else "w") as log:
+        rc = subprocess.run(command(run, args, resume=resume), stdout=log, stderr=subprocess.STDOUT, cwd=ROOT).returncode
     status = "ran" if rc == 0 and summary.exists() else f"failed (rc {rc}, see {out / 'stdout.log'})"
     if status == "ran":
         keep.parent.mkdir(parents=True, exist_ok=True)
@@ -161,7 +181,8 @@ def plot(result: dict, path: Path) -> None:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--ks", type=int, nargs="+", default=[10, 3, 1])
+    parser.add_argument("--ks", type=int, nargs="*", default=[10, 3, 1], help="SWB rows' K (none: no SWB row)")
+    parser.add_argument("--observability", choices=("both", "partial", "full"), default="both")
     parser.add_argument("--seeds", type=int, default=3)
     # 24 runs (4 rows x 2 observabilities x 3 seeds); measured ~125 frames/s a run at one thread beside
     # another job (30k frames in 190-245 s), so 100k frames take ~14 min a run: ~6 h at one job, ~3 h at two.

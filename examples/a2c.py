@@ -1,6 +1,7 @@
 """A2C on the Structured World Belief: the agent reads the belief, never the frame (paper §5, §6.2).
 
     python examples/a2c.py world_model.checkpoint=outputs/pretrain/model.pt          # the game
+    python examples/a2c.py logger.out=RUN resume=true                                # continue a killed run from RUN/checkpoint.pt
     python examples/a2c.py world_model.checkpoint=outputs/pretrain/model.pt env.observable=true
     python examples/a2c.py world_model.random_init=true world_model.random_init_preset=tiny \\
         env.batched=serial env.num_envs=2 env.max_steps=10 collector.frames_per_batch=20 \\
@@ -12,7 +13,8 @@ RewardSum, StepCounter; actor and critic each encode the belief with a BeliefEnc
 GAE (no grad) -> A2CLoss -> one Adam step per batch with clipped gradients.
 
 Writes into ``logger.out``: ``summary.json`` ({frames, eval_rewards, train_reward_curve, losses}),
-``checkpoint.pt`` (actor, critic, optimizer) and ``logs/`` (the TorchRL logger's files).
+``checkpoint.pt`` (every ``logger.checkpoint_interval`` frames and ``logger.checkpoint_minutes``;
+actor, critic, optimizer, the curves so far and the RNG state) and ``logs/`` (the TorchRL logger's files).
 """
 import time
 
@@ -21,6 +23,7 @@ import torch
 import tqdm
 from omegaconf import DictConfig, OmegaConf
 from rl_common import (
+    CheckpointClock,
     RunRecord,
     build_run,
     check_batch_sizes,
@@ -29,6 +32,7 @@ from rl_common import (
     evaluate,
     finish_run,
     gradient_step,
+    resume_run,
     save_checkpoint,
 )
 from torchrl.collectors import Collector
@@ -53,20 +57,28 @@ def main(cfg: DictConfig) -> None:
     loss_module = A2CLoss(actor_network=actor, critic_network=critic, entropy_coeff=cfg.loss.entropy_coeff,
                           critic_coeff=cfg.loss.critic_coeff, loss_critic_type=cfg.loss.loss_critic_type)
     optimizer = torch.optim.Adam(loss_module.parameters(), lr=cfg.optim.lr, eps=cfg.optim.eps)
-    collector = Collector(train_env, actor, frames_per_batch=cfg.collector.frames_per_batch,
-                          total_frames=cfg.collector.total_frames, auto_register_policy_transforms=False)
     record = RunRecord(cfg.logger.out, backend=cfg.logger.backend, exp_name=cfg.logger.exp_name)
     settings = OmegaConf.to_container(cfg, resolve=True)
 
     def checkpoint(frames):
         save_checkpoint(record.out / "checkpoint.pt", actor=actor, critic=critic, optimizer=optimizer,
-                        frames=frames, world_model_config=model.config, settings=settings)
+                        frames=frames, world_model_config=model.config, settings=settings, record=record)
 
     # --- training loop ---------------------------------------------------------------------------------
     frames = 0
-    record.evaluation(frames, evaluate(actor, eval_env, max_steps=cfg.env.max_steps))  # the untrained policy
-    pbar = tqdm.tqdm(total=cfg.collector.total_frames, disable=not cfg.logger.progress)
-    for batch in collector:  # [num_envs, frames_per_batch // num_envs]
+    if cfg.resume:  # continue a killed run from its checkpoint (the envs restart from a reset)
+        frames = resume_run(record.out / "checkpoint.pt", actor=actor, critic=critic, optimizer=optimizer,
+                            record=record, settings=settings)
+        print(f"a2c: resumed at {frames} frames from {record.out / 'checkpoint.pt'}")
+    else:
+        record.evaluation(frames, evaluate(actor, eval_env, max_steps=cfg.env.max_steps))  # the untrained policy
+    remaining = cfg.collector.total_frames - frames
+    collector = None if remaining <= 0 else Collector(
+        train_env, actor, frames_per_batch=cfg.collector.frames_per_batch, total_frames=remaining,
+        auto_register_policy_transforms=False)
+    clock = CheckpointClock(cfg.logger.checkpoint_interval, cfg.logger.checkpoint_minutes)
+    pbar = tqdm.tqdm(total=cfg.collector.total_frames, initial=frames, disable=not cfg.logger.progress)
+    for batch in collector or []:  # [num_envs, frames_per_batch // num_envs]
         before, frames = frames, frames + batch.numel()
         with torch.no_grad():
             batch = advantage(batch)
@@ -77,11 +89,12 @@ def main(cfg: DictConfig) -> None:
         if crossed(cfg.logger.test_interval, before, frames):
             mean = record.evaluation(frames, evaluate(actor, eval_env, max_steps=cfg.env.max_steps))
             pbar.set_postfix(eval_reward=f"{mean:.2f}")
-        if crossed(cfg.logger.checkpoint_interval, before, frames):
+        if clock.due(before, frames):
             checkpoint(frames)
         pbar.update(batch.numel())
     pbar.close()
-    collector.shutdown()
+    if collector is not None:
+        collector.shutdown()
 
     # --- final evaluation, checkpoint, summary --------------------------------------------------------
     path = finish_run(record, actor, eval_env, frames=frames, max_steps=cfg.env.max_steps, checkpoint=checkpoint, t0=t0)

@@ -1,6 +1,7 @@
 """DVRL: A2C whose AESMC world model is trained with the agent (paper §6.2; Igl et al. 2018).
 
     python examples/dvrl.py                                       # the game, AESMC matched to SWB, from scratch
+    python examples/dvrl.py logger.out=RUN resume=true            # continue a killed run from RUN/checkpoint.pt
     python examples/dvrl.py env.observable=true                   # the fully observable game
     python examples/dvrl.py model.checkpoint=outputs/aesmc/model.pt   # start from a pretrained AESMC
     python examples/dvrl.py model.preset=tiny model.num_particles=3 env.batched=serial env.num_envs=2 \\
@@ -17,7 +18,8 @@ and world model, the agent's and the world model's gradients clipped separately.
 the very model the optimizer trains, so the collector always filters with the latest weights.
 
 Writes into ``logger.out``: ``summary.json`` ({frames, eval_rewards, train_reward_curve, losses}),
-``checkpoint.pt`` (actor, critic, optimizer, world model), ``world_model.pt``
+``checkpoint.pt`` (every ``logger.checkpoint_interval`` frames and ``logger.checkpoint_minutes``;
+actor, critic, optimizer, the curves so far and the RNG state, world model), ``world_model.pt``
 (``AESMCWorldModel.load``) and ``logs/`` (the TorchRL logger's files).
 """
 import functools
@@ -34,12 +36,14 @@ from rl_common import (
     BATCHED_ENVS,
     CRITIC_EMBEDDING,
     LOGITS,
+    CheckpointClock,
     RunRecord,
     check_batch_sizes,
     check_finite,
     crossed,
     evaluate,
     finish_run,
+    resume_run,
     save_checkpoint,
 )
 from tensordict.nn import TensorDictModule, TensorDictSequential
@@ -217,9 +221,6 @@ def main(cfg: DictConfig) -> None:
     wm_lr = cfg.optim.world_model_lr if cfg.optim.world_model_lr is not None else cfg.optim.lr
     optimizer = torch.optim.Adam([{"params": agent_params}, {"params": world_model_params, "lr": wm_lr}],
                                  lr=cfg.optim.lr, eps=cfg.optim.eps)
-    collector = Collector(train_env, actor, frames_per_batch=cfg.collector.frames_per_batch,
-                          total_frames=cfg.collector.total_frames, auto_register_policy_transforms=False)
-    transform.pop_draw_states()  # the collection of the first batch starts here
     record = RunRecord(cfg.logger.out, backend=cfg.logger.backend, exp_name=cfg.logger.exp_name)
     settings = OmegaConf.to_container(cfg, resolve=True)
     print(f"dvrl: AESMC world model {parameter_count(model):,} parameters ({cfg.model.checkpoint or cfg.model.preset}), "
@@ -227,15 +228,26 @@ def main(cfg: DictConfig) -> None:
 
     def checkpoint(frames):
         save_checkpoint(record.out / "checkpoint.pt", actor=actor, critic=critic, optimizer=optimizer,
-                        frames=frames, world_model_config=model.config, settings=settings,
+                        frames=frames, world_model_config=model.config, settings=settings, record=record,
                         extra={"world_model": model.state_dict()})
         model.save(record.out / "world_model.pt")
 
     # --- training loop ---------------------------------------------------------------------------------
     frames = 0
-    record.evaluation(frames, evaluate(actor, eval_env, max_steps=cfg.env.max_steps))  # the untrained policy
-    pbar = tqdm.tqdm(total=cfg.collector.total_frames, disable=not cfg.logger.progress)
-    for batch in collector:  # [num_envs, frames_per_batch // num_envs]
+    if cfg.resume:  # continue a killed run from its checkpoint (the envs restart from a reset)
+        frames = resume_run(record.out / "checkpoint.pt", actor=actor, critic=critic, optimizer=optimizer,
+                            record=record, settings=settings, world_model=model)
+        print(f"dvrl: resumed at {frames} frames from {record.out / 'checkpoint.pt'}")
+    else:
+        record.evaluation(frames, evaluate(actor, eval_env, max_steps=cfg.env.max_steps))  # the untrained policy
+    remaining = cfg.collector.total_frames - frames
+    collector = None if remaining <= 0 else Collector(
+        train_env, actor, frames_per_batch=cfg.collector.frames_per_batch, total_frames=remaining,
+        auto_register_policy_transforms=False)
+    transform.pop_draw_states()  # the collection of the first batch starts here
+    clock = CheckpointClock(cfg.logger.checkpoint_interval, cfg.logger.checkpoint_minutes)
+    pbar = tqdm.tqdm(total=cfg.collector.total_frames, initial=frames, disable=not cfg.logger.progress)
+    for batch in collector or []:  # [num_envs, frames_per_batch // num_envs]
         before, frames = frames, frames + batch.numel()
         losses = joint_step(loss_module, optimizer, batch, transform.pop_draw_states(), agent_params=agent_params,
                             world_model_params=world_model_params, max_grad_norm=cfg.optim.max_grad_norm,
@@ -246,11 +258,12 @@ def main(cfg: DictConfig) -> None:
         if crossed(cfg.logger.test_interval, before, frames):
             mean = record.evaluation(frames, evaluate(actor, eval_env, max_steps=cfg.env.max_steps))
             pbar.set_postfix(eval_reward=f"{mean:.2f}", elbo=f"{losses['elbo']:.0f}")
-        if crossed(cfg.logger.checkpoint_interval, before, frames):
+        if clock.due(before, frames):
             checkpoint(frames)
         pbar.update(batch.numel())
     pbar.close()
-    collector.shutdown()
+    if collector is not None:
+        collector.shutdown()
 
     # --- final evaluation, checkpoint, summary --------------------------------------------------------
     path = finish_run(record, actor, eval_env, frames=frames, max_steps=cfg.env.max_steps, checkpoint=checkpoint, t0=t0)

@@ -44,7 +44,9 @@ logger:
   test_interval: 10_000          # frames between evaluations (also one at 0 and one at the end)
   num_test_episodes: 4           # greedy episodes per evaluation (a SerialEnv of that many)
   checkpoint_interval: 20_000    # frames between checkpoints (also one at the end)
+  checkpoint_minutes: 10         # ... and every this many minutes of wall clock (0: never by time)
   progress: true
+resume: false                    # true: continue the run in logger.out from its checkpoint.pt (same settings)
 threads: 2                       # torch threads; use 1 when another job shares the 2 cores
 
 hydra:

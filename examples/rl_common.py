@@ -196,20 +196,84 @@ def _atomic(path: Path, write) -> Path:
 
 
 def save_checkpoint(path, *, actor, critic, optimizer, frames: int, world_model_config: SWBConfig,
-                    settings: dict, extra: dict | None = None) -> Path:
+                    settings: dict, record: "RunRecord | None" = None, extra: dict | None = None) -> Path:
     """Write actor, critic and optimizer state atomically (a temporary file, then ``os.replace``).
 
-    ``extra``: more entries for the same file (``examples/dvrl.py`` adds the trained world model's
-    ``state_dict``); they may not replace the standard ones.
+    With ``record`` the file also holds the curves so far and torch's RNG state, everything
+    :func:`resume_run` needs. ``extra``: more entries for the same file (``examples/dvrl.py`` adds
+    the trained world model's ``state_dict``); they may not replace the standard ones.
     """
     state = {"format": "torchrl_swb.rl_agent", "frames": frames, "actor": actor.state_dict(),
              "critic": critic.state_dict(), "optimizer": optimizer.state_dict(),
              "world_model_config": world_model_config.to_dict(), "settings": settings}
+    if record is not None:
+        state.update(record=record.state(), rng=torch.get_rng_state())
     clash = sorted(set(extra or {}) & set(state))
     if clash:
         raise ValueError(f"save_checkpoint: extra entries {clash} would replace standard ones")
     state.update(extra or {})
     return _atomic(Path(path), lambda tmp: torch.save(state, tmp))
+
+
+#: settings a resumed run may change: where and how it logs, its frame budget, its threads
+RESUMABLE_CHANGES = ("logger", "collector.total_frames", "threads", "resume")
+
+
+def _flat(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        out.update(_flat(v, f"{prefix}{k}.") if isinstance(v, dict) else {f"{prefix}{k}": v})
+    return out
+
+
+def resume_run(path, *, actor, critic, optimizer, record: "RunRecord", settings: dict, world_model=None) -> int:
+    """Continue a run from its ``checkpoint.pt``: load actor, critic, optimizer (and ``world_model``'s
+    weights, saved as the checkpoint's ``world_model`` entry), the curves so far and the RNG state;
+    returns the frames already done.
+
+    The envs restart from a reset (episodes under way when the checkpoint was written are not
+    continued). Only :data:`RESUMABLE_CHANGES` may differ from the run's settings.
+
+    Raises:
+        FileNotFoundError: no checkpoint at ``path``. ValueError: not a resumable agent checkpoint
+            (one written before the curves were saved in it), or other settings than the run's
+            (the message lists them).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"resume=true but there is no checkpoint at {str(path)!r}; start with resume=false")
+    state = torch.load(path, weights_only=True)
+    if state.get("format") != "torchrl_swb.rl_agent" or "record" not in state:
+        raise ValueError(f"{str(path)!r} is not a resumable agent checkpoint (no curves or RNG state in it)")
+    free = lambda key: any(key == c or key.startswith(c + ".") for c in RESUMABLE_CHANGES)  # noqa: E731
+    old, new = _flat(state["settings"]), _flat(settings)
+    changed = sorted(k for k in set(old) | set(new) if not free(k) and old.get(k) != new.get(k))
+    if changed:
+        raise ValueError(f"resume=true: the settings differ from the checkpoint's at {changed} "
+                         f"(only {list(RESUMABLE_CHANGES)} may change)")
+    actor.load_state_dict(state["actor"])
+    critic.load_state_dict(state["critic"])
+    optimizer.load_state_dict(state["optimizer"])
+    if world_model is not None:
+        world_model.load_state_dict(state["world_model"])
+    record.load_state(state["record"])
+    torch.set_rng_state(state["rng"])
+    return int(state["frames"])
+
+
+class CheckpointClock:
+    """When a run writes its checkpoint: past every ``interval`` frames and every ``minutes`` of wall clock
+    (0 or ``None``: never by time), so a slow run (DVRL: ~8 frames/s here) loses little when killed."""
+
+    def __init__(self, interval: int, minutes: float | None = None):
+        self.interval, self.seconds = interval, 60.0 * float(minutes or 0)
+        self.last = time.time()
+
+    def due(self, before: int, frames: int) -> bool:
+        if crossed(self.interval, before, frames) or (self.seconds > 0 and time.time() - self.last >= self.seconds):
+            self.last = time.time()
+            return True
+        return False
 
 
 class RunRecord:
@@ -247,6 +311,16 @@ class RunRecord:
         self.eval_rewards.append({"frames": frames, "mean": mean, "episodes": episode_rewards})
         self.log(frames, **{"eval/reward": mean})
         return mean
+
+    def state(self) -> dict:
+        """The curves so far (plain lists, for a checkpoint)."""
+        return {"eval_rewards": self.eval_rewards, "train_reward_curve": self.train_reward_curve,
+                "losses": self.losses}
+
+    def load_state(self, state: dict) -> None:
+        self.eval_rewards = list(state["eval_rewards"])
+        self.train_reward_curve = list(state["train_reward_curve"])
+        self.losses = list(state["losses"])
 
     def finish(self, frames: int, **extra) -> Path:
         summary = {"frames": frames, "eval_rewards": self.eval_rewards,

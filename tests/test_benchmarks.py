@@ -123,3 +123,14 @@ def test_rl_benchmark_quick_runs_the_grid_and_resumes(tmp_path):
     statuses = {r["name"].replace("/", "__") + ".json": r["status"] for r in json.loads((tmp_path / "rl.json").read_text())["runs"]}
     assert statuses.pop(other.name) == "ran" and set(statuses.values()) == {"done before"}
     assert json.loads(other.read_text())["frames"] == 40
+    # killed after its last checkpoint (kept summary lost, run folder left): it goes on from the checkpoint
+    assert "__full__" in other.name
+    other.unlink()
+    fourth = subprocess.run(cmd + ["--observability", "full"], capture_output=True, text=True, timeout=600)
+    assert fourth.returncode == 0, fourth.stderr[-3000:]
+    partial_grid = json.loads((tmp_path / "rl.json").read_text())
+    assert set(partial_grid["curves"]) == {"SWB K=3 (fully observable)"}  # --observability: that part only
+    assert sorted(r["status"] for r in partial_grid["runs"]) == ["done before", "ran"]
+    log = (tmp_path / "fresh_runs" / other.stem.replace("__", "/") / "stdout.log").read_text()
+    assert "resumed at 40 frames" in log
+    assert json.loads(other.read_text())["frames"] == 40

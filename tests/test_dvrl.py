@@ -344,3 +344,27 @@ def test_shipped_config_is_consistent():
     a2c = OmegaConf.load(EXAMPLES / "a2c.yaml")
     assert cfg.env == a2c.env and cfg.collector == a2c.collector  # the same game and batches as a2c.py
     assert cfg.model.preset == "sprites" and cfg.model.num_particles == 10
+
+
+def test_dvrl_resume_restores_the_world_model(tmp_path):
+    """The jointly trained world model, the agent and the curves come back on ``resume=true``."""
+    base = [*TINY, f"logger.out={tmp_path}/run"]
+    first = run(*base, "collector.total_frames=100", cwd=tmp_path)
+    assert first.returncode == 0, first.stderr[-3000:]
+    out = tmp_path / "run"
+    part = json.loads((out / "summary.json").read_text())
+    saved = torch.load(out / "checkpoint.pt", weights_only=True)["world_model"]
+    # resumed with nothing left to do, the run writes back the world model it loaded (not a fresh one)
+    same = run(*base, "collector.total_frames=100", "resume=true", cwd=tmp_path)
+    assert same.returncode == 0, same.stderr[-3000:]
+    rewritten = torch.load(out / "checkpoint.pt", weights_only=True)["world_model"]
+    assert all(torch.equal(v, saved[k]) for k, v in rewritten.items())
+    second = run(*base, "resume=true", cwd=tmp_path)
+    assert second.returncode == 0, second.stderr[-3000:]
+    assert "resumed at 100 frames" in second.stdout
+    whole = json.loads((out / "summary.json").read_text())
+    assert whole["frames"] == 200 and whole["losses"][:5] == part["losses"] and len(whole["losses"]) == 10
+    assert [e["frames"] for e in whole["eval_rewards"]] == [0, 100, 200]
+    # the world model's Adam state went on from the checkpoint's 5 steps
+    steps = {float(s["step"]) for s in torch.load(out / "checkpoint.pt", weights_only=True)["optimizer"]["state"].values()}
+    assert steps == {10.0}

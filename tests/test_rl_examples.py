@@ -144,3 +144,55 @@ def test_a2c_trains_the_actor_through_the_belief_embedding():
     assert not unchanged, f"actor parameters the loss did not move: {unchanged}"
     assert any("file_mlp" in k for k in actor_before)  # the belief encoder's first layer is among them
     assert all(torch.equal(v, model_before[k]) for k, v in model.state_dict().items())  # frozen world model
+
+
+def test_a2c_resume_continues_the_run(tmp_path):
+    """100 frames, then ``resume=true`` up to 200: the curves of the first part are kept, Adam's step
+    count goes on from the checkpoint's (10 updates in all), and another setting is refused by name."""
+    base = [*TINY, *PER_SCRIPT["a2c.py"], "env.batched=serial", f"logger.out={tmp_path}/run"]
+    first = run("a2c.py", *base, "collector.total_frames=100", cwd=tmp_path)
+    assert first.returncode == 0, first.stderr[-3000:]
+    out = tmp_path / "run"
+    part = json.loads((out / "summary.json").read_text())
+    assert [e["frames"] for e in part["eval_rewards"]] == [0, 100]
+    ckpt = torch.load(out / "checkpoint.pt", weights_only=True)
+    assert ckpt["frames"] == 100 and len(ckpt["record"]["losses"]) == 5
+
+    changed = run("a2c.py", *base, "resume=true", "loss.gamma=0.5", cwd=tmp_path)
+    assert changed.returncode != 0 and "['loss.gamma']" in changed.stderr, changed.stderr[-3000:]
+
+    second = run("a2c.py", *base, "resume=true", cwd=tmp_path)
+    assert second.returncode == 0, second.stderr[-3000:]
+    assert "resumed at 100 frames" in second.stdout
+    whole = json.loads((out / "summary.json").read_text())
+    assert whole["frames"] == 200
+    assert [e["frames"] for e in whole["eval_rewards"]] == [0, 100, 200]
+    assert whole["eval_rewards"][:2] == part["eval_rewards"]  # the first part's evaluations kept
+    assert whole["losses"][:5] == part["losses"] and len(whole["losses"]) == 10
+    assert [p["frames"] for p in whole["train_reward_curve"]] == list(range(20, 201, 20))
+    final = torch.load(out / "checkpoint.pt", weights_only=True)
+    steps = {float(s["step"]) for s in final["optimizer"]["state"].values()}
+    assert steps == {10.0}  # Adam went on from its 5 steps
+
+
+def test_resume_without_a_checkpoint_is_a_clear_error(tmp_path):
+    res = run("a2c.py", *TINY, *PER_SCRIPT["a2c.py"], "env.batched=serial", "resume=true",
+              f"logger.out={tmp_path}/run", cwd=tmp_path)
+    assert res.returncode != 0
+    assert "resume=true but there is no checkpoint at" in res.stderr, res.stderr[-3000:]
+
+
+def test_checkpoint_clock_by_frames_and_by_time(monkeypatch):
+    rc = rl_common()
+    now = [1000.0]
+    monkeypatch.setattr(rc.time, "time", lambda: now[0])
+    clock = rc.CheckpointClock(100, minutes=10)
+    assert not clock.due(0, 80) and clock.due(80, 160) and not clock.due(160, 180)  # past 100 frames
+    now[0] += 599
+    assert not clock.due(180, 190)
+    now[0] += 1
+    assert clock.due(190, 195)  # 10 minutes after the last write
+    assert not clock.due(195, 199)  # the clock restarted at that write
+    never = rc.CheckpointClock(0, minutes=0)
+    now[0] += 1e6
+    assert not never.due(0, 10_000)
