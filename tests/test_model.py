@@ -289,6 +289,34 @@ def test_null_slot_invisible_ties_visibility_to_a_real_match(slot, monkeypatch):
         assert vis.all()
 
 
+@pytest.mark.parametrize("slot", [0, 1])
+def test_matched_slot_visible_makes_visibility_the_match(slot, monkeypatch):
+    """Matching forced to one slot, the posterior wanting every file invisible: with
+    matched_slot_visible a real slot makes every file visible anyway, with log q(z^vis) = 0; with
+    null_slot_invisible too, the null slot keeps them invisible."""
+    torch.manual_seed(0)
+    m = SWBWorldModel(CFG.replace(null_slot_invisible=True, matched_slot_visible=True))
+    real = m.matcher.forward
+
+    def forced(fvec, u):
+        logits = real(fvec, u)
+        return torch.full_like(logits, -1e3).index_fill(-1, torch.tensor([slot]), 1e3)
+
+    monkeypatch.setattr(m.matcher, "forward", forced)
+    with torch.no_grad():
+        m.posterior.mlp[-1].bias[-1] = -30.0  # the posterior wants every file invisible
+    px = sprite_frames(1)[:, 0]
+    new, out = m.filter_step(m.init_belief([2], 3), px, generator=torch.Generator().manual_seed(0))
+    vis = new["files", "visible"]
+    assert bool(vis.all()) == (slot == 1) and bool(vis.any()) == (slot == 1)
+    torch.testing.assert_close(out.log_q_vis_files, torch.zeros_like(out.log_q_vis_files), atol=1e-6, rtol=0)
+    off = SWBWorldModel(CFG.replace(null_slot_invisible=True))  # without the switch the posterior decides
+    off.load_state_dict(m.state_dict())
+    monkeypatch.setattr(off.matcher, "forward", forced)
+    new, _ = off.filter_step(off.init_belief([2], 3), px, generator=torch.Generator().manual_seed(0))
+    assert not new["files", "visible"].any()
+
+
 def test_sum_compositing_reaches_the_likelihood_and_bad_modes_are_refused():
     """With every file on one sprite, 'sum' renders it brighter than 'depth' (same samples)."""
     torch.manual_seed(0)

@@ -139,3 +139,38 @@ def test_space_curriculum_trains_the_background_transition():
         model.space_loss(torch.rand(3, 3, 32, 32), foreground=foreground).loss.backward()
         first = model.background.prior_mlp[0].weight.grad  # the layer that reads z^bg_{t-1}
         assert first is not None and first.abs().sum() > 0
+
+
+def test_visibility_warmup_ties_visibility_to_the_match_for_the_first_elbo_steps(dataset):
+    """visibility_warmup_iterations: the first ELBO steps run with matched_slot_visible and
+    null_slot_invisible on (every file's visibility is its match), the later ones with the model's
+    own config, which is what the model keeps after training (also in what it saves)."""
+    torch.manual_seed(0)
+    model = SWBWorldModel(SWBConfig.tiny())
+    original = model.config
+    seen = []
+    elbo = model.elbo
+
+    def spy(*args, **kwargs):
+        out = elbo(*args, **kwargs)
+        seen.append((model.config.matched_slot_visible, model.config.null_slot_invisible))
+        return out
+
+    model.elbo = spy
+    train(model, dataset, small(iterations=5, space_iterations=2, visibility_warmup_iterations=2), progress=False)
+    assert seen == [(True, True), (True, True), (False, False)]
+    assert model.config is original and not original.matched_slot_visible
+
+
+def test_visibility_warmup_restores_the_config_after_an_error(dataset):
+    model = SWBWorldModel(SWBConfig.tiny())
+    original = model.config
+
+    def broken(*args, **kwargs):
+        assert model.config.matched_slot_visible
+        raise RuntimeError("boom")
+
+    model.elbo = broken
+    with pytest.raises(RuntimeError, match="boom"):
+        train(model, dataset, small(iterations=3, space_iterations=1, visibility_warmup_iterations=5), progress=False)
+    assert model.config is original

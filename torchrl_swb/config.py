@@ -74,6 +74,7 @@ class SWBConfig:
     new_id_log_prior: float = 0.0  #: <= 0: log p(i) of a file taking a new id (a birth), carried ids 0 (w^ID; the paper leaves p(i) open)
     match_exclusive: bool = False  #: a slot drawn by several files goes to the one of highest q; the others get the null slot (not in the paper)
     null_slot_invisible: bool = False  #: a file matched to the null slot is invisible, q(z^vis=1 | m=0) = 0 (not in the paper)
+    matched_slot_visible: bool = False  #: a file matched to a real slot is visible, q(z^vis=1 | m>0) = 1 (not in the paper; on during TrainConfig.visibility_warmup_iterations)
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.velocity_smoothing < 1.0:

@@ -505,6 +505,8 @@ class SWBWorldModel(nn.Module):
                               what=what_base, position_prev=position_prev)
         if c.null_slot_invisible:  # a file matched to the null slot is not visible: q(z^vis = 1 | m = 0) = 0
             post = post._replace(vis_logits=post.vis_logits.masked_fill(m == 0, -1e4))
+        if c.matched_slot_visible:  # a file matched to a real slot is visible: q(z^vis = 1 | m > 0) = 1
+            post = post._replace(vis_logits=post.vis_logits.masked_fill(m > 0, 1e4))
         flip = c.visibility_signal == "flip" and torch.is_grad_enabled()
         eps = uniform = None
         if flip:  # the same draws, in the same order, as sample_files makes itself

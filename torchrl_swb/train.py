@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import os
 import time
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -37,11 +38,30 @@ class TrainConfig:
     lr: float = 3e-4  #: Adam learning rate of the ELBO phase (the paper: 1e-4, with far more steps)
     space_lr: float = 1e-3  #: Adam learning rate of the SPACE curriculum
     space_background_iterations: int = 0  #: with the background module: the first curriculum steps train the background alone, to reconstruct each frame's episode median (not in the paper, see SWBWorldModel.space_loss)
+    visibility_warmup_iterations: int = 0  #: the first ELBO steps tie visibility to the match (SWBConfig matched_slot_visible and null_slot_invisible on), so renderer and prior learn the objects before the visibility posterior may turn files off (not in the paper; measured on Food Chase, README "Pretraining")
     grad_clip: float = 10.0  #: max gradient norm
     seed: int = 0  #: seeds the sampler and the model's noise
     log_every: int = 10  #: iterations between log lines
     checkpoint_every_s: float = 300.0  #: seconds between training-state checkpoints
     max_minutes: float | None = None  #: stop after this wall-clock time (checkpointing first)
+
+
+_VISIBILITY_FROM_MATCH = {"matched_slot_visible": True, "null_slot_invisible": True}
+
+
+@contextmanager
+def _config_changed(model: SWBWorldModel, **changes):
+    """``model.config`` with ``changes`` inside the block (the model reads its config at every step),
+    the original one after it, also on an exception; nothing changes without ``changes``."""
+    if not changes:
+        yield
+        return
+    original = model.config
+    model.config = original.replace(**changes)
+    try:
+        yield
+    finally:
+        model.config = original
 
 
 class SequenceSampler:
@@ -181,7 +201,9 @@ def train(model: SWBWorldModel, dataset: TensorDict, cfg: TrainConfig, *, state_
             else:
                 batch = sampler.sample()
                 actions = batch["action"] if use_actions else None
-                out = model.elbo(batch["pixels"], actions, num_particles=cfg.num_particles)
+                warmup = it < cfg.space_iterations + cfg.visibility_warmup_iterations
+                with _config_changed(model, **(_VISIBILITY_FROM_MATCH if warmup else {})):
+                    out = model.elbo(batch["pixels"], actions, num_particles=cfg.num_particles)
                 loss, phase, value = out.loss, "elbo", out.elbo.mean().item()
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
