@@ -25,6 +25,7 @@ train:
   iterations: 5000
   space_iterations: 600          # SPACE curriculum (the paper: 3000 on a GPU)
   space_background_iterations: 0 # of those, first the background alone against episode medians (background module only)
+  space_kl_warmup_iterations: 0  # of the foreground curriculum steps, the first ramp the cells' KL weight 0 -> 1 (README "Pretraining")
   visibility_warmup_iterations: 0 # the first ELBO steps: a file is visible iff matched to a real slot (README "Pretraining")
   batch_size: 4
   seq_len: 30                    # >= a visible -> hidden (15-20 steps) -> visible cycle, to learn re-attachment

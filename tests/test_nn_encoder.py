@@ -179,6 +179,23 @@ def test_space_loss_parts_and_gradients():
     torch.testing.assert_close(again.loss, out.loss)
 
 
+@pytest.mark.parametrize("beta", [0.0, 0.3])
+def test_space_loss_kl_weight_scales_the_cells_kl_only(beta):
+    """kl_weight β: loss = -(ll - KL_pres - β (KL_where + KL_depth + KL_what)) with the same draws;
+    the reported terms are unweighted, and with β = 0 the what posterior gets no KL gradient."""
+    enc = _small_encoder(max_rendered_cells=10)
+    x = _squares(2, gen=torch.Generator().manual_seed(3))
+    full = enc.space_loss(x, generator=torch.Generator().manual_seed(0))
+    out = enc.space_loss(x, generator=torch.Generator().manual_seed(0), kl_weight=beta)
+    for name in ("log_likelihood", "kl_pres", "kl_where", "kl_depth", "kl_what"):
+        torch.testing.assert_close(getattr(out, name), getattr(full, name))
+    expected = -(out.log_likelihood - out.kl_pres - beta * (out.kl_where + out.kl_depth + out.kl_what))
+    torch.testing.assert_close(out.loss, expected)
+    assert out.loss < full.loss  # the KL terms are positive here, so down-weighting them lowers the loss
+    with pytest.raises(ValueError, match=r"kl_weight must be in \[0, 1\], got 1.5"):
+        enc.space_loss(x, kl_weight=1.5)
+
+
 def test_bad_images_are_refused():
     enc = _small_encoder()
     with pytest.raises(TypeError, match="x must be a floating-point"):

@@ -174,3 +174,21 @@ def test_visibility_warmup_restores_the_config_after_an_error(dataset):
     with pytest.raises(RuntimeError, match="boom"):
         train(model, dataset, small(iterations=3, space_iterations=1, visibility_warmup_iterations=5), progress=False)
     assert model.config is original
+
+
+def test_space_kl_warmup_ramps_the_cells_kl_weight_after_the_background_warmup(dataset):
+    """space_kl_warmup_iterations W: the j-th foreground curriculum step uses β = (j + 1) / W, then 1;
+    the background-only steps before it are not weighted."""
+    torch.manual_seed(0)
+    model = SWBWorldModel(SWBConfig.tiny(background=True))
+    calls = []
+    space_loss = model.space_loss
+
+    def spy(x, **kwargs):
+        calls.append((kwargs.get("foreground", True), kwargs.get("kl_weight", 1.0)))
+        return space_loss(x, **kwargs)
+
+    model.space_loss = spy
+    train(model, dataset, small(iterations=5, space_iterations=5, space_background_iterations=1,
+                                space_kl_warmup_iterations=3), progress=False)
+    assert calls == [(False, 1.0), (True, 1 / 3), (True, 2 / 3), (True, 1.0), (True, 1.0)]

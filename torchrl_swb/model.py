@@ -690,7 +690,7 @@ class SWBWorldModel(nn.Module):
 
     # ------------------------------------------------------------------------------- SPACE curriculum
     def space_loss(self, x: torch.Tensor, *, foreground: bool = True, target: torch.Tensor | None = None,
-                   generator: torch.Generator | None = None):
+                   generator: torch.Generator | None = None, kl_weight: float = 1.0):
         """The SPACE curriculum objective of single frames ``x [n, 3, H, W]`` (appendix "Curriculum").
 
         Without the background module this is ``encoder.space_loss(x)`` (cells over black). With
@@ -710,6 +710,8 @@ class SWBWorldModel(nn.Module):
                 learns to draw what stays put and to leave the movers out (measured on the maze:
                 scored against ``x`` itself it drew the sprites too and no cell was left present).
             generator: for the samples' noise.
+            kl_weight: β of the cells' where / depth / what KL (``Encoder.space_loss``); the
+                background's KL is not weighted.
 
         Returns:
             :class:`~torchrl_swb.nn.encoder.SpaceLoss` (``reconstruction`` includes the background).
@@ -721,7 +723,7 @@ class SWBWorldModel(nn.Module):
             (torch.Size([]), torch.Size([2, 3, 32, 32]))
         """
         if self.background is None:
-            return self.encoder.space_loss(x, generator=generator)
+            return self.encoder.space_loss(x, generator=generator, kl_weight=kl_weight)
         n = x.shape[0]
         z0 = x.new_zeros(n, 1, self.config.background_dim)  # [n, K=1, Dbg]
         box = x.new_zeros(n, 1, 1, 2)  # one dummy file box (the context is not used here)
@@ -741,7 +743,7 @@ class SWBWorldModel(nn.Module):
             log_lik = gaussian_log_likelihood(x if target is None else target, recon, self.config.sigma).mean()
             zero = log_lik.new_zeros(())
             return SpaceLoss(kl - log_lik, log_lik, zero, zero, zero, zero, recon)
-        out = self.encoder.space_loss(x, background=bg.image[:, 0], generator=generator)
+        out = self.encoder.space_loss(x, background=bg.image[:, 0], generator=generator, kl_weight=kl_weight)
         return out._replace(loss=out.loss + kl)
 
     # ------------------------------------------------------------------------------- ELBO

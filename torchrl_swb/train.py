@@ -38,12 +38,28 @@ class TrainConfig:
     lr: float = 3e-4  #: Adam learning rate of the ELBO phase (the paper: 1e-4, with far more steps)
     space_lr: float = 1e-3  #: Adam learning rate of the SPACE curriculum
     space_background_iterations: int = 0  #: with the background module: the first curriculum steps train the background alone, to reconstruct each frame's episode median (not in the paper, see SWBWorldModel.space_loss)
+    space_kl_warmup_iterations: int = 0  #: the first foreground curriculum steps weight the cells' where / depth / what KL by a β rising linearly from 0 to 1, so cells on objects learn to draw them before the KL of every cell can switch all presences off (not in the paper; measured on Food Chase, README "Pretraining")
     visibility_warmup_iterations: int = 0  #: the first ELBO steps tie visibility to the match (SWBConfig matched_slot_visible and null_slot_invisible on), so renderer and prior learn the objects before the visibility posterior may turn files off (not in the paper; measured on Food Chase, README "Pretraining")
     grad_clip: float = 10.0  #: max gradient norm
     seed: int = 0  #: seeds the sampler and the model's noise
     log_every: int = 10  #: iterations between log lines
     checkpoint_every_s: float = 300.0  #: seconds between training-state checkpoints
     max_minutes: float | None = None  #: stop after this wall-clock time (checkpointing first)
+
+
+def space_kl_weight(cfg: TrainConfig, it: int, model: SWBWorldModel) -> float:
+    """β of curriculum step ``it`` (a foreground step): (j + 1) / W at its j-th foreground step while
+    j < W = ``space_kl_warmup_iterations``, else 1.
+
+    >>> cfg = TrainConfig(space_iterations=10, space_kl_warmup_iterations=4)
+    >>> [space_kl_weight(cfg, it, None) for it in range(6)]
+    [0.25, 0.5, 0.75, 1.0, 1.0, 1.0]
+    """
+    if cfg.space_kl_warmup_iterations <= 0:
+        return 1.0
+    has_background = getattr(model, "background", None) is not None
+    first = cfg.space_background_iterations if has_background else 0  # the first foreground step
+    return min(1.0, (it - first + 1) / cfg.space_kl_warmup_iterations)
 
 
 _VISIBILITY_FROM_MATCH = {"matched_slot_visible": True, "null_slot_invisible": True}
@@ -196,7 +212,7 @@ def train(model: SWBWorldModel, dataset: TensorDict, cfg: TrainConfig, *, state_
                     out = model.space_loss(x, foreground=False, target=target)
                 else:
                     x = sampler.frames(cfg.space_batch).movedim(-1, -3).float() / 255.0
-                    out = model.space_loss(x)
+                    out = model.space_loss(x, kl_weight=space_kl_weight(cfg, it, model))
                 loss, phase, value = out.loss, "space", -out.loss.item()
             else:
                 batch = sampler.sample()

@@ -307,6 +307,7 @@ class GridEncoder(nn.Module):
         *,
         background: torch.Tensor | None = None,
         generator: torch.Generator | None = None,
+        kl_weight: float = 1.0,
     ) -> SpaceLoss:
         """SPACE auto-encoding objective (appendix "Curriculum"), a scalar to minimise.
 
@@ -322,10 +323,15 @@ class GridEncoder(nn.Module):
         Keyword Args:
             background: broadcastable to ``[*B, 3, H, W]``; ``None`` = black.
             generator: random generator for the samples' noise.
+            kl_weight: β in [0, 1] multiplying the where / depth / what KL terms in ``loss`` (the
+                terms themselves are reported unweighted); ``TrainConfig.space_kl_warmup_iterations``
+                ramps it from 0 to 1.
 
         Returns:
             :class:`SpaceLoss`; ``loss`` is differentiable w.r.t. the encoder and its decoder.
         """
+        if not 0.0 <= kl_weight <= 1.0:
+            raise ValueError(f"kl_weight must be in [0, 1], got {kl_weight!r}")
         cells = self(x)  # checks x
         noise = lambda t: torch.randn(t.shape, generator=generator, device=t.device, dtype=t.dtype)  # noqa: E731
         u = torch.rand(cells.pres_logits.shape, generator=generator, device=x.device, dtype=x.dtype)
@@ -359,5 +365,5 @@ class GridEncoder(nn.Module):
         kl_depth = (_kl_normal(cells.depth_loc, cells.depth_std).sum(-1) * z_pres).sum(-1)
         kl_what = (_kl_normal(cells.what_loc, cells.what_std).sum(-1) * z_pres).sum(-1)
         terms = [t.mean() for t in (log_lik, kl_pres, kl_where, kl_depth, kl_what)]
-        loss = -(terms[0] - terms[1] - terms[2] - terms[3] - terms[4])
+        loss = -(terms[0] - terms[1] - kl_weight * (terms[2] + terms[3] + terms[4]))
         return SpaceLoss(loss, *terms, reconstruction=recon)
