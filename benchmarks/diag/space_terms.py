@@ -1,13 +1,14 @@
 """The SPACE curriculum alone on a world's data, its terms and the cells' presence as it trains.
 
     python benchmarks/diag/space_terms.py foodchase data/foodchase_train 600 250 "sigma=0.05"
+    KL_RAMP=200 python benchmarks/diag/space_terms.py ...   # TrainConfig.space_kl_warmup_iterations = 200
 
 Trains ``SWBConfig.<PRESET>(**CHANGES)`` with ``space_loss`` for ITERATIONS steps (the first
 BACKGROUND_ITERATIONS the background alone against episode medians, as ``TrainConfig``), printing
 every 50 steps the log-likelihood, the KL terms, the mean presence and the cells of presence > 0.5
 per frame; then on frame 5 of the last 50 episodes what ``cells.py`` reports.
 """
-import sys, time, torch
+import os, sys, time, torch
 torch.set_num_threads(1)
 from torchrl_swb.config import SWBConfig
 from torchrl_swb.model import SWBWorldModel
@@ -18,10 +19,6 @@ changes = eval("dict(" + (sys.argv[5] if len(sys.argv) > 5 else "") + ")")
 torch.manual_seed(0)
 cfg = getattr(SWBConfig, preset)(**changes)
 m = SWBWorldModel(cfg)
-import os
-if os.environ.get("ALPHA_BIAS"):  # shift the glimpse decoder's initial alpha logit (its last 4 sub-pixel channels)
-    with torch.no_grad():
-        m.decoder.net[-2].bias[-4:] += float(os.environ["ALPHA_BIAS"])
 ds = load_dataset(data)
 gen = torch.Generator().manual_seed(0)
 sampler = SequenceSampler(ds[:-50], 10, 4, gen)
@@ -33,11 +30,8 @@ for it in range(iters):
         out = m.space_loss(x, foreground=False, target=tg)
     else:
         x = sampler.frames(16).movedim(-1, -3).float() / 255.0
-        out = m.space_loss(x)
-        ramp = float(os.environ.get("KL_RAMP", 0))  # KL of where / depth / what weighted 0 -> 1 over RAMP steps
-        if ramp > 0:
-            beta = min(1.0, (it - bgit) / ramp)
-            out = out._replace(loss=-(out.log_likelihood - out.kl_pres - beta * (out.kl_where + out.kl_depth + out.kl_what)))
+        ramp = float(os.environ.get("KL_RAMP", 0))  # the cells' KL weighted 0 -> 1 over RAMP foreground steps
+        out = m.space_loss(x, kl_weight=min(1.0, (it - bgit + 1) / ramp) if ramp > 0 else 1.0)
     opt.zero_grad(); out.loss.backward(); torch.nn.utils.clip_grad_norm_(m.parameters(), 10.0); opt.step()
     if it % 50 == 0 or it == iters - 1:
         with torch.no_grad():
