@@ -97,7 +97,7 @@ def main(cfg: DictConfig) -> None:
         collector.shutdown()
 
     # --- final evaluation, checkpoint, summary --------------------------------------------------------
-    path = finish_run(record, actor, eval_env, frames=frames, max_steps=cfg.env.max_steps, checkpoint=checkpoint, t0=t0)
+    path = finish_run(record, actor, eval_env, frames=frames, max_steps=cfg.env.max_steps, checkpoint=checkpoint)
     print(f"a2c: {frames} frames in {time.time() - t0:.0f} s; eval reward {record.eval_rewards[0]['mean']:.2f} -> "
           f"{record.eval_rewards[-1]['mean']:.2f}; last loss {record.losses[-1]['loss']:.4f}; wrote {path}")
 

@@ -12,9 +12,15 @@ data:
   max_steps: 100                 # hidden phases last 10-25 steps: episodes hold several cycles
 model:
   preset: foodchase
-  overrides: {}                  # movers advance 0.05 m a step: pretrain.yaml's velocity bound 0.2 holds
+  overrides:                     # movers advance 0.05 m a step: pretrain.yaml's velocity bound 0.2 holds
+    sigma: 0.05                  # the paper's 0.1 halved: the objects here cover ~25-50 pixels (README "Pretraining")
+    prior_velocity_init_std: 0.1 # 0.01 made a file hopping between objects cost ~1e5 nats under the untrained matcher
+    background_posterior_reads_state: false  # the fixed room, inferred from each frame (with z^bg_{t-1} it drifted)
 train:
   space_iterations: 850
   space_background_iterations: 250   # the room to the background first (without it: the background drew
                                      # the room, every cell turned off, the small movers were drawn by nothing)
+  space_kl_warmup_iterations: 500    # the cells' KL ramped 0 -> 1 over the 600 foreground steps (without it
+                                     # every presence fell to the prior and no cell drew an object)
+  visibility_warmup_iterations: 100  # the first ELBO steps: visible iff matched (without it every file turned off)
 out: outputs/pretrain_foodchase

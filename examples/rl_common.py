@@ -291,6 +291,11 @@ class RunRecord:
         self.logger = None if backend in ("", "none", None) else get_logger(
             backend, logger_name=str(self.out / "logs"), experiment_name=exp_name)
         self.eval_rewards, self.train_reward_curve, self.losses = [], [], []
+        self.started, self.wall_before = time.time(), 0.0  # wall clock of this process, and of the run before a resume
+
+    def wall_s(self) -> float:
+        """Seconds the run has taken so far, the parts before a resume included."""
+        return self.wall_before + time.time() - self.started
 
     def log(self, frames: int, **scalars: float) -> None:
         if self.logger is not None:
@@ -315,12 +320,13 @@ class RunRecord:
     def state(self) -> dict:
         """The curves so far (plain lists, for a checkpoint)."""
         return {"eval_rewards": self.eval_rewards, "train_reward_curve": self.train_reward_curve,
-                "losses": self.losses}
+                "losses": self.losses, "wall_s": self.wall_s()}
 
     def load_state(self, state: dict) -> None:
         self.eval_rewards = list(state["eval_rewards"])
         self.train_reward_curve = list(state["train_reward_curve"])
         self.losses = list(state["losses"])
+        self.wall_before = float(state.get("wall_s", 0.0))
 
     def finish(self, frames: int, **extra) -> Path:
         summary = {"frames": frames, "eval_rewards": self.eval_rewards,
@@ -365,11 +371,11 @@ def check_finite(losses: dict[str, float], frames: int) -> None:
         raise FloatingPointError(f"non-finite loss at {frames} frames: {bad}")
 
 
-def finish_run(record: "RunRecord", actor, eval_env, *, frames: int, max_steps: int, checkpoint, t0: float) -> Path:
+def finish_run(record: "RunRecord", actor, eval_env, *, frames: int, max_steps: int, checkpoint) -> Path:
     """End of a training run: a last evaluation (unless one ran at ``frames``), close the eval env,
     a last checkpoint (``checkpoint(frames)``) and the summary; returns the summary's path."""
     if record.eval_rewards[-1]["frames"] != frames:
         record.evaluation(frames, evaluate(actor, eval_env, max_steps=max_steps))
     eval_env.close()
     checkpoint(frames)
-    return record.finish(frames, wall_s=time.time() - t0)
+    return record.finish(frames, wall_s=record.wall_s())

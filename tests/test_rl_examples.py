@@ -168,6 +168,7 @@ def test_a2c_resume_continues_the_run(tmp_path):
     assert whole["frames"] == 200
     assert [e["frames"] for e in whole["eval_rewards"]] == [0, 100, 200]
     assert whole["eval_rewards"][:2] == part["eval_rewards"]  # the first part's evaluations kept
+    assert whole["wall_s"] > part["wall_s"]  # the wall clock adds up over the two parts
     assert whole["losses"][:5] == part["losses"] and len(whole["losses"]) == 10
     assert [p["frames"] for p in whole["train_reward_curve"]] == list(range(20, 201, 20))
     final = torch.load(out / "checkpoint.pt", weights_only=True)

@@ -2,6 +2,7 @@
 
     python benchmarks/diag/space_terms.py foodchase data/foodchase_train 600 250 "sigma=0.05"
     KL_RAMP=200 python benchmarks/diag/space_terms.py ...   # TrainConfig.space_kl_warmup_iterations = 200
+    CHANNELS=210 python benchmarks/diag/space_terms.py ...  # the frames' colour channels permuted (RGB -> BGR)
 
 Trains ``SWBConfig.<PRESET>(**CHANGES)`` with ``space_loss`` for ITERATIONS steps (the first
 BACKGROUND_ITERATIONS the background alone against episode medians, as ``TrainConfig``), printing
@@ -20,6 +21,9 @@ torch.manual_seed(0)
 cfg = getattr(SWBConfig, preset)(**changes)
 m = SWBWorldModel(cfg)
 ds = load_dataset(data)
+if os.environ.get("CHANNELS"):  # a colour permutation of every frame, e.g. CHANNELS=210 (RGB -> BGR)
+    ds = ds.clone()
+    ds["pixels"] = ds["pixels"][..., [int(c) for c in os.environ["CHANNELS"]]]
 gen = torch.Generator().manual_seed(0)
 sampler = SequenceSampler(ds[:-50], 10, 4, gen)
 opt = torch.optim.Adam(m.parameters(), lr=1e-3)
@@ -48,6 +52,9 @@ with torch.no_grad():
     top = p.topk(6, -1).indices
     pos = cells.position.gather(1, top.unsqueeze(-1).expand(-1, -1, 2))
     d = (pos.unsqueeze(2) - gt.unsqueeze(1)).norm(dim=-1).masked_fill(~vis.unsqueeze(1), 9)
+    near = ((cells.position.unsqueeze(2) - gt.unsqueeze(1)).norm(dim=-1) < .1) & (p.unsqueeze(-1) > .5)  # [B, C, J]
+    per = [f"{(near.any(1)[:, j] & vis[:, j]).sum() / vis[:, j].sum().clamp_min(1):.2f}" for j in range(gt.shape[1])]
+    print("per object index (gt order): share of visible frames with a present cell within .1:", per)
     print(f"held-out: visible objects with a top-6 cell within .15: {(d.min(1).values < .15)[vis].float().mean():.2f}; "
           f"top-6 cells on objects: {(d.min(2).values < .15).float().mean():.2f}; cells pres>.5: {(p > .5).sum(-1).float().mean():.1f}")
 if len(sys.argv) > 6:
