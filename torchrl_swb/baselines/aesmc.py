@@ -375,7 +375,7 @@ class AESMCWorldModel(nn.Module):
         self.decoder = _DeconvDecoder(c.latent_dim + c.hidden_dim, c.image_size, c.decoder_channels)
         self.rnn = nn.GRUCell(c.latent_dim + A, c.hidden_dim)
 
-    def space_loss(self, x):  # what torchrl_swb.train.train calls in its SPACE curriculum
+    def space_loss(self, x, **kwargs):  # what torchrl_swb.train.train calls in its SPACE curriculum
         raise RuntimeError("AESMCWorldModel has no SPACE curriculum: train it with TrainConfig(space_iterations=0)")
 
     # ------------------------------------------------------------------------------- belief
