@@ -23,7 +23,6 @@ import torch
 import tqdm
 from omegaconf import DictConfig, OmegaConf
 from rl_common import (
-    CheckpointClock,
     RunRecord,
     build_run,
     check_batch_sizes,
@@ -32,10 +31,9 @@ from rl_common import (
     evaluate,
     finish_run,
     gradient_step,
-    resume_run,
+    start_training,
     save_checkpoint,
 )
-from torchrl.collectors import Collector
 from torchrl.objectives import A2CLoss
 from torchrl.objectives.value import GAE
 
@@ -65,18 +63,9 @@ def main(cfg: DictConfig) -> None:
                         frames=frames, world_model_config=model.config, settings=settings, record=record)
 
     # --- training loop ---------------------------------------------------------------------------------
-    frames = 0
-    if cfg.resume:  # continue a killed run from its checkpoint (the envs restart from a reset)
-        frames = resume_run(record.out / "checkpoint.pt", actor=actor, critic=critic, optimizer=optimizer,
-                            record=record, settings=settings)
-        print(f"a2c: resumed at {frames} frames from {record.out / 'checkpoint.pt'}")
-    else:
-        record.evaluation(frames, evaluate(actor, eval_env, max_steps=cfg.env.max_steps))  # the untrained policy
-    remaining = cfg.collector.total_frames - frames
-    collector = None if remaining <= 0 else Collector(
-        train_env, actor, frames_per_batch=cfg.collector.frames_per_batch, total_frames=remaining,
-        auto_register_policy_transforms=False)
-    clock = CheckpointClock(cfg.logger.checkpoint_interval, cfg.logger.checkpoint_minutes)
+    frames, collector, clock = start_training(cfg, "a2c", train_env=train_env, actor=actor, critic=critic,
+                                              optimizer=optimizer, record=record, settings=settings,
+                                              eval_env=eval_env)
     pbar = tqdm.tqdm(total=cfg.collector.total_frames, initial=frames, disable=not cfg.logger.progress)
     for batch in collector or []:  # [num_envs, frames_per_batch // num_envs]
         before, frames = frames, frames + batch.numel()

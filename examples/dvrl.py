@@ -36,19 +36,17 @@ from rl_common import (
     BATCHED_ENVS,
     CRITIC_EMBEDDING,
     LOGITS,
-    CheckpointClock,
     RunRecord,
     check_batch_sizes,
     check_finite,
     crossed,
     evaluate,
     finish_run,
-    resume_run,
+    start_training,
     save_checkpoint,
 )
 from tensordict.nn import TensorDictModule, TensorDictSequential
 from torch import nn
-from torchrl.collectors import Collector
 from torchrl.envs import Compose, RewardSum, StepCounter, TransformedEnv
 from torchrl.modules import MLP, ProbabilisticActor, ValueOperator
 from torchrl.objectives import A2CLoss
@@ -233,19 +231,10 @@ def main(cfg: DictConfig) -> None:
         model.save(record.out / "world_model.pt")
 
     # --- training loop ---------------------------------------------------------------------------------
-    frames = 0
-    if cfg.resume:  # continue a killed run from its checkpoint (the envs restart from a reset)
-        frames = resume_run(record.out / "checkpoint.pt", actor=actor, critic=critic, optimizer=optimizer,
-                            record=record, settings=settings, world_model=model)
-        print(f"dvrl: resumed at {frames} frames from {record.out / 'checkpoint.pt'}")
-    else:
-        record.evaluation(frames, evaluate(actor, eval_env, max_steps=cfg.env.max_steps))  # the untrained policy
-    remaining = cfg.collector.total_frames - frames
-    collector = None if remaining <= 0 else Collector(
-        train_env, actor, frames_per_batch=cfg.collector.frames_per_batch, total_frames=remaining,
-        auto_register_policy_transforms=False)
+    frames, collector, clock = start_training(cfg, "dvrl", train_env=train_env, actor=actor, critic=critic,
+                                              optimizer=optimizer, record=record, settings=settings,
+                                              eval_env=eval_env, world_model=model)
     transform.pop_draw_states()  # the collection of the first batch starts here
-    clock = CheckpointClock(cfg.logger.checkpoint_interval, cfg.logger.checkpoint_minutes)
     pbar = tqdm.tqdm(total=cfg.collector.total_frames, initial=frames, disable=not cfg.logger.progress)
     for batch in collector or []:  # [num_envs, frames_per_batch // num_envs]
         before, frames = frames, frames + batch.numel()

@@ -29,6 +29,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule, TensorDictSequential
 from torch import nn
+from torchrl.collectors import Collector
 from torchrl.envs import Compose, ExplorationType, ParallelEnv, RewardSum, SerialEnv, StepCounter, TransformedEnv
 from torchrl.envs.utils import set_exploration_type
 from torchrl.modules import MLP, ProbabilisticActor, ValueOperator
@@ -259,6 +260,27 @@ def resume_run(path, *, actor, critic, optimizer, record: "RunRecord", settings:
     record.load_state(state["record"])
     torch.set_rng_state(state["rng"])
     return int(state["frames"])
+
+
+def start_training(cfg, name: str, *, train_env, actor, critic, optimizer, record: "RunRecord", settings: dict,
+                   eval_env, world_model=None):
+    """The start of a training loop: resume (``cfg.resume``) or evaluate the untrained policy, then a
+    stock ``Collector`` for the frames left (``None`` when none are) and the :class:`CheckpointClock`.
+
+    Returns ``(frames done, collector, clock)``.
+    """
+    frames = 0
+    if cfg.resume:  # continue a killed run from its checkpoint (the envs restart from a reset)
+        frames = resume_run(record.out / "checkpoint.pt", actor=actor, critic=critic, optimizer=optimizer,
+                            record=record, settings=settings, world_model=world_model)
+        print(f"{name}: resumed at {frames} frames from {record.out / 'checkpoint.pt'}")
+    else:
+        record.evaluation(frames, evaluate(actor, eval_env, max_steps=cfg.env.max_steps))  # the untrained policy
+    remaining = cfg.collector.total_frames - frames
+    collector = None if remaining <= 0 else Collector(
+        train_env, actor, frames_per_batch=cfg.collector.frames_per_batch, total_frames=remaining,
+        auto_register_policy_transforms=False)
+    return frames, collector, CheckpointClock(cfg.logger.checkpoint_interval, cfg.logger.checkpoint_minutes)
 
 
 class CheckpointClock:
