@@ -188,6 +188,9 @@ def joint_step(loss: DVRLLoss, optimizer, batch, draw_states, *, agent_params, w
 @hydra.main(config_path=".", config_name="dvrl", version_base="1.3")
 def main(cfg: DictConfig) -> None:
     torch.set_num_threads(cfg.threads)
+    # Denormal floats: the gradients of a fresh AESMC decoder, scaled by the per-pixel ELBO, fall
+    # below 1e-38, and CPU convolution backward on them ran 8.6x slower (4.5 s vs 0.52 s an 80-frame update)
+    torch.set_flush_denormal(True)
     torch.manual_seed(cfg.env.seed)
     t0 = time.time()
     check_settings(cfg)

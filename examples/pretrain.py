@@ -98,6 +98,8 @@ def fit_aesmc_probe(model, dataset, cfg: DictConfig, out: Path) -> None:
 @hydra.main(config_path=".", config_name="pretrain", version_base="1.3")
 def main(cfg: DictConfig) -> None:
     torch.set_num_threads(cfg.threads)
+    # Denormal floats (a fresh AESMC decoder's gradients) make CPU convolution backward ~3x slower; flush them
+    torch.set_flush_denormal(True)
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     # --- model --------------------------------------------------------------------------------
