@@ -4,6 +4,7 @@
     python benchmarks/rl.py --jobs 2             # two runs at a time (one thread each)
     python benchmarks/rl.py --quick              # tiny untrained models, a few hundred frames (smoke run)
     python benchmarks/rl.py --reverse            # a second process beside a first: from the grid's end
+    python benchmarks/rl.py --gather             # run nothing: rl.json / rl.png from the kept runs so far
 
 Rows: SWB K = 10, 3, 1 (``examples/a2c.py`` over the shipped world model, frozen) and DVRL
 (``examples/dvrl.py``: AESMC trained with the A2C loss) when that script exists; each on the
@@ -198,6 +199,8 @@ def main() -> None:
     parser.add_argument("--keep", default=str(RESULTS / "rl_runs"), help="folder of the kept summaries (committed)")
     parser.add_argument("--reverse", action="store_true",
                         help="run the grid from its last run backwards (a second process beside a first one)")
+    parser.add_argument("--gather", action="store_true",
+                        help="run nothing: write rl.json / rl.png from the kept runs (the others listed as missing)")
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--out", default=str(RESULTS / "rl.json"))
     args = parser.parse_args()
@@ -205,8 +208,12 @@ def main() -> None:
         args.ks, args.seeds, args.frames, args.test_interval = [3], 2, 40, 20
     runs = grid(args)
     order = runs[::-1] if args.reverse else runs
-    with ThreadPoolExecutor(max_workers=args.jobs) as pool:
-        done = {s["name"]: s for s in pool.map(lambda r: run_one(r, args), order)}
+    if args.gather:
+        done = {r["name"]: {"name": r["name"], "status": "kept" if _kept_frames(kept(r, args)) == args.frames
+                            else "missing"} for r in runs}
+    else:
+        with ThreadPoolExecutor(max_workers=args.jobs) as pool:
+            done = {s["name"]: s for s in pool.map(lambda r: run_one(r, args), order)}
     statuses = [done[r["name"]] for r in runs]
     result = {"settings": {"quick": args.quick, "ks": args.ks, "seeds": args.seeds, "frames_per_run": args.frames,
                            "test_interval": args.test_interval, "jobs": args.jobs, "threads": args.threads,
@@ -214,6 +221,9 @@ def main() -> None:
               "runs": statuses, "curves": curves(runs, args), "train_curves": train_curves(runs, args)}
     for key, c in result["curves"].items():
         print(f"{key:40s}: final eval reward {c['final_mean']:+.2f} over {c['seeds']} seeds")
+    missing = [s["name"] for s in statuses if s["status"] == "missing"]
+    if missing:
+        print(f"{len(missing)} of {len(statuses)} runs not kept yet: {missing}")
     out = write(result, args.out)
     plot(result, out.with_suffix(".png"))
     failed = [s for s in statuses if s["status"].startswith("failed")]

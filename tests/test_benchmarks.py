@@ -134,3 +134,12 @@ def test_rl_benchmark_quick_runs_the_grid_and_resumes(tmp_path):
     log = (tmp_path / "fresh_runs" / other.stem.replace("__", "/") / "stdout.log").read_text()
     assert "resumed at 40 frames" in log
     assert json.loads(other.read_text())["frames"] == 40
+    # --gather runs nothing: a kept run is plotted, a removed one is listed as missing
+    other.unlink()
+    gathered = subprocess.run(cmd + ["--gather"], capture_output=True, text=True, timeout=600)
+    assert gathered.returncode == 0, gathered.stderr[-3000:]
+    assert "1 of 4 runs not kept yet" in gathered.stdout
+    statuses = {r["name"]: r["status"] for r in json.loads((tmp_path / "rl.json").read_text())["runs"]}
+    assert statuses.pop(other.stem.replace("__", "/")) == "missing" and set(statuses.values()) == {"kept"}
+    assert not other.exists()
+    assert json.loads((tmp_path / "rl.json").read_text())["curves"]["SWB K=3 (fully observable)"]["seeds"] == 1
