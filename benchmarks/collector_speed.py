@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import functools
+import os
 import statistics
 import sys
 import time
@@ -62,6 +63,7 @@ def main() -> None:
     parser.add_argument("--out", default=str(RESULTS / "collector_speed.json"))
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
+    load_before = os.getloadavg()[0]  # the machine is shared: say how busy it was
     if args.quick:
         args.envs, args.particles, args.frames, args.repeats = 2, 3, 16, 2
         swb = SWBWorldModel(SWBConfig.tiny())
@@ -87,11 +89,13 @@ def main() -> None:
         "settings": {"quick": args.quick, "envs": args.envs, "particles": args.particles, "frames": args.frames,
                      "repeats": args.repeats, "frames_per_batch": per_batch, "threads": args.threads,
                      "image_size": S, "batched": "SerialEnv", "policy": "random"},
+        "load_average": {"before": load_before, "after": os.getloadavg()[0], "cpu_count": os.cpu_count()},
         "frames_per_s": {name: {"median": med[name], "runs": v} for name, v in speeds.items()},
         "ratio_to_pixels": {name: med[name] / med["pixels"] for name in rows},
     }
     for name in rows:
         print(f"{name:7s}: {med[name]:8.1f} frames/s (median of {args.repeats}), {result['ratio_to_pixels'][name]:.3f} x pixels")
+    print(f"load average {load_before:.1f} -> {result['load_average']['after']:.1f} on {os.cpu_count()} cores")
     write(result, args.out)
 
 
