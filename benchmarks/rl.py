@@ -128,8 +128,17 @@ def curves(runs: list[dict], args) -> dict:
         values = np.array([[s[f] for f in frames] for s in seeds])  # [seeds, points]
         se = values.std(0, ddof=1) / np.sqrt(len(seeds)) if len(seeds) > 1 else np.full(len(frames), np.nan)
         out[key] = {"frames": frames, "mean": values.mean(0), "se": se, "seeds": len(seeds),
-                    "final_mean": float(values[:, -1].mean())}
+                    "final_mean": float(values[:, -1].mean()), **_late(frames, values, args.frames)}
     return out
+
+
+def _late(frames: list, values: np.ndarray, budget: int) -> dict:
+    """The last fifth of the budget (points at frames >= 0.8 budget): each seed's mean over them,
+    then the mean and standard error over seeds (``late_mean``, ``late_se``)."""
+    late = np.array(frames) >= 0.8 * budget
+    per_seed = values[:, late].mean(1)
+    se = float(per_seed.std(ddof=1) / np.sqrt(len(per_seed))) if len(per_seed) > 1 else float("nan")
+    return {"late_mean": float(per_seed.mean()), "late_se": se, "late_from_frames": int(np.array(frames)[late][0])}
 
 
 def train_curves(runs: list[dict], args) -> dict:
@@ -154,7 +163,8 @@ def train_curves(runs: list[dict], args) -> dict:
             continue
         values = np.array([[s[f] for f in frames] for s in seeds])
         se = values.std(0, ddof=1) / np.sqrt(len(seeds)) if len(seeds) > 1 else np.full(len(frames), np.nan)
-        out[key] = {"frames": frames, "mean": values.mean(0), "se": se, "seeds": len(seeds)}
+        out[key] = {"frames": frames, "mean": values.mean(0), "se": se, "seeds": len(seeds),
+                    "first_mean": float(values[:, 0].mean()), **_late(frames, values, args.frames)}
     return out
 
 
@@ -220,7 +230,11 @@ def main() -> None:
                            "env": "swb/BranchingSpritesGame-v0", "commands": {r["name"]: command(r, args) for r in runs}},
               "runs": statuses, "curves": curves(runs, args), "train_curves": train_curves(runs, args)}
     for key, c in result["curves"].items():
-        print(f"{key:40s}: final eval reward {c['final_mean']:+.2f} over {c['seeds']} seeds")
+        t = result["train_curves"].get(key)
+        print(f"{key:40s}: {c['seeds']} seeds; greedy eval reward final {c['final_mean']:+.2f}, from "
+              f"{c['late_from_frames']} frames {c['late_mean']:+.2f} +- {c['late_se']:.2f}"
+              + (f"; training episodes first bin {t['first_mean']:+.2f}, last fifth {t['late_mean']:+.2f} +- "
+                 f"{t['late_se']:.2f}" if t else ""))
     missing = [s["name"] for s in statuses if s["status"] == "missing"]
     if missing:
         print(f"{len(missing)} of {len(statuses)} runs not kept yet: {missing}")
