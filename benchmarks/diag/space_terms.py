@@ -3,6 +3,7 @@
     python benchmarks/diag/space_terms.py foodchase data/foodchase_train 600 250 "sigma=0.05"
     KL_RAMP=200 python benchmarks/diag/space_terms.py ...   # TrainConfig.space_kl_warmup_iterations = 200
     PERMUTE=1 python benchmarks/diag/space_terms.py ...     # every training frame's colour channels randomly permuted
+    PERMUTE=200 python benchmarks/diag/space_terms.py ...   # ... only in the background steps and the first 200 foreground ones
     ALL_ON=100 python benchmarks/diag/space_terms.py ...    # the first 100 foreground steps render every cell (presence 1)
     WHAT_DET=300 python benchmarks/diag/space_terms.py ...  # the first 300 foreground steps: z_what std x 0.01 (near its mean)
     PRES_BOUND=4 python benchmarks/diag/space_terms.py ...  # presence logits bounded to (-4, 4) (4 tanh(l / 4))
@@ -60,14 +61,17 @@ PERMS = torch.tensor([[0, 1, 2], [0, 2, 1], [1, 0, 2], [1, 2, 0], [2, 0, 1], [2,
 
 def permute(*frames):
     """The same random colour-channel permutation per frame on every tensor [n, 3, H, W] (PERMUTE=1)."""
-    if not os.environ.get("PERMUTE"):
+    limit = int(os.environ.get("PERMUTE", 0))
+    if not limit or (limit > 1 and permute.it >= bgit + limit):
         return frames
     idx = PERMS[torch.randint(len(PERMS), (frames[0].shape[0],), generator=gen)]  # [n, 3]
     return tuple(f.gather(1, idx[:, :, None, None].expand_as(f)) for f in frames)
 
 
+permute.it = 0
 t0 = time.time()
 for it in range(iters):
+    permute.it = it
     if all_on:
         step["it"] = it
     if what_det:
