@@ -198,9 +198,8 @@ def main() -> None:
     # 24 runs (4 rows x 2 observabilities x 3 seeds); measured ~125 frames/s a run at one thread beside
     # another job (30k frames in 190-245 s), so 100k frames take ~14 min a run: ~6 h at one job, ~3 h at two.
     # At 30k frames no row had learned (greedy evaluation rewards within +-1.75 of 0 at every point).
-    # DVRL (examples/dvrl.py, which flushes denormal floats): 1,600 training frames in 30 s at one thread beside
-    # another job (~53 frames/s; before the flush ~8); a whole 100k run with its evaluations took 3,255 s beside
-    # another RL job and short probes, so the 6 DVRL runs take ~5.5 h at one job.
+    # DVRL (examples/dvrl.py, which flushes denormal floats; before the flush ~8 frames/s): a whole 100k run
+    # with its evaluations took 1,948-3,255 s at one thread beside another RL job, so the 6 take ~3.5-5.5 h at one job.
     parser.add_argument("--frames", type=int, default=100_000, help="frames per run")
     parser.add_argument("--test-interval", type=int, default=10_000)
     parser.add_argument("--jobs", type=int, default=1, help="runs at a time")

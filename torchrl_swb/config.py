@@ -32,7 +32,7 @@ class SWBConfig:
     max_scale: float = 0.25  #: largest box side (fraction of the image) the encoder proposes
     space_prior_presence: float = 0.1  #: SPACE curriculum: prior presence probability
     glimpse_alpha_init: float = -3.0  #: initial bias of the decoded alpha logit (glimpses start faint)
-    what_from_glimpse: bool = False  #: True: each cell's z_what also reads a CNN encoding of the image crop at its box, as SPACE infers z_what (here: from the cell's features only; not in the paper)
+    what_from_glimpse: bool = False  #: True: each cell's z_what also reads a CNN encoding of the image crop at its box, as SPACE infers z_what (off: from the cell's features only; not in the paper)
     # --- object files (appendix table) ----------------------------------------------------------
     num_files: int = 4  #: N: object files per particle
     what_dim: int = 32  #: size of the `what` attribute

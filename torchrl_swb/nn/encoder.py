@@ -190,9 +190,8 @@ class GridEncoder(nn.Module):
         what_from_glimpse: the what head reads, beside the cell's features, a small CNN's
             encoding (:data:`WHAT_GLIMPSE_DIM`) of the image cropped at the cell's box (its mean,
             the box detached), as SPACE infers z_what from the glimpse. Without it the colour of
-            an object reaches z_what only through the backbone's features; on 3D Food Chase the
-            glimpse decoder then learnt one colour first (every glimpse red after 100 SPACE
-            steps) and the blue food was never found (README "Pretraining").
+            an object reaches z_what only through the backbone's features. Built to test that as
+            the cause of the missed Food Chase food; it was not (README "Pretraining").
 
     Gradients: every output is differentiable w.r.t. the parameters; the top-M choice and the
     SPACE samples' noise are not.
@@ -255,13 +254,11 @@ class GridEncoder(nn.Module):
         self.head = nn.Conv2d(c_in, 11 + feature_dim, 1)
         with torch.no_grad():  # start at the prior presence: a dark first reconstruction, less collapse
             self.head.bias[0] = math.log(prior_pres_prob) - math.log1p(-prior_pres_prob)
-        self.what_from_glimpse = bool(what_from_glimpse)
-        self.glimpse_size = glimpse_size
-        self.what_glimpse = (
+        self.what_glimpse = (  # what_from_glimpse: a CNN over the crop at each cell's box
             GlimpseEncoder(glimpse_size=glimpse_size, out_dim=WHAT_GLIMPSE_DIM, channels=(16, 32))
-            if self.what_from_glimpse else None
+            if what_from_glimpse else None
         )
-        self.what_head = nn.Linear(feature_dim + (WHAT_GLIMPSE_DIM if self.what_from_glimpse else 0), 2 * what_dim)
+        self.what_head = nn.Linear(feature_dim + (WHAT_GLIMPSE_DIM if what_from_glimpse else 0), 2 * what_dim)
         self.decoder = decoder if decoder is not None else GlimpseDecoder(what_dim=what_dim, glimpse_size=glimpse_size)
         if self.decoder.what_dim != what_dim:
             raise ValueError(f"decoder.what_dim = {self.decoder.what_dim} but what_dim = {what_dim}")
