@@ -4,11 +4,16 @@
     python examples/pretrain.py resume=true                       # continue a killed run
     python examples/pretrain.py train.iterations=20 data.num_episodes=4 out=/tmp/p   # smoke run
     python examples/pretrain.py model.kind=aesmc out=outputs/aesmc   # the AESMC baseline, same data
+    python examples/pretrain.py refit.checkpoint=checkpoints/branching_sprites.pt out=/tmp/r   # refit only
 
 ``model.kind=aesmc`` trains :class:`~torchrl_swb.baselines.aesmc.AESMCWorldModel` with a capacity
 matched to the preset's SWB (``AESMCConfig.matched_to``; SWB's overrides set only the SWB sizes
 it is matched to), the same ELBO loop without the SPACE curriculum, then fits its position probe
 on ``probe.episodes`` training episodes (frozen model) and writes OUT/model_probe.pt.
+
+After training, ``refit.iterations`` > 0 refits the prior head on the visible transitions of
+``refit.episodes`` training episodes (:func:`torchrl_swb.refit.refit_prior`; the rest frozen) and
+writes OUT/refit.json; ``refit.checkpoint`` does that to a trained model without training.
 
 Writes OUT/model.pt (the world model, `SWBWorldModel.load`), OUT/train_state.pt (resumable),
 OUT/history.json (the training curve), OUT/eval.json (held-out tracking figures) and the
@@ -26,6 +31,7 @@ from torchrl_swb.config import SWBConfig
 from torchrl_swb.data import load_dataset, record_dataset
 from torchrl_swb.evaluate import heldout_episodes, tracking_figures
 from torchrl_swb.model import SWBWorldModel
+from torchrl_swb.refit import refit_prior
 from torchrl_swb.train import TrainConfig, train
 
 
@@ -131,12 +137,31 @@ def main(cfg: DictConfig) -> None:
     logger = make_logger(cfg.logger, out)
     t0 = time.time()
     on_log = heldout_progress(model, cfg, out, logger, tcfg.space_iterations) if kind == "swb" else None
-    history = train(model, dataset, tcfg, state_path=out / "train_state.pt", resume=cfg.resume,
-                    logger=logger, progress=cfg.progress, on_log=on_log)
-    model.save(out / "model.pt")
-    (out / "history.json").write_text(json.dumps(history))
-    print(f"trained {history[-1]['iteration'] if history else 0} iterations in {time.time() - t0:.0f} s; "
-          f"wrote {out / 'model.pt'}")
+    refit = cfg.get("refit", {})
+    if refit.get("checkpoint"):  # refit a trained model's prior alone: no training
+        if kind != "swb":
+            raise ValueError("refit.checkpoint needs model.kind=swb (the refit fits SWB's prior head)")
+        model = SWBWorldModel.load(refit.checkpoint)
+        history = []
+    else:
+        history = train(model, dataset, tcfg, state_path=out / "train_state.pt", resume=cfg.resume,
+                        logger=logger, progress=cfg.progress, on_log=on_log)
+        model.save(out / "model.pt")
+        (out / "history.json").write_text(json.dumps(history))
+        print(f"trained {history[-1]['iteration'] if history else 0} iterations in {time.time() - t0:.0f} s; "
+              f"wrote {out / 'model.pt'}")
+    if kind == "swb" and refit.get("iterations", 0) > 0:
+        t1 = time.time()
+        E = min(int(refit.episodes), dataset.batch_size[0])
+        actions = dataset["action"][:E] if model.config.num_actions > 0 else None
+        report = refit_prior(model, dataset["pixels"][:E], actions, iterations=int(refit.iterations),
+                             num_particles=int(refit.num_particles), seed=tcfg.seed, progress=cfg.progress)
+        report["seconds"] = time.time() - t1
+        model.save(out / "model.pt")
+        (out / "refit.json").write_text(json.dumps(report, indent=2))
+        print(f"refit the prior on {report['transitions']} visible transitions of {E} episodes in "
+              f"{report['seconds']:.0f} s: held-out nll {report['before']:.2f} -> {report['after']:.2f} nats; "
+              f"wrote {out / 'model.pt'}")
     if kind == "aesmc":
         fit_aesmc_probe(model, dataset, cfg, out)
         return

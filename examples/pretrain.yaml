@@ -38,6 +38,11 @@ train:
   log_every: 10
   checkpoint_every_s: 300
   max_minutes: 55                # wall-clock cap (checkpointed); null = none
+refit:                           # after training: refit the prior head on visible transitions (torchrl_swb/refit.py)
+  iterations: 2000               # Adam steps; 0 = off
+  episodes: 300                  # training episodes filtered for the transitions
+  num_particles: 4
+  checkpoint: null               # a model file: refit that model alone (no training), write out/model.pt
 probe:                           # model.kind=aesmc only: the supervised position read-out
   episodes: 200
   iterations: 2000

@@ -246,3 +246,28 @@ def test_gather_rejects_bad_ancestors():
         gather_particles(belief, torch.zeros(4, 5, dtype=torch.long))
     with pytest.raises(ValueError, match="int64"):
         gather_particles(belief, torch.zeros(3, 5))
+
+
+def test_keep_hidden_lineage_keeps_a_files_own_state_only_where_it_is_hidden_in_both():
+    """File n of particle k comes from its own particle exactly where it is hidden (active, not
+    visible) there and in the ancestor with the same id; everywhere else from the ancestor."""
+    from torchrl_swb.belief import gather_particles, keep_hidden_lineage
+
+    g = torch.Generator().manual_seed(0)
+    K, N = 4, 3
+    own = TensorDict({keys.ID: torch.tensor([[1, 2, 0], [1, 2, 3], [1, 5, 0], [1, 2, 0]]),
+                      keys.VISIBLE: torch.tensor([[True, False, False], [False, False, False],
+                                                  [True, False, False], [True, True, False]]),
+                      keys.POSITION: torch.randn(K, N, 2, generator=g),
+                      keys.HIDDEN: torch.randn(K, N, 5, generator=g)}, [K, N])
+    res = gather_particles(own, torch.tensor([0, 0, 0, 0]))  # every particle descends from particle 0
+    out = keep_hidden_lineage(own, res)
+    hidden = (own[keys.ID] > 0) & ~own[keys.VISIBLE]
+    expect = hidden & hidden[0] & (own[keys.ID] == own[keys.ID][0])  # file 1 of particles 0, 1 only
+    assert expect.tolist() == [[False, True, False], [False, True, False], [False, False, False], [False, False, False]]
+    for key in (keys.POSITION, keys.HIDDEN):
+        want = torch.where(expect.unsqueeze(-1), own[key], res[key])
+        assert torch.equal(out[key], want)
+    assert torch.equal(out[keys.ID], res[keys.ID]) and torch.equal(out[keys.VISIBLE], res[keys.VISIBLE])
+    with pytest.raises(ValueError, match="K' = K"):
+        keep_hidden_lineage(own, res[:2])

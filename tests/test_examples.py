@@ -4,6 +4,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import torch
+
 from torchrl_swb.config import SWBConfig
 from torchrl_swb.data import load_dataset
 from torchrl_swb.model import SWBWorldModel
@@ -101,12 +103,23 @@ def test_pretrain_example_smoke(tmp_path):
         "eval.steps=4",
         "eval.every_minutes=1e-6",
         "eval.progress_episodes=1",
+        "refit.iterations=3",
+        "refit.episodes=2",
         f"out={tmp_path}/run",
         "progress=false",
         f"hydra.run.dir={tmp_path}/hydra",
         cwd=tmp_path,
     )
     assert "trained 4 iterations" in out
+    refit = json.loads((tmp_path / "run" / "refit.json").read_text())
+    assert refit["iterations"] == 3 and f"refit the prior on {refit['transitions']} visible transitions" in out
+    # refit alone, of the model just trained: no training, the model's other weights unchanged
+    out = run("pretrain.py", "model.preset=tiny", f"data.path={tmp_path}/ds", "refit.iterations=2", "refit.episodes=2",
+              f"refit.checkpoint={tmp_path}/run/model.pt", "eval.episodes=0", f"out={tmp_path}/refit_only",
+              "progress=false", f"hydra.run.dir={tmp_path}/hydra_refit", cwd=tmp_path)
+    assert "trained" not in out and "refit the prior on" in out
+    a, b = (SWBWorldModel.load(p).state_dict() for p in (tmp_path / "run" / "model.pt", tmp_path / "refit_only" / "model.pt"))
+    assert all(torch.equal(a[k], b[k]) for k in a if not k.startswith("prior."))
     model = SWBWorldModel.load(tmp_path / "run" / "model.pt")
     assert model.config.image_size == 32
     # held-out figures after the curriculum, at every log line here (every_minutes ~ 0)

@@ -9,6 +9,7 @@ import torch
 import torchrl_swb  # noqa: F401
 from torchrl_swb import keys
 from torchrl_swb.config import SWBConfig
+from torchrl_swb.belief import gather_particles
 from torchrl_swb.model import NEXT_ID, SWBWorldModel, as_image, vimco_signal
 from torchrl_swb.nn.dynamics import FileStats
 
@@ -656,3 +657,141 @@ def test_dynamics_blind_to_visibility_imagines_a_hidden_file_as_if_seen():
             g1, g2 = (m.generate(x, 1, generator=torch.Generator().manual_seed(5))[0] for x in (b, flipped))
         same = torch.equal(g1["files", "velocity"], g2["files", "velocity"])
         assert same == (not sees)
+
+
+def _all_null(m, monkeypatch):
+    """Force every file's match to the null slot (with null_slot_invisible: every file invisible)."""
+    real = m.matcher.forward
+
+    def forced(fvec, u):
+        logits = real(fvec, u)
+        return torch.full_like(logits, -1e3).index_fill(-1, torch.tensor([0]), 1e3)
+
+    monkeypatch.setattr(m.matcher, "forward", forced)
+
+
+@pytest.mark.parametrize("lineage", ["joint", "own"])
+def test_hidden_lineage_own_keeps_k_imagined_trajectories_through_a_degenerate_resample(lineage, monkeypatch):
+    """All weight on particle 0, file 0 hidden in every particle (same id) at K different places:
+    plain resampling copies particle 0's file to all K (one trajectory left); with hidden_lineage
+    'own' each particle keeps its own imagined file, in eval mode only."""
+    torch.manual_seed(0)
+    m = SWBWorldModel(CFG.replace(null_slot_invisible=True, hidden_lineage=lineage, imagination_velocity_std=1e-6))
+    _all_null(m, monkeypatch)
+    K = 3
+    b = m.init_belief([2], K)
+    b["files", "id"][..., 0] = 1
+    b["next_id"][:] = 2
+    start = torch.tensor([[-0.5, 0.0], [0.0, 0.3], [0.5, -0.3]])  # [K, 2]
+    b["files", "position"][..., 0, :] = start
+    b["log_weights"] = torch.tensor([0.0, -1e9, -1e9]).log_softmax(-1).expand(2, K).clone()
+    px = sprite_frames(1)[:, 0]
+    for mode in ("eval", "train"):
+        getattr(m, mode)()
+        with torch.no_grad():
+            new, out = m.filter_step(b, px, alpha=1.0, generator=torch.Generator().manual_seed(0))
+        assert (out.ancestors == 0).all() and not new["files", "visible"].any()
+        pos = new["files", "position"][..., 0, :]  # [2, K, 2]
+        want = start if (lineage == "own" and mode == "eval") else start[0].expand(K, 2)
+        torch.testing.assert_close(pos, want.expand(2, K, 2), atol=1e-4, rtol=0)
+    with pytest.raises(ValueError, match="hidden_lineage"):
+        CFG.replace(hidden_lineage="mine")
+
+
+def test_match_distance_term_closed_form_and_the_proposal_it_shapes(monkeypatch):
+    """-|c_m - (p + v)|^2 / (2 tau^2) per real slot for a file visible at t-1 (tau_h for a hidden
+    one, the short way round with wrap_x), 0 for the null slot and inactive files; filter_step's
+    log q(m) is that of shape_match_logits(learned logits, term, mix)."""
+    from torchrl_swb.model import shape_match_logits
+
+    tau, tau_h = 0.1, 0.5
+    m = SWBWorldModel(CFG.replace(match_distance_scale=tau, match_distance_scale_hidden=tau_h, wrap_x=True))
+    files = m.init_belief([1], 1)["files"].clone()  # N = 3
+    files["id"] = torch.tensor([1, 2, 0]).view(1, 1, 3)
+    files["visible"] = torch.tensor([True, False, False]).view(1, 1, 3)
+    files["position"] = torch.tensor([[0.95, 0.0], [0.0, 0.5], [0.3, 0.3]]).view(1, 1, 3, 2)
+    files["velocity"] = torch.tensor([[0.04, 0.0], [0.0, -0.1], [0.0, 0.0]]).view(1, 1, 3, 2)
+    box = torch.zeros(1, CFG.num_slots + 1, 4)
+    box[0, 1:, :2] = torch.tensor([[-0.99, 0.0], [0.0, 0.4], [0.5, 0.5], [0.2, -0.2]])
+    term = m._match_distance_term(files, box)[0, 0]  # [N, M+1]
+    assert (term[:, 0] == 0).all() and (term[2] == 0).all()
+    # file 0 is predicted at (0.99, 0): (-0.99, 0) is 0.02 away round the border
+    d0 = torch.tensor([0.02**2, 0.99**2 + 0.4**2, 0.49**2 + 0.5**2, 0.79**2 + 0.2**2])
+    d1 = torch.tensor([0.99**2 + 0.4**2, 0.0, 0.5**2 + 0.1**2, 0.2**2 + 0.6**2])  # file 1 (hidden) at (0, 0.4)
+    torch.testing.assert_close(term[0, 1:], -d0 / (2 * tau**2))
+    torch.testing.assert_close(term[1, 1:], -d1 / (2 * tau_h**2))
+    # the proposal filter_step samples from
+    m = SWBWorldModel(CFG.replace(match_distance_scale=tau, match_distance_mix=0.2))
+    fixed = torch.randn(CFG.num_slots + 1, generator=torch.Generator().manual_seed(3))
+    monkeypatch.setattr(m.matcher, "forward", lambda fvec, u: fixed.expand(*fvec.shape[:-1], -1).clone())
+    import torchrl_swb.model as model_module
+    real_select, seen = model_module.select_top_m, {}
+
+    def select(*a, **k):
+        seen["slots"] = real_select(*a, **k)
+        return seen["slots"]
+
+    monkeypatch.setattr(model_module, "select_top_m", select)
+    b = m.init_belief([2], 3)
+    b["files", "id"][..., 0] = 1
+    b["files", "visible"][..., 0] = True
+    b["files", "position"][..., 0, :] = torch.tensor([0.2, -0.1])
+    with torch.no_grad():
+        _, out = m.filter_step(b, sprite_frames(1)[:, 0], generator=torch.Generator().manual_seed(0))
+    term = m._match_distance_term(gather_particles(b["files"], out.ancestors), seen["slots"].box)
+    q = shape_match_logits(fixed.expand_as(term), term, 0.2)
+    assert not torch.allclose(q[..., 0, :], fixed.log_softmax(-1).expand_as(q[..., 0, :]))  # file 0 is shaped
+    torch.testing.assert_close(q[..., 1:, :], fixed.log_softmax(-1).expand_as(q[..., 1:, :]))  # inactive: not
+    # without match_exclusive the draw is kept: log q(m) is the shaped proposal's at the draw
+    assert torch.isfinite(out.log_q_match_files).all()
+    for bad in (dict(match_distance_scale=-1.0), dict(match_distance_scale_hidden=-0.1), dict(match_distance_mix=1.0)):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            CFG.replace(**bad)
+
+
+def test_match_carried_first_gives_a_contested_slot_to_the_carried_file():
+    """exclusive_matches with priority: visible-at-t-1 (2) beats hidden (1) beats inactive (0)
+    whatever the logits; equal priorities fall back to the logits."""
+    from torchrl_swb.model import exclusive_matches
+
+    m = torch.tensor([[1, 1, 1], [2, 2, 0]])
+    logits = torch.zeros(2, 3, 4)
+    logits[..., 1] = torch.tensor([9.0, 5.0, 1.0])  # file 0 likes slot 1 most
+    logits[..., 2] = torch.tensor([1.0, 3.0, 0.0])
+    assert exclusive_matches(m, logits).tolist() == [[1, 0, 0], [0, 2, 0]]
+    prio = torch.tensor([[0, 1, 2], [1, 1, 0]])
+    assert exclusive_matches(m, logits, priority=prio).tolist() == [[0, 0, 1], [0, 2, 0]]
+    files = SWBWorldModel(CFG).init_belief([1], 1)["files"].clone()
+    files["id"] = torch.tensor([1, 2, 0]).view(1, 1, 3)
+    files["visible"] = torch.tensor([False, True, False]).view(1, 1, 3)
+    assert SWBWorldModel._match_priority(files).tolist() == [[[1, 2, 0]]]
+
+
+def test_imagination_keeps_appearance_holds_a_hidden_files_look_and_scores_reentry_as_before(monkeypatch):
+    """A file hidden at t-1 and imagined at t keeps depth, scale and what (to float precision);
+    with the switch off they move. The density of a file that re-emerges is the learned prior's
+    either way: same draws, same object term for files that were visible or re-emerge."""
+    px = sprite_frames(2)
+    torch.manual_seed(0)
+    base = SWBWorldModel(CFG.replace(null_slot_invisible=False))
+    keep = SWBWorldModel(CFG.replace(null_slot_invisible=False, imagination_keeps_appearance=True))
+    keep.load_state_dict(base.state_dict())
+    for w in base.prior.parameters():  # the prior's residuals must not be 0 for "moves" to show
+        w.data.normal_(0.0, 0.3)
+    keep.load_state_dict(base.state_dict())
+    b0 = base.init_belief([2], 3)
+    with torch.no_grad():
+        b0, _ = base.filter_step(b0, px[:, 0], generator=torch.Generator().manual_seed(0))
+        b0["files", "id"] = torch.arange(1, CFG.num_files + 1).expand_as(b0["files", "id"]).clone()
+        b0["files", "visible"] = torch.rand(b0["files", "visible"].shape, generator=torch.Generator().manual_seed(2)) < 0.5
+        b0["files", "scale"] = b0["files", "scale"].clamp(min=0.1)  # inside (min_scale, max_scale) for every file
+        na, a = base.filter_step(b0, px[:, 1], generator=torch.Generator().manual_seed(1))
+        nb, b = keep.filter_step(b0, px[:, 1], generator=torch.Generator().manual_seed(1))
+    prev = gather_particles(b0["files"], a.ancestors)
+    imagined = ~prev["visible"] & ~nb["files", "visible"]
+    assert imagined.any()
+    for key in ("what", "depth", "scale"):
+        torch.testing.assert_close(nb["files", key][imagined], prev[key][imagined], atol=1e-3, rtol=0)
+        assert not torch.allclose(na["files", key][imagined], prev[key][imagined], atol=1e-3)
+    assert torch.equal(na["files", "visible"], nb["files", "visible"])
+    torch.testing.assert_close(a.log_ratio_obj, b.log_ratio_obj)

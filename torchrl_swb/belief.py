@@ -24,6 +24,8 @@ from numbers import Real
 import torch
 from tensordict import TensorDictBase
 
+from . import keys
+
 __all__ = [
     "normalize_log_weights",
     "log_mean_exp",
@@ -390,3 +392,42 @@ def gather_particles(particles, ancestors: torch.Tensor):
         for i, size in enumerate(ancestors.shape[:-1])
     ) + (ancestors.long(),)
     return particles[index]
+
+
+def keep_hidden_lineage(own, resampled):
+    """Object files after resampling, where a hidden file keeps its own particle's state.
+
+    ``own`` are particle k's files before resampling, ``resampled`` those of its ancestor
+    ``pa(k)`` (:func:`gather_particles`), both of batch ``[*B, K, N]``. File n of particle k is
+    taken from ``own`` where it is hidden (active, not visible) in both with the same id, else
+    from ``resampled``. Ids are unchanged, so they stay unique within every particle.
+
+    Why: a hidden file adds nothing to the weight, yet joint resampling hands it the ancestor's
+    copy, so when the weights are degenerate (the visible objects' pixel likelihood decides
+    them) all K copies of a hidden object descend from one particle of the step before and the
+    K imagined trajectories collapse into one. Keeping its lineage treats a hidden file as its
+    own partition, resampled with uniform weights while it stays hidden (the independent
+    partition idea of Orton & Fitzgerald 2002 for multi-target particle filters). It is an
+    approximation: the files of a particle no longer share one history, so it is not the
+    paper's joint SMC (see ``SWBConfig.hidden_lineage``).
+
+    Example:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> own = TensorDict({"id": torch.tensor([[1, 2], [1, 2]]), "visible": torch.tensor([[True, False], [True, False]]),
+        ...                   "position": torch.tensor([[[0.0], [0.5]], [[0.1], [0.9]]])}, [2, 2])
+        >>> res = gather_particles(own, torch.tensor([0, 0]))      # both particles descend from 0
+        >>> keep_hidden_lineage(own, res)["position"].squeeze(-1)  # the hidden file 2 keeps 0.9 in particle 1
+        tensor([[0.0000, 0.5000],
+                [0.0000, 0.9000]])
+    """
+    if tuple(own.batch_size) != tuple(resampled.batch_size):
+        raise ValueError(f"own files have batch {tuple(own.batch_size)} but the resampled ones "
+                         f"{tuple(resampled.batch_size)} (keep_hidden_lineage needs K' = K)")
+    hidden = lambda f: (f[keys.ID] > 0) & ~f[keys.VISIBLE]  # noqa: E731
+    keep = hidden(own) & hidden(resampled) & (own[keys.ID] == resampled[keys.ID])  # [*B, K, N]
+    out = resampled.clone(recurse=False)
+    for key, value in resampled.items():
+        mask = keep.view(*keep.shape, *([1] * (value.dim() - keep.dim())))
+        out.set(key, torch.where(mask, own.get(key), value))
+    return out

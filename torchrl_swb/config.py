@@ -51,6 +51,7 @@ class SWBConfig:
     wrap_x: bool = False  #: positions wrap in x (period 2, [-1, 1)): a world whose objects leave at the right border and re-enter at the left, as Branching Sprites (not in the paper)
     velocity_smoothing: float = 0.0  #: β in (0, 1): each file keeps a bias-corrected running mean of its velocity over consecutive visible steps (steps > 0.5 per axis skipped as jumps), and with imagination_velocity_std > 0 a hidden file moves on at that mean instead of its last velocity (not in the paper)
     reentry_velocity_std: float = 0.0  #: > 0: a file hidden at t-1 and visible at t has velocity std max(s, c) in p(z | z^vis = 1): it may re-emerge away from its imagined place (not in the paper)
+    imagination_keeps_appearance: bool = False  #: True: a file hidden at t-1 and imagined at t keeps its depth, scale and `what` (the prior mean without its residual, no noise); its re-emergence is still scored under the learned prior (not in the paper)
     posterior_init_std: float = 0.1  #: std of the posterior at initialisation (its means start at residual 0)
     # --- background (appendix "Background") -----------------------------------------------------
     background: bool = False  #: the background module (off for sprites, on for maze and 3D)
@@ -63,6 +64,7 @@ class SWBConfig:
     sigma: float = 0.05  #: fixed std of the Gaussian pixel likelihood ("Reconstruction Sigma")
     num_particles: int = 10  #: K used in training
     alpha: float = 0.6  #: soft-resampling trade-off in training (1 = plain resampling)
+    hidden_lineage: str = "joint"  #: "joint" (paper): resampling copies whole particles; "own": in eval mode a file hidden in a particle and in its ancestor, with the same id, keeps its own particle's state, so hidden objects keep K imagined trajectories (``belief.keep_hidden_lineage``; not in the paper)
     # --- switches for baselines and ablations ---------------------------------------------------
     object_permanence: bool = True  #: off: a file is deleted when its object turns invisible
     match_interaction: bool = True  #: off: matching without the interaction summary
@@ -73,7 +75,11 @@ class SWBConfig:
     match_collision_penalty: float = 0.0  #: > 0: nats off log p(m) of a visible file per other visible file on its slot (not in the paper)
     match_collision_radius: float = 0.0  #: > 0: visible files closer than this also collide (same object, other slot)
     new_id_log_prior: float = 0.0  #: <= 0: log p(i) of a file taking a new id (a birth), carried ids 0 (w^ID; the paper leaves p(i) open)
+    match_distance_scale: float = 0.0  #: τ > 0: the match proposal q(m) of a file visible at t-1 gets −d² / (2τ²) on each real slot's logit, d the distance from the file's predicted position (position + velocity) to the slot's centre; the weight keeps p(m) / q(m), so the SMC stays exact (not in the paper)
+    match_distance_mix: float = 0.0  #: ε in [0, 1): with a distance term, q(m) = (1 − ε) q_distance(m) + ε q_learned(m), a defensive mixture that keeps proposing far slots (an object that jumps, e.g. wraps at a border; not in the paper)
+    match_distance_scale_hidden: float = 0.0  #: τ_h > 0: the same term for a file hidden at t-1, from its imagined position (wider: imagination drifts; not in the paper)
     match_exclusive: bool = False  #: a slot drawn by several files goes to the one of highest q; the others get the null slot (not in the paper)
+    match_carried_first: bool = False  #: with match_exclusive: a slot drawn by several files goes first to a file visible at t-1, then to a hidden one, then to an inactive one (a carried id before a birth), ties by q (not in the paper)
     null_slot_invisible: bool = False  #: a file matched to the null slot is invisible, q(z^vis=1 | m=0) = 0 (not in the paper)
     matched_slot_visible: bool = False  #: a file matched to a real slot is visible, q(z^vis=1 | m>0) = 1 (not in the paper; on during TrainConfig.visibility_warmup_iterations)
 
@@ -96,6 +102,14 @@ class SWBConfig:
             raise ValueError(f"alpha must be in (0, 1], got {self.alpha}")
         if not self.sigma > 0:
             raise ValueError(f"sigma must be > 0, got {self.sigma}")
+        if not 0.0 <= self.match_distance_mix < 1.0:
+            raise ValueError(f"match_distance_mix must be in [0, 1), got {self.match_distance_mix!r}")
+        if not self.match_distance_scale >= 0:
+            raise ValueError(f"match_distance_scale must be >= 0, got {self.match_distance_scale!r}")
+        if not self.match_distance_scale_hidden >= 0:
+            raise ValueError(f"match_distance_scale_hidden must be >= 0, got {self.match_distance_scale_hidden!r}")
+        if self.hidden_lineage not in ("joint", "own"):
+            raise ValueError(f"hidden_lineage must be 'joint' or 'own', got {self.hidden_lineage!r}")
         if self.compositing not in ("depth", "sum"):
             raise ValueError(f"compositing must be 'depth' or 'sum', got {self.compositing!r}")
         if self.visibility_signal not in ("vimco", "flip"):

@@ -41,7 +41,7 @@ from tensordict import TensorDict
 from torch import nn
 
 from . import keys
-from .belief import gather_particles, normalize_log_weights, soft_resample
+from .belief import gather_particles, keep_hidden_lineage, normalize_log_weights, soft_resample
 from .config import SWBConfig
 from .nn.background import Background
 from .nn.dynamics import (
@@ -206,7 +206,26 @@ def _logsumexp_without_each(v: torch.Tensor) -> torch.Tensor:
     return torch.logsumexp(v.unsqueeze(-2).expand(*v.shape, K).masked_fill(eye, float("-inf")), -1)
 
 
-def exclusive_matches(m: torch.Tensor, logits: torch.Tensor) -> torch.Tensor:
+def shape_match_logits(logits: torch.Tensor, term: torch.Tensor, mix: float = 0.0) -> torch.Tensor:
+    """The match proposal with an additive term (``SWBConfig.match_distance_scale``), as normalised
+    log-probabilities ``[..., M + 1]``: log softmax(logits + term), or with ``mix`` ε > 0 the
+    defensive mixture log((1 − ε) softmax(logits + term) + ε softmax(logits)). Not in the paper:
+    any proposal keeps the SMC exact, since the weight holds p(m) / q(m) of the q used here.
+
+    Example:
+        >>> logits, term = torch.zeros(3), torch.tensor([0.0, 0.0, -float("inf")])
+        >>> shape_match_logits(logits, term).exp()
+        tensor([0.5000, 0.5000, 0.0000])
+        >>> shape_match_logits(logits, term, mix=0.3).exp()   # 0.7 (1/2, 1/2, 0) + 0.3 (1/3, 1/3, 1/3)
+        tensor([0.4500, 0.4500, 0.1000])
+    """
+    shaped = (logits + term).log_softmax(-1)
+    if mix > 0:
+        shaped = torch.logaddexp(shaped + math.log(1 - mix), logits.log_softmax(-1) + math.log(mix))
+    return shaped
+
+
+def exclusive_matches(m: torch.Tensor, logits: torch.Tensor, priority: torch.Tensor | None = None) -> torch.Tensor:
     """One file per slot: where several files drew the same non-null slot, the file whose logit
     for it is highest keeps it (ties: the lower index) and the others get the null slot 0.
 
@@ -219,6 +238,8 @@ def exclusive_matches(m: torch.Tensor, logits: torch.Tensor) -> torch.Tensor:
     Args:
         m: drawn slots ``[*B, N]`` (long, 0 = null).
         logits: the matcher's logits ``[*B, N, M + 1]``.
+        priority: optional ``[*B, N]`` ints: a file of higher priority beats one of lower
+            priority whatever their logits (``SWBConfig.match_carried_first``); ``None``: logits only.
 
     Example:
         >>> m = torch.tensor([2, 2, 0, 2, 1])
@@ -227,6 +248,10 @@ def exclusive_matches(m: torch.Tensor, logits: torch.Tensor) -> torch.Tensor:
         [0, 2, 0, 0, 1]
     """
     score = logits.gather(-1, m.unsqueeze(-1)).squeeze(-1)  # [*B, N]: each file's logit for its slot
+    if priority is not None:  # lexicographic (priority, logit): a priority step outweighs any logit gap
+        finite = torch.where(torch.isfinite(score), score, torch.zeros_like(score))
+        span = (finite.max() - finite.min()).abs() + 1.0
+        score = score + priority.to(score.dtype) * span
     N = m.shape[-1]
     idx = torch.arange(N, device=m.device)
     same = (m.unsqueeze(-1) == m.unsqueeze(-2)) & (m > 0).unsqueeze(-1)  # [*B, N (n), N (j)]
@@ -424,6 +449,22 @@ class SWBWorldModel(nn.Module):
         added = torch.cat((beta * m[..., :2] + (1 - beta) * velocity, beta * m[..., 2:] + (1 - beta)), -1)
         return torch.where(step, added, m) * active.unsqueeze(-1).to(m.dtype)
 
+    def _keep_appearance(self, prior: FileStats, files: TensorDict) -> FileStats:
+        """The prior a hidden file is imagined from (``imagination_keeps_appearance``): for a file
+        hidden at t − 1, depth, scale and `what` at their values of t − 1 with std 1e-4, so the
+        appearance does not random-walk while nobody sees it; other dims and files unchanged."""
+        c = self.config
+        lo, hi = c.min_scale, c.max_scale
+        hidden = (~files[keys.VISIBLE] & (files[keys.ID] > 0)).unsqueeze(-1)  # [*B, K, N, 1]
+        rest = prior.loc.shape[-1] - 5 - c.what_dim
+        held = torch.cat((files[keys.DEPTH], _logit((files[keys.SCALE] - lo) / (hi - lo))), -1)
+        loc = list(prior.loc.split((3, 2, c.what_dim, rest), -1))
+        std = list(prior.scale.split((3, 2, c.what_dim, rest), -1))
+        for i, value in ((0, held), (2, files[keys.WHAT])):
+            loc[i] = torch.where(hidden, value, loc[i])
+            std[i] = torch.where(hidden, torch.full_like(std[i], 1e-4), std[i])
+        return prior._replace(loc=torch.cat(loc, -1), scale=torch.cat(std, -1))
+
     def _prior_visible(self, prior: FileStats, files: TensorDict) -> FileStats | None:
         """p(z^obj | z^vis = 1) when ``reentry_velocity_std`` > 0: the prior with the velocity std of
         files hidden at t-1 raised to at least that value (``None``: the prior itself)."""
@@ -466,6 +507,8 @@ class SWBWorldModel(nn.Module):
         # 1. resample (the weights carried into step t)
         ancestors, log_w = soft_resample(belief[keys.LOG_WEIGHTS], alpha, generator)
         prev = gather_particles(belief.exclude(keys.LOG_WEIGHTS), ancestors)
+        if c.hidden_lineage == "own" and not self.training:  # hidden files keep K imagined trajectories
+            prev[keys.FILES] = keep_hidden_lineage(belief[keys.FILES], prev[keys.FILES])
         files = prev[keys.FILES]
         ids, active = files[keys.ID], files[keys.ID] > 0
         # 2. slots, shared by the K particles of an env
@@ -476,12 +519,14 @@ class SWBWorldModel(nn.Module):
         # 3. match
         state, fvec = self._file_vectors(files)
         logits = self.matcher(fvec, slots.u)  # [*B, K, N, M+1]
+        if c.match_distance_scale > 0 or c.match_distance_scale_hidden > 0:
+            logits = shape_match_logits(logits, self._match_distance_term(files, slots.box), c.match_distance_mix)
         m = torch.multinomial(logits.detach().softmax(-1).reshape(-1, logits.shape[-1]), 1, generator=generator)
         m = m.view(logits.shape[:-1])  # [*B, K, N]
         log_q_m = logits.log_softmax(-1).gather(-1, m.unsqueeze(-1)).squeeze(-1)  # [*B, K, N]
         log_p_m = torch.full_like(log_q_m, -math.log(logits.shape[-1]))  # uniform prior (paper §4.2.2)
         if c.match_exclusive:  # a deterministic function of the draw: log q(m) and log p(m) stay those of the draw
-            m = exclusive_matches(m, logits.detach())
+            m = exclusive_matches(m, logits.detach(), priority=self._match_priority(files) if c.match_carried_first else None)
         # 4. glimpse
         prev_box = torch.cat((files[keys.POSITION], files[keys.SCALE]), -1)
         box = self.proposal(fvec, slots.box, m, file_box=prev_box)  # [*B, K, N, 4]
@@ -515,6 +560,8 @@ class SWBWorldModel(nn.Module):
             uniform = torch.rand(prior.vis_logits.shape, generator=generator, dtype=prior.loc.dtype,
                                  device=prior.loc.device)
         prior_vis = self._prior_visible(prior, files)
+        if c.imagination_keeps_appearance:
+            prior, prior_vis = self._keep_appearance(prior, files), prior if prior_vis is None else prior_vis
         s = sample_files(prior, post, position_prev, what_dim=c.what_dim, scale_range=(c.min_scale, c.max_scale),
                          eps=eps, uniform=uniform, generator=generator, prior_visible=prior_vis, wrap_x=c.wrap_x)
         new_files, next_id = self._commit(files, s, prev[NEXT_ID])
@@ -543,6 +590,35 @@ class SWBWorldModel(nn.Module):
         return out, StepOutput(increment, log_w, elbo_term, log_q_files.sum(-1), ancestors, log_lik, rendered,
                                s.log_ratio_obj, s.log_ratio_vis, log_ratio_match, log_ratio_bg, log_q_files,
                                log_q_m, s.log_q_vis, vis_signal)
+
+    @staticmethod
+    def _match_priority(files: TensorDict) -> torch.Tensor:
+        """2 for a file visible at t − 1, 1 for a hidden one, 0 for an inactive one ``[*B, K, N]``."""
+        active = files[keys.ID] > 0
+        return active.long() + (active & files[keys.VISIBLE]).long()
+
+    def _match_distance_term(self, files: TensorDict, slot_box: torch.Tensor) -> torch.Tensor:
+        """−d² / (2τ²) per (particle, file, slot) ``[*B, K, N, M+1]``: d from a file to each real
+        slot's centre, measured from where the file is predicted to be (position + velocity, the
+        smoothed one with ``velocity_smoothing``, so a file that just re-emerged is not thrown
+        off by its jump; the shortest way round with ``wrap_x``); τ = ``match_distance_scale`` for a file visible at
+        t − 1, ``match_distance_scale_hidden`` for a hidden one (0: no term). The null slot and
+        the inactive files get 0. No gradient: it shapes the
+        proposal only, and the weight's p(m) / q(m) accounts for it."""
+        c = self.config
+        pred = (files[keys.POSITION] + self._carried_velocity(files)).detach()  # [*B, K, N, 2]
+        centre = slot_box[..., 1:, :2].detach()  # [*B, M, 2]
+        d = centre[..., None, None, :, :] - pred.unsqueeze(-2)  # [*B, K, N, M, 2]
+        if c.wrap_x:
+            d = torch.cat((wrap_coordinate(d[..., :1]), d[..., 1:]), -1)
+        d2 = (d**2).sum(-1)  # [*B, K, N, M]
+        active = files[keys.ID] > 0
+        zero = torch.zeros_like(d2)
+        out = zero
+        for tau, which in ((c.match_distance_scale, files[keys.VISIBLE]), (c.match_distance_scale_hidden, ~files[keys.VISIBLE])):
+            if tau > 0:
+                out = out + torch.where((which & active).unsqueeze(-1), -d2 / (2 * tau**2), zero)
+        return F.pad(out, (1, 0))
 
     def _collision_term(self, m: torch.Tensor, visible: torch.Tensor, position: torch.Tensor, *,
                         active_prev: torch.Tensor | None = None) -> torch.Tensor:
@@ -676,9 +752,12 @@ class SWBWorldModel(nn.Module):
         e = self.interaction(self._dynamics_state(state, files[keys.ID] > 0), files[keys.HIDDEN], files[keys.ID] > 0,
                              bg_context=None if bg is None else bg.context, action=a)
         prior = self._residual(self.prior(e), files, prior=True, box=None)
+        prior_vis = self._prior_visible(prior, files)
+        if c.imagination_keeps_appearance:
+            prior, prior_vis = self._keep_appearance(prior, files), prior if prior_vis is None else prior_vis
         s = sample_files(prior, None, files[keys.POSITION], what_dim=c.what_dim,
                          scale_range=(c.min_scale, c.max_scale), generator=generator,
-                         prior_visible=self._prior_visible(prior, files), wrap_x=c.wrap_x)
+                         prior_visible=prior_vis, wrap_x=c.wrap_x)
         new_files, next_id = self._commit(files, s, belief[NEXT_ID])
         where = torch.cat((new_files[keys.POSITION], new_files[keys.SCALE], new_files[keys.DEPTH]), -1)
         frame = self.renderer(new_files[keys.WHAT], where, new_files[keys.VISIBLE],
