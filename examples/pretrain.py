@@ -11,7 +11,8 @@ matched to the preset's SWB (``AESMCConfig.matched_to``; SWB's overrides set onl
 it is matched to), the same ELBO loop without the SPACE curriculum, then fits its position probe
 on ``probe.episodes`` training episodes (frozen model) and writes OUT/model_probe.pt.
 
-After training, ``refit.iterations`` > 0 refits the prior head on the visible transitions of
+After training, ``test_overrides`` (SWBConfig fields that shape inference only: the proposal, the
+imagination, resampling) are set on the model, then ``refit.iterations`` > 0 refits the prior head on the visible transitions of
 ``refit.episodes`` training episodes (:func:`torchrl_swb.refit.refit_prior`; the rest frozen) and
 writes OUT/refit.json; ``refit.checkpoint`` does that to a trained model without training.
 
@@ -46,9 +47,10 @@ def make_logger(kind: str, out: Path):
 FIGURES = ("visible_position_error", "reattachment_rate", "false_files_per_step", "imagination_hit_rate")
 
 
-def heldout_progress(model, cfg: DictConfig, out: Path, logger, space_iterations: int):
+def heldout_progress(model, cfg: DictConfig, out: Path, logger, space_iterations: int, test_overrides: dict):
     """An ``on_log`` callback: every ``eval.every_minutes`` of training wall clock (after the
-    curriculum), the quick tracking figures on ``eval.progress_episodes`` held-out episodes (K = 10)
+    curriculum), the quick tracking figures (with ``test_overrides`` set; before the refit) on
+    ``eval.progress_episodes`` held-out episodes (K = 10)
     go into the log row (``row["heldout"]``, so history.json carries the time-to-quality curve),
     the logger (``heldout/NAME``) and a snapshot ``OUT/model_latest.pt``."""
     every = cfg.eval.get("every_minutes")
@@ -65,7 +67,12 @@ def heldout_progress(model, cfg: DictConfig, out: Path, logger, space_iterations
             return
         last["wall"] = row["wall_s"]
         t0 = time.time()
-        figures = tracking_figures(model, episodes, num_particles=10)
+        trained = model.config
+        model.config = trained.replace(**test_overrides)  # filter as the finished model will
+        try:
+            figures = tracking_figures(model, episodes, num_particles=10)
+        finally:
+            model.config = trained
         row["heldout"] = {k: figures[k] for k in FIGURES}
         row["heldout"]["eval_s"] = time.time() - t0
         if logger is not None:
@@ -136,7 +143,8 @@ def main(cfg: DictConfig) -> None:
         tcfg = TrainConfig(**{**OmegaConf.to_container(cfg.train), "space_iterations": 0})
     logger = make_logger(cfg.logger, out)
     t0 = time.time()
-    on_log = heldout_progress(model, cfg, out, logger, tcfg.space_iterations) if kind == "swb" else None
+    test_overrides = OmegaConf.to_container(cfg.get("test_overrides") or {})
+    on_log = heldout_progress(model, cfg, out, logger, tcfg.space_iterations, test_overrides) if kind == "swb" else None
     refit = cfg.get("refit", {})
     if refit.get("checkpoint"):  # refit a trained model's prior alone: no training
         if kind != "swb":
@@ -150,6 +158,10 @@ def main(cfg: DictConfig) -> None:
         (out / "history.json").write_text(json.dumps(history))
         print(f"trained {history[-1]['iteration'] if history else 0} iterations in {time.time() - t0:.0f} s; "
               f"wrote {out / 'model.pt'}")
+    if kind == "swb" and test_overrides:  # inference-only switches, set on the trained model (kept in model.pt)
+        model.config = model.config.replace(**test_overrides)
+        model.save(out / "model.pt")
+        print("test_overrides: " + ", ".join(f"{k}={v}" for k, v in test_overrides.items()))
     if kind == "swb" and refit.get("iterations", 0) > 0:
         t1 = time.time()
         E = min(int(refit.episodes), dataset.batch_size[0])

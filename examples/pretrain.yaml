@@ -21,6 +21,16 @@ model:
     prior_velocity_max: 0.2      # the prior's velocity mean stays within (-0.2, 0.2) per axis
     prior_velocity_max_std: 0.1  # ... and its std below 0.1
     new_id_log_prior: -20        # the id prior p(i): a new id (a birth) costs 20 nats, a carried id nothing
+test_overrides:                  # set on the trained model after training (inference only; README "Pretraining")
+  hidden_lineage: own            # hidden files keep their own particle's lineage at test (K imagined trajectories)
+  match_distance_scale: 0.5      # match proposal of a visible file: -d^2 / (2 0.5^2) from where it is predicted
+  match_distance_scale_hidden: 0.5   # ... and of a hidden one, from its imagined place
+  match_carried_first: true      # a contested slot goes to a carried file before a birth
+  imagination_keeps_appearance: true # an imagined file keeps its depth, scale and what
+  imagination_velocity_std: 0.05 # ... and moves on at its smoothed velocity, std 0.05 per step
+  velocity_smoothing: 0.8
+  wrap_x: true                   # x on a circle, as the world
+  reentry_velocity_std: 0.3      # a re-emerging file's velocity scored under std >= 0.3
 train:
   iterations: 5000
   space_iterations: 600          # SPACE curriculum (the paper: 3000 on a GPU)

@@ -111,6 +111,7 @@ def test_pretrain_example_smoke(tmp_path):
         cwd=tmp_path,
     )
     assert "trained 4 iterations" in out
+    assert SWBWorldModel.load(tmp_path / "run" / "model.pt").config.hidden_lineage == "own"  # the yaml's test_overrides
     refit = json.loads((tmp_path / "run" / "refit.json").read_text())
     assert refit["iterations"] == 3 and f"refit the prior on {refit['transitions']} visible transitions" in out
     # refit alone, of the model just trained: no training, the model's other weights unchanged
