@@ -795,3 +795,22 @@ def test_imagination_keeps_appearance_holds_a_hidden_files_look_and_scores_reent
         assert not torch.allclose(na["files", key][imagined], prev[key][imagined], atol=1e-3)
     assert torch.equal(na["files", "visible"], nb["files", "visible"])
     torch.testing.assert_close(a.log_ratio_obj, b.log_ratio_obj)
+
+
+def test_match_what_term_closed_form():
+    """-mean_d (w_m - w_n)^2 / (2 s^2) for a file hidden at t-1 against each real slot's what; 0 for
+    the null slot and for visible or inactive files."""
+    s = 0.5
+    m = SWBWorldModel(CFG.replace(match_what_scale=s))
+    files = m.init_belief([1], 1)["files"].clone()  # N = 3
+    files["id"] = torch.tensor([1, 2, 0]).view(1, 1, 3)
+    files["visible"] = torch.tensor([False, True, False]).view(1, 1, 3)
+    g = torch.Generator().manual_seed(0)
+    files["what"] = torch.randn(1, 1, 3, CFG.what_dim, generator=g)
+    slot_what = torch.randn(1, CFG.num_slots + 1, CFG.what_dim, generator=g)
+    term = m._match_what_term(files, slot_what)[0, 0]  # [N, M+1]
+    assert (term[:, 0] == 0).all() and (term[1:] == 0).all()
+    want = -((slot_what[0, 1:] - files["what"][0, 0, 0]) ** 2).mean(-1) / (2 * s**2)
+    torch.testing.assert_close(term[0, 1:], want)
+    with pytest.raises(ValueError, match="match_what_scale"):
+        CFG.replace(match_what_scale=-1.0)

@@ -78,6 +78,7 @@ class SWBConfig:
     match_distance_scale: float = 0.0  #: τ > 0: the match proposal q(m) of a file visible at t-1 gets −d² / (2τ²) on each real slot's logit, d the distance from the file's predicted position (position + velocity) to the slot's centre; the weight keeps p(m) / q(m), so the SMC stays exact (not in the paper)
     match_distance_mix: float = 0.0  #: ε in [0, 1): with a distance term, q(m) = (1 − ε) q_distance(m) + ε q_learned(m), a defensive mixture that keeps proposing far slots (an object that jumps, e.g. wraps at a border; not in the paper)
     match_distance_scale_hidden: float = 0.0  #: τ_h > 0: the same term for a file hidden at t-1, from its imagined position (wider: imagination drifts; not in the paper)
+    match_what_scale: float = 0.0  #: σ_w > 0: the match logits of a file hidden at t-1 also get −mean_d (w_slot − w_file)² / (2σ_w²), its remembered `what` against each slot's (re-identification by appearance; not in the paper)
     match_exclusive: bool = False  #: a slot drawn by several files goes to the one of highest q; the others get the null slot (not in the paper)
     match_carried_first: bool = False  #: with match_exclusive: a slot drawn by several files goes first to a file visible at t-1, then to a hidden one, then to an inactive one (a carried id before a birth), ties by q (not in the paper)
     null_slot_invisible: bool = False  #: a file matched to the null slot is invisible, q(z^vis=1 | m=0) = 0 (not in the paper)
@@ -104,6 +105,8 @@ class SWBConfig:
             raise ValueError(f"sigma must be > 0, got {self.sigma}")
         if not 0.0 <= self.match_distance_mix < 1.0:
             raise ValueError(f"match_distance_mix must be in [0, 1), got {self.match_distance_mix!r}")
+        if not self.match_what_scale >= 0:
+            raise ValueError(f"match_what_scale must be >= 0, got {self.match_what_scale!r}")
         if not self.match_distance_scale >= 0:
             raise ValueError(f"match_distance_scale must be >= 0, got {self.match_distance_scale!r}")
         if not self.match_distance_scale_hidden >= 0:

@@ -519,8 +519,11 @@ class SWBWorldModel(nn.Module):
         # 3. match
         state, fvec = self._file_vectors(files)
         logits = self.matcher(fvec, slots.u)  # [*B, K, N, M+1]
-        if c.match_distance_scale > 0 or c.match_distance_scale_hidden > 0:
-            logits = shape_match_logits(logits, self._match_distance_term(files, slots.box), c.match_distance_mix)
+        if c.match_distance_scale > 0 or c.match_distance_scale_hidden > 0 or c.match_what_scale > 0:
+            term = self._match_distance_term(files, slots.box)
+            if c.match_what_scale > 0:
+                term = term + self._match_what_term(files, slot_what)
+            logits = shape_match_logits(logits, term, c.match_distance_mix)
         m = torch.multinomial(logits.detach().softmax(-1).reshape(-1, logits.shape[-1]), 1, generator=generator)
         m = m.view(logits.shape[:-1])  # [*B, K, N]
         log_q_m = logits.log_softmax(-1).gather(-1, m.unsqueeze(-1)).squeeze(-1)  # [*B, K, N]
@@ -619,6 +622,18 @@ class SWBWorldModel(nn.Module):
             if tau > 0:
                 out = out + torch.where((which & active).unsqueeze(-1), -d2 / (2 * tau**2), zero)
         return F.pad(out, (1, 0))
+
+    def _match_what_term(self, files: TensorDict, slot_what: torch.Tensor) -> torch.Tensor:
+        """−mean_d (w_m − w_n)² / (2σ_w²) per (particle, file, slot) ``[*B, K, N, M+1]``
+        (``match_what_scale`` σ_w): a file hidden at t − 1 against each real slot's `what`
+        (``slot_what`` ``[*B, M+1, Dw]``, row 0 the null slot); 0 for the null slot and for
+        visible or inactive files. No gradient: it shapes the proposal only."""
+        w_file = files[keys.WHAT].detach()  # [*B, K, N, Dw]
+        w_slot = slot_what[..., 1:, :].detach()  # [*B, M, Dw]
+        d2 = (w_slot[..., None, None, :, :] - w_file.unsqueeze(-2)).pow(2).mean(-1)  # [*B, K, N, M]
+        hidden = (~files[keys.VISIBLE] & (files[keys.ID] > 0)).unsqueeze(-1)
+        term = torch.where(hidden, -d2 / (2 * self.config.match_what_scale**2), torch.zeros_like(d2))
+        return F.pad(term, (1, 0))
 
     def _collision_term(self, m: torch.Tensor, visible: torch.Tensor, position: torch.Tensor, *,
                         active_prev: torch.Tensor | None = None) -> torch.Tensor:
