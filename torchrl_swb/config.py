@@ -105,12 +105,10 @@ class SWBConfig:
             raise ValueError(f"sigma must be > 0, got {self.sigma}")
         if not 0.0 <= self.match_distance_mix < 1.0:
             raise ValueError(f"match_distance_mix must be in [0, 1), got {self.match_distance_mix!r}")
-        if not self.match_what_scale >= 0:
-            raise ValueError(f"match_what_scale must be >= 0, got {self.match_what_scale!r}")
-        if not self.match_distance_scale >= 0:
-            raise ValueError(f"match_distance_scale must be >= 0, got {self.match_distance_scale!r}")
-        if not self.match_distance_scale_hidden >= 0:
-            raise ValueError(f"match_distance_scale_hidden must be >= 0, got {self.match_distance_scale_hidden!r}")
+        for name in ("match_what_scale", "match_distance_scale", "match_distance_scale_hidden", "imagination_velocity_std",
+                     "prior_velocity_max", "reentry_velocity_std", "prior_velocity_max_std", "slot_nms_radius"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)!r}")
         if self.hidden_lineage not in ("joint", "own"):
             raise ValueError(f"hidden_lineage must be 'joint' or 'own', got {self.hidden_lineage!r}")
         if self.compositing not in ("depth", "sum"):
@@ -119,16 +117,6 @@ class SWBConfig:
             raise ValueError(f"visibility_signal must be 'vimco' or 'flip', got {self.visibility_signal!r}")
         if not self.new_id_log_prior <= 0:
             raise ValueError(f"new_id_log_prior must be <= 0 (a log prior), got {self.new_id_log_prior!r}")
-        if not self.imagination_velocity_std >= 0:
-            raise ValueError(f"imagination_velocity_std must be >= 0, got {self.imagination_velocity_std!r}")
-        if not self.prior_velocity_max >= 0:
-            raise ValueError(f"prior_velocity_max must be >= 0, got {self.prior_velocity_max!r}")
-        if not self.reentry_velocity_std >= 0:
-            raise ValueError(f"reentry_velocity_std must be >= 0, got {self.reentry_velocity_std!r}")
-        if not self.prior_velocity_max_std >= 0:
-            raise ValueError(f"prior_velocity_max_std must be >= 0, got {self.prior_velocity_max_std!r}")
-        if not self.slot_nms_radius >= 0:
-            raise ValueError(f"slot_nms_radius must be >= 0, got {self.slot_nms_radius!r}")
         if self.num_actions < 0:
             raise ValueError(f"num_actions must be >= 0, got {self.num_actions}")
 

@@ -169,6 +169,11 @@ class _FaintAlpha(nn.Module):
         return torch.cat((g[..., :-1, :, :], alpha), -3)
 
 
+def _hidden(files: TensorDict) -> torch.Tensor:
+    """Files that are active and not visible, ``[*B, K, N]`` bool."""
+    return ~files[keys.VISIBLE] & (files[keys.ID] > 0)
+
+
 def _logit(p: torch.Tensor, eps: float = 1e-3) -> torch.Tensor:
     p = p.clamp(eps, 1 - eps)
     return p.log() - (-p).log1p()
@@ -405,7 +410,7 @@ class SWBWorldModel(nn.Module):
             s_parts[1] = s_parts[1] * cap / (s_parts[1] + cap)
             scale = torch.cat(s_parts, -1)
         if prior and c.imagination_velocity_std > 0:  # hidden at t-1: constant velocity, fixed std (below)
-            hidden = (~files[keys.VISIBLE] & (files[keys.ID] > 0)).unsqueeze(-1)  # [*B, K, N, 1]
+            hidden = _hidden(files).unsqueeze(-1)  # [*B, K, N, 1]
             s_parts = list(scale.split((3, 2, scale.shape[-1] - 5), -1))
             s_parts[1] = torch.where(hidden, torch.full_like(s_parts[1], c.imagination_velocity_std), s_parts[1])
             scale = torch.cat(s_parts, -1)
@@ -449,13 +454,22 @@ class SWBWorldModel(nn.Module):
         added = torch.cat((beta * m[..., :2] + (1 - beta) * velocity, beta * m[..., 2:] + (1 - beta)), -1)
         return torch.where(step, added, m) * active.unsqueeze(-1).to(m.dtype)
 
+    def _sampling_priors(self, prior: FileStats, files: TensorDict) -> tuple[FileStats, FileStats | None]:
+        """``(prior, prior_visible)`` for :func:`sample_files`: the prior imagined files are drawn
+        from (:meth:`_keep_appearance` with ``imagination_keeps_appearance``) and the density of
+        visible ones (:meth:`_prior_visible`; the learned prior when appearance is kept)."""
+        prior_vis = self._prior_visible(prior, files)
+        if not self.config.imagination_keeps_appearance:
+            return prior, prior_vis
+        return self._keep_appearance(prior, files), prior if prior_vis is None else prior_vis
+
     def _keep_appearance(self, prior: FileStats, files: TensorDict) -> FileStats:
         """The prior a hidden file is imagined from (``imagination_keeps_appearance``): for a file
         hidden at t − 1, depth, scale and `what` at their values of t − 1 with std 1e-4, so the
         appearance does not random-walk while nobody sees it; other dims and files unchanged."""
         c = self.config
         lo, hi = c.min_scale, c.max_scale
-        hidden = (~files[keys.VISIBLE] & (files[keys.ID] > 0)).unsqueeze(-1)  # [*B, K, N, 1]
+        hidden = _hidden(files).unsqueeze(-1)  # [*B, K, N, 1]
         rest = prior.loc.shape[-1] - 5 - c.what_dim
         held = torch.cat((files[keys.DEPTH], _logit((files[keys.SCALE] - lo) / (hi - lo))), -1)
         loc = list(prior.loc.split((3, 2, c.what_dim, rest), -1))
@@ -471,7 +485,7 @@ class SWBWorldModel(nn.Module):
         c = self.config
         if c.reentry_velocity_std <= 0:
             return None
-        hidden = (~files[keys.VISIBLE] & (files[keys.ID] > 0)).unsqueeze(-1)  # [*B, K, N, 1]
+        hidden = _hidden(files).unsqueeze(-1)  # [*B, K, N, 1]
         s_parts = list(prior.scale.split((3, 2, prior.scale.shape[-1] - 5), -1))
         s_parts[1] = torch.where(hidden, s_parts[1].clamp(min=c.reentry_velocity_std), s_parts[1])
         return prior._replace(scale=torch.cat(s_parts, -1))
@@ -562,9 +576,7 @@ class SWBWorldModel(nn.Module):
             eps = torch.randn(prior.loc.shape, generator=generator, dtype=prior.loc.dtype, device=prior.loc.device)
             uniform = torch.rand(prior.vis_logits.shape, generator=generator, dtype=prior.loc.dtype,
                                  device=prior.loc.device)
-        prior_vis = self._prior_visible(prior, files)
-        if c.imagination_keeps_appearance:
-            prior, prior_vis = self._keep_appearance(prior, files), prior if prior_vis is None else prior_vis
+        prior, prior_vis = self._sampling_priors(prior, files)
         s = sample_files(prior, post, position_prev, what_dim=c.what_dim, scale_range=(c.min_scale, c.max_scale),
                          eps=eps, uniform=uniform, generator=generator, prior_visible=prior_vis, wrap_x=c.wrap_x)
         new_files, next_id = self._commit(files, s, prev[NEXT_ID])
@@ -603,11 +615,11 @@ class SWBWorldModel(nn.Module):
     def _match_distance_term(self, files: TensorDict, slot_box: torch.Tensor) -> torch.Tensor:
         """−d² / (2τ²) per (particle, file, slot) ``[*B, K, N, M+1]``: d from a file to each real
         slot's centre, measured from where the file is predicted to be (position + velocity, the
-        smoothed one with ``velocity_smoothing``, so a file that just re-emerged is not thrown
-        off by its jump; the shortest way round with ``wrap_x``); τ = ``match_distance_scale`` for a file visible at
-        t − 1, ``match_distance_scale_hidden`` for a hidden one (0: no term). The null slot and
-        the inactive files get 0. No gradient: it shapes the
-        proposal only, and the weight's p(m) / q(m) accounts for it."""
+        smoothed one with ``velocity_smoothing``, so a file that just re-emerged is not thrown off
+        by its jump; the shortest way round with ``wrap_x``). τ = ``match_distance_scale`` for a
+        file visible at t − 1, ``match_distance_scale_hidden`` for a hidden one (0: no term); the
+        null slot and inactive files get 0. No gradient: it shapes the proposal only, and the
+        weight's p(m) / q(m) accounts for it."""
         c = self.config
         pred = (files[keys.POSITION] + self._carried_velocity(files)).detach()  # [*B, K, N, 2]
         centre = slot_box[..., 1:, :2].detach()  # [*B, M, 2]
@@ -631,8 +643,8 @@ class SWBWorldModel(nn.Module):
         w_file = files[keys.WHAT].detach()  # [*B, K, N, Dw]
         w_slot = slot_what[..., 1:, :].detach()  # [*B, M, Dw]
         d2 = (w_slot[..., None, None, :, :] - w_file.unsqueeze(-2)).pow(2).mean(-1)  # [*B, K, N, M]
-        hidden = (~files[keys.VISIBLE] & (files[keys.ID] > 0)).unsqueeze(-1)
-        term = torch.where(hidden, -d2 / (2 * self.config.match_what_scale**2), torch.zeros_like(d2))
+        scaled = -d2 / (2 * self.config.match_what_scale**2)
+        term = torch.where(_hidden(files).unsqueeze(-1), scaled, torch.zeros_like(d2))
         return F.pad(term, (1, 0))
 
     def _collision_term(self, m: torch.Tensor, visible: torch.Tensor, position: torch.Tensor, *,
@@ -767,9 +779,7 @@ class SWBWorldModel(nn.Module):
         e = self.interaction(self._dynamics_state(state, files[keys.ID] > 0), files[keys.HIDDEN], files[keys.ID] > 0,
                              bg_context=None if bg is None else bg.context, action=a)
         prior = self._residual(self.prior(e), files, prior=True, box=None)
-        prior_vis = self._prior_visible(prior, files)
-        if c.imagination_keeps_appearance:
-            prior, prior_vis = self._keep_appearance(prior, files), prior if prior_vis is None else prior_vis
+        prior, prior_vis = self._sampling_priors(prior, files)
         s = sample_files(prior, None, files[keys.POSITION], what_dim=c.what_dim,
                          scale_range=(c.min_scale, c.max_scale), generator=generator,
                          prior_visible=prior_vis, wrap_x=c.wrap_x)
