@@ -24,7 +24,8 @@ model:
 test_overrides:                  # set on the trained model after training (inference only; README "Pretraining")
   hidden_lineage: own            # hidden files keep their own particle's lineage at test (K imagined trajectories)
   match_distance_scale: 0.5      # match proposal of a visible file: -d^2 / (2 0.5^2) from where it is predicted
-  match_distance_scale_hidden: 0.5   # ... and of a hidden one, from its imagined place
+  match_distance_scale_hidden: 0.15  # ... and of a hidden one, from its imagined place: 0.15 along x (sure: constant speed)
+  match_distance_scale_hidden_y: 1.0 #     and 1.0 along y (unsure: unseen branches)
   match_carried_first: true      # a contested slot goes to a carried file before a birth
   imagination_keeps_appearance: true # an imagined file keeps its depth, scale and what
   imagination_velocity_std: 0.05 # ... and moves on at its smoothed velocity, std 0.05 per step

@@ -121,6 +121,44 @@ def test_determinism_by_seed(model):
     assert not torch.equal(belief["files", keys.POSITION], runs[0]["files", keys.POSITION])
 
 
+def test_no_grad_filtering_skips_null_matched_glimpses_without_changing_the_belief(monkeypatch):
+    """Under no_grad a null-matched file is invisible and its posterior unused, so its glimpse is not
+    encoded; the belief equals the one with every glimpse encoded (same draws, to float tolerance)."""
+    from torchrl_swb.nn.glimpse import GlimpseEncoder
+
+    torch.manual_seed(0)
+    model = SWBWorldModel(CFG.replace(null_slot_invisible=True)).eval()
+    px = sprite_frames(4)
+    original = GlimpseEncoder.crop_and_encode
+    encoded = []
+
+    def run(skip: bool):
+        def patched(self, x, where, rows=None):
+            rows = rows if skip else None
+            encoded.append(int(rows.sum()) if rows is not None else rows_all(where))
+            return original(self, x, where, rows)
+
+        monkeypatch.setattr(GlimpseEncoder, "crop_and_encode", patched)
+        g = torch.Generator().manual_seed(5)
+        belief = model.init_belief([2], 3)
+        with torch.no_grad():
+            for t in range(4):
+                belief, _ = model.filter_step(belief, px[:, t], generator=g)
+        return belief
+
+    def rows_all(where):
+        return math.prod(where.shape[:-1])
+
+    full = run(False)
+    n_full, encoded[:] = sum(encoded), []
+    part = run(True)
+    assert sum(encoded) < n_full  # some files were matched to the null slot and skipped
+    torch.testing.assert_close(part["files", keys.POSITION], full["files", keys.POSITION], atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(part[keys.LOG_WEIGHTS], full[keys.LOG_WEIGHTS], atol=1e-4, rtol=1e-4)
+    assert torch.equal(part["files", keys.ID], full["files", keys.ID])
+    assert torch.equal(part["files", keys.VISIBLE], full["files", keys.VISIBLE])
+
+
 def test_every_parameter_group_gets_gradient_from_the_elbo():
     torch.manual_seed(0)
     m = SWBWorldModel(CFG.replace(background=True))
@@ -621,6 +659,28 @@ def test_reentry_velocity_std_changes_only_files_that_re_emerge():
         CFG.replace(reentry_velocity_std=-1.0)
 
 
+def test_reentry_velocity_floor_per_axis_closed_form():
+    """_prior_visible raises the velocity std of files hidden at t-1 to max(s, c) per axis, c =
+    (reentry_velocity_std, reentry_velocity_std_y or the same); every other std and file unchanged."""
+    m = SWBWorldModel(CFG.replace(reentry_velocity_std=0.3, reentry_velocity_std_y=0.6))
+    files = m.init_belief([1], 1)["files"].clone()  # N = 3
+    files["id"] = torch.tensor([1, 2, 0]).view(1, 1, 3)
+    files["visible"] = torch.tensor([True, False, False]).view(1, 1, 3)
+    D = 5 + CFG.what_dim + CFG.dynamics_dim
+    scale = torch.full((1, 1, 3, D), 0.2)
+    scale[..., 3] = 0.5  # velocity x std above the x floor 0.3
+    prior = FileStats(torch.zeros(1, 1, 3, D), scale, torch.zeros(1, 1, 3))
+    out = m._prior_visible(prior, files).scale[0, 0]
+    torch.testing.assert_close(out[1, 3:5], torch.tensor([0.5, 0.6]))  # hidden file: max(s, c) per axis
+    torch.testing.assert_close(out[[0, 2]], scale[0, 0, [0, 2]])  # visible and inactive: unchanged
+    torch.testing.assert_close(out[1, :3], scale[0, 0, 1, :3])
+    torch.testing.assert_close(out[1, 5:], scale[0, 0, 1, 5:])
+    m.config = m.config.replace(reentry_velocity_std_y=0.0)
+    torch.testing.assert_close(m._prior_visible(prior, files).scale[0, 0, 1, 3:5], torch.tensor([0.5, 0.3]))
+    with pytest.raises(ValueError, match="reentry_velocity_std_y"):
+        CFG.replace(reentry_velocity_std_y=-1.0)
+
+
 @pytest.mark.parametrize("wrap", [False, True])
 def test_wrap_x_posterior_velocity_takes_the_short_way_round(wrap):
     """A file at x = 0.98 whose glimpse box is at x = -0.98: with wrap_x its posterior velocity
@@ -720,6 +780,14 @@ def test_match_distance_term_closed_form_and_the_proposal_it_shapes(monkeypatch)
     d1 = torch.tensor([0.99**2 + 0.4**2, 0.0, 0.5**2 + 0.1**2, 0.2**2 + 0.6**2])  # file 1 (hidden) at (0, 0.4)
     torch.testing.assert_close(term[0, 1:], -d0 / (2 * tau**2))
     torch.testing.assert_close(term[1, 1:], -d1 / (2 * tau_h**2))
+    # anisotropic for a hidden file: tau_h along x, tau_y along y; the visible file's term unchanged
+    tau_y = 1.0
+    m.config = m.config.replace(match_distance_scale_hidden_y=tau_y)
+    aniso = m._match_distance_term(files, box)[0, 0]
+    dx2 = torch.tensor([0.99**2, 0.0, 0.5**2, 0.2**2])
+    dy2 = torch.tensor([0.4**2, 0.0, 0.1**2, 0.6**2])
+    torch.testing.assert_close(aniso[1, 1:], -dx2 / (2 * tau_h**2) - dy2 / (2 * tau_y**2))
+    torch.testing.assert_close(aniso[0], term[0])
     # the proposal filter_step samples from
     m = SWBWorldModel(CFG.replace(match_distance_scale=tau, match_distance_mix=0.2))
     fixed = torch.randn(CFG.num_slots + 1, generator=torch.Generator().manual_seed(3))
@@ -744,7 +812,8 @@ def test_match_distance_term_closed_form_and_the_proposal_it_shapes(monkeypatch)
     torch.testing.assert_close(q[..., 1:, :], fixed.log_softmax(-1).expand_as(q[..., 1:, :]))  # inactive: not
     # without match_exclusive the draw is kept: log q(m) is the shaped proposal's at the draw
     assert torch.isfinite(out.log_q_match_files).all()
-    for bad in (dict(match_distance_scale=-1.0), dict(match_distance_scale_hidden=-0.1), dict(match_distance_mix=1.0)):
+    for bad in (dict(match_distance_scale=-1.0), dict(match_distance_scale_hidden=-0.1), dict(match_distance_mix=1.0),
+                dict(match_distance_scale_hidden_y=-0.5)):
         with pytest.raises(ValueError, match=next(iter(bad))):
             CFG.replace(**bad)
 

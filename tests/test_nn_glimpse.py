@@ -134,6 +134,23 @@ def test_glimpse_encoder_gradients_reach_image_box_and_parameters():
     torch.testing.assert_close(enc(g)[1, 2, 3], enc(g[1, 2, 3][None])[0], atol=1e-5, rtol=1e-5)
 
 
+def test_crop_and_encode_rows_encodes_only_the_chosen_glimpses():
+    torch.manual_seed(0)
+    enc = GlimpseEncoder(out_dim=16, channels=(8, 8))
+    x = torch.rand(2, 3, 32, 32)
+    box = torch.tensor([0.0, 0.0, 0.25, 0.25]) + 0.1 * torch.randn(2, 3, 4, 4)
+    rows = torch.rand(2, 3, 4) < 0.5
+    seen = []
+    enc.net.register_forward_hook(lambda mod, inp, out: seen.append(inp[0].shape[0]))
+    full = enc.crop_and_encode(x, box)
+    part = enc.crop_and_encode(x, box, rows)
+    assert seen == [24, int(rows.sum())]  # the skipped glimpses never reach the network
+    torch.testing.assert_close(part[rows], full[rows], atol=1e-5, rtol=1e-5)
+    assert (part[~rows] == 0).all()
+    with pytest.raises(ValueError, match=r"rows must be a bool tensor of shape \[\*B, \*S\] = \(2, 3, 4\)"):
+        enc.crop_and_encode(x, box, rows.float())
+
+
 def test_bad_shapes_are_refused_with_names():
     x = torch.rand(2, 3, 32, 32)
     with pytest.raises(ValueError, match=r"where .*\(3, 4, 4\)"):

@@ -51,6 +51,7 @@ class SWBConfig:
     wrap_x: bool = False  #: positions wrap in x (period 2, [-1, 1)): a world whose objects leave at the right border and re-enter at the left, as Branching Sprites (not in the paper)
     velocity_smoothing: float = 0.0  #: β in (0, 1): each file keeps a bias-corrected running mean of its velocity over consecutive visible steps (steps > 0.5 per axis skipped as jumps), and with imagination_velocity_std > 0 a hidden file moves on at that mean instead of its last velocity (not in the paper)
     reentry_velocity_std: float = 0.0  #: > 0: a file hidden at t-1 and visible at t has velocity std max(s, c) in p(z | z^vis = 1): it may re-emerge away from its imagined place (not in the paper)
+    reentry_velocity_std_y: float = 0.0  #: > 0: c along y only (reentry_velocity_std then along x), for a world whose hidden objects drift in y more than in x; 0 = the same c on both axes (not in the paper)
     imagination_keeps_appearance: bool = False  #: True: a file hidden at t-1 and imagined at t keeps its depth, scale and `what` (the prior mean without its residual, no noise); its re-emergence is still scored under the learned prior (not in the paper)
     posterior_init_std: float = 0.1  #: std of the posterior at initialisation (its means start at residual 0)
     # --- background (appendix "Background") -----------------------------------------------------
@@ -78,6 +79,7 @@ class SWBConfig:
     match_distance_scale: float = 0.0  #: τ > 0: the match proposal q(m) of a file visible at t-1 gets −d² / (2τ²) on each real slot's logit, d the distance from the file's predicted position (position + velocity) to the slot's centre; the weight keeps p(m) / q(m), so the SMC stays exact (not in the paper)
     match_distance_mix: float = 0.0  #: ε in [0, 1): with a distance term, q(m) = (1 − ε) q_distance(m) + ε q_learned(m), a defensive mixture that keeps proposing far slots (an object that jumps, e.g. wraps at a border; not in the paper)
     match_distance_scale_hidden: float = 0.0  #: τ_h > 0: the same term for a file hidden at t-1, from its imagined position (wider: imagination drifts; not in the paper)
+    match_distance_scale_hidden_y: float = 0.0  #: > 0: τ_h along y only (τ_h then along x): an anisotropic term for a hidden file, whose imagined x is sure (constant speed) and y not (branches); 0 = τ_h on both axes (not in the paper)
     match_what_scale: float = 0.0  #: σ_w > 0: the match logits of a file hidden at t-1 also get −mean_d (w_slot − w_file)² / (2σ_w²), its remembered `what` against each slot's (re-identification by appearance; not in the paper)
     match_exclusive: bool = False  #: a slot drawn by several files goes to the one of highest q; the others get the null slot (not in the paper)
     match_carried_first: bool = False  #: with match_exclusive: a slot drawn by several files goes first to a file visible at t-1, then to a hidden one, then to an inactive one (a carried id before a birth), ties by q (not in the paper)
@@ -105,8 +107,10 @@ class SWBConfig:
             raise ValueError(f"sigma must be > 0, got {self.sigma}")
         if not 0.0 <= self.match_distance_mix < 1.0:
             raise ValueError(f"match_distance_mix must be in [0, 1), got {self.match_distance_mix!r}")
-        for name in ("match_what_scale", "match_distance_scale", "match_distance_scale_hidden", "imagination_velocity_std",
-                     "prior_velocity_max", "reentry_velocity_std", "prior_velocity_max_std", "slot_nms_radius"):
+        for name in ("match_what_scale", "match_distance_scale", "match_distance_scale_hidden", "match_distance_scale_hidden_y",
+                     "imagination_velocity_std",
+                     "prior_velocity_max", "reentry_velocity_std", "reentry_velocity_std_y", "prior_velocity_max_std",
+                     "slot_nms_radius"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)!r}")
         if self.hidden_lineage not in ("joint", "own"):

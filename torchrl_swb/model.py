@@ -114,7 +114,8 @@ def as_image(pixels, image_size: int) -> torch.Tensor:
     if pixels.dtype == torch.uint8:
         if pixels.dim() < 3 or tuple(pixels.shape[-3:]) != (S, S, 3):
             raise ValueError(f"uint8 pixels must be [*B, {S}, {S}, 3], got shape {tuple(pixels.shape)}")
-        return pixels.movedim(-1, -3).float().div_(255.0)
+        # contiguous [*B, 3, S, S]: the channels-last view would make every later image op copy
+        return pixels.movedim(-1, -3).to(torch.float32, memory_format=torch.contiguous_format).div_(255.0)
     if pixels.is_floating_point():
         if pixels.dim() < 3 or tuple(pixels.shape[-3:]) != (3, S, S):
             raise ValueError(f"float pixels must be [*B, 3, {S}, {S}] in [0, 1], got shape {tuple(pixels.shape)}")
@@ -124,7 +125,7 @@ def as_image(pixels, image_size: int) -> torch.Tensor:
             raise ValueError(
                 f"float pixels must lie in [0, 1], got [{pixels.min().item():.3g}, {pixels.max().item():.3g}]"
             )
-        return pixels.float()
+        return pixels.float().contiguous()
     raise TypeError(f"pixels must be uint8 [*B, H, W, 3] or float [*B, 3, H, W], got dtype {pixels.dtype}")
 
 
@@ -481,13 +482,15 @@ class SWBWorldModel(nn.Module):
 
     def _prior_visible(self, prior: FileStats, files: TensorDict) -> FileStats | None:
         """p(z^obj | z^vis = 1) when ``reentry_velocity_std`` > 0: the prior with the velocity std of
-        files hidden at t-1 raised to at least that value (``None``: the prior itself)."""
+        files hidden at t-1 raised to at least that value (per axis: ``reentry_velocity_std_y`` > 0
+        is the y-axis floor; ``None``: the prior itself)."""
         c = self.config
         if c.reentry_velocity_std <= 0:
             return None
         hidden = _hidden(files).unsqueeze(-1)  # [*B, K, N, 1]
         s_parts = list(prior.scale.split((3, 2, prior.scale.shape[-1] - 5), -1))
-        s_parts[1] = torch.where(hidden, s_parts[1].clamp(min=c.reentry_velocity_std), s_parts[1])
+        floor = s_parts[1].new_tensor([c.reentry_velocity_std, c.reentry_velocity_std_y or c.reentry_velocity_std])
+        s_parts[1] = torch.where(hidden, torch.maximum(s_parts[1], floor), s_parts[1])
         return prior._replace(scale=torch.cat(s_parts, -1))
 
     # --------------------------------------------------------------------------- filtering
@@ -548,7 +551,10 @@ class SWBWorldModel(nn.Module):
         prev_box = torch.cat((files[keys.POSITION], files[keys.SCALE]), -1)
         box = self.proposal(fvec, slots.box, m, file_box=prev_box)  # [*B, K, N, 4]
         if self.glimpse_encoder is not None:
-            obs = self.glimpse_encoder.crop_and_encode(x, box)  # [*B, K, N, Dg]
+            # without gradients a null-matched file's posterior is unused (it is invisible, and its
+            # z^vis has no learning signal to compute): its glimpse is not encoded
+            rows = (m > 0) if c.null_slot_invisible and not torch.is_grad_enabled() else None
+            obs = self.glimpse_encoder.crop_and_encode(x, box, rows)  # [*B, K, N, Dg]
         else:
             obs = gather_slots(slots.u, m)  # [*B, K, N, Du]
         # 5. background
@@ -617,7 +623,8 @@ class SWBWorldModel(nn.Module):
         slot's centre, measured from where the file is predicted to be (position + velocity, the
         smoothed one with ``velocity_smoothing``, so a file that just re-emerged is not thrown off
         by its jump; the shortest way round with ``wrap_x``). τ = ``match_distance_scale`` for a
-        file visible at t − 1, ``match_distance_scale_hidden`` for a hidden one (0: no term); the
+        file visible at t − 1, ``match_distance_scale_hidden`` for a hidden one (0: no term), with
+        ``match_distance_scale_hidden_y`` > 0 its y-axis τ instead (−dx²/(2τ_h²) − dy²/(2τ_y²)); the
         null slot and inactive files get 0. No gradient: it shapes the proposal only, and the
         weight's p(m) / q(m) accounts for it."""
         c = self.config
@@ -626,13 +633,14 @@ class SWBWorldModel(nn.Module):
         d = centre[..., None, None, :, :] - pred.unsqueeze(-2)  # [*B, K, N, M, 2]
         if c.wrap_x:
             d = torch.cat((wrap_coordinate(d[..., :1]), d[..., 1:]), -1)
-        d2 = (d**2).sum(-1)  # [*B, K, N, M]
         active = files[keys.ID] > 0
-        zero = torch.zeros_like(d2)
+        zero = d.new_zeros(d.shape[:-1])  # [*B, K, N, M]
         out = zero
-        for tau, which in ((c.match_distance_scale, files[keys.VISIBLE]), (c.match_distance_scale_hidden, ~files[keys.VISIBLE])):
+        for tau, tau_y, which in ((c.match_distance_scale, 0.0, files[keys.VISIBLE]),
+                                  (c.match_distance_scale_hidden, c.match_distance_scale_hidden_y, ~files[keys.VISIBLE])):
             if tau > 0:
-                out = out + torch.where((which & active).unsqueeze(-1), -d2 / (2 * tau**2), zero)
+                scaled = d / d.new_tensor([tau, tau_y if tau_y > 0 else tau])  # per axis
+                out = out + torch.where((which & active).unsqueeze(-1), -0.5 * (scaled**2).sum(-1), zero)
         return F.pad(out, (1, 0))
 
     def _match_what_term(self, files: TensorDict, slot_what: torch.Tensor) -> torch.Tensor:

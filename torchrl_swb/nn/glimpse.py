@@ -14,6 +14,8 @@ is a box.
 """
 from __future__ import annotations
 
+import math
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -374,6 +376,19 @@ class GlimpseEncoder(nn.Module):
         dims = check_shape("glimpse", glimpse, (C, g, g), f"[*S, {C}, {g}, {g}]")
         return self.net(glimpse.reshape(-1, C, g, g)).view(*dims, self.out_dim)
 
-    def crop_and_encode(self, x: torch.Tensor, where: torch.Tensor) -> torch.Tensor:
-        """Crop ``x [*B, C, H, W]`` at ``where [*B, *S, >=4]`` and encode: ``[*B, *S, out_dim]``."""
-        return self(crop(x, where, self.glimpse_size))
+    def crop_and_encode(self, x: torch.Tensor, where: torch.Tensor, rows: torch.Tensor | None = None) -> torch.Tensor:
+        """Crop ``x [*B, C, H, W]`` at ``where [*B, *S, >=4]`` and encode: ``[*B, *S, out_dim]``.
+
+        ``rows`` (bool ``[*B, *S]``, optional) encodes only the glimpses where it is true; the
+        others come back as zeros (their encoder work is skipped, not masked afterwards).
+        """
+        glimpses = crop(x, where, self.glimpse_size)  # [*B, *S, C, g, g]
+        if rows is None:
+            return self(glimpses)
+        dims = tuple(where.shape[:-1])
+        if rows.dtype != torch.bool or tuple(rows.shape) != dims:
+            raise ValueError(f"rows must be a bool tensor of shape [*B, *S] = {dims}, got {rows.dtype} {tuple(rows.shape)}")
+        idx = rows.reshape(-1).nonzero().squeeze(-1)  # [R]
+        encoded = self(glimpses.reshape(-1, *glimpses.shape[-3:])[idx])  # [R, out_dim]
+        return encoded.new_zeros(math.prod(dims), self.out_dim).index_copy_(0, idx, encoded).view(
+            *dims, self.out_dim)

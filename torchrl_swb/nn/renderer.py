@@ -204,7 +204,7 @@ def composite_glimpses(
         alpha = alpha * presence.reshape(-1)[idx][entry]
     if mode == "sum":
         terms = torch.cat((alpha * rgb, alpha[None]), dim=0)  # [C + 1, E]
-        acc = terms.new_zeros(C1, n_img * H * W).index_add(1, pixel, terms)
+        acc = terms.new_zeros(C1, n_img * H * W).index_add_(1, pixel, terms)
         acc = acc.view(C1, *P, H, W).movedim(0, -3)  # [*P, C + 1, H, W]
         fg = acc[..., : C1 - 1, :, :]
         if background is None:
@@ -215,18 +215,21 @@ def composite_glimpses(
     # this): every scaled imp is in [0, 1], the top file's is 1, so nothing overflows or vanishes
     log_imp = alpha.clamp_min(_TINY).log() - depth / depth_temperature  # [E]
     top = log_imp.new_full((n_img * H * W,), float("-inf"))
-    top = top.scatter_reduce(0, pixel, log_imp.detach(), "amax")  # [P'·H·W]
+    top.scatter_reduce_(0, pixel, log_imp.detach(), "amax")  # [P'·H·W]
     imp = torch.exp(log_imp - top[pixel])  # [E]
-    imp_alpha = imp * alpha
-    terms = torch.cat((imp_alpha * rgb, imp_alpha[None], imp[None]), dim=0)  # [C + 2, E]
-    acc = terms.new_zeros(C1 + 1, n_img * H * W).index_add(1, pixel, terms)  # [C + 2, P'·H·W]
-    acc = acc.view(C1 + 1, *P, H, W).movedim(0, -3)  # [*P, C + 2, H, W] (a strided view)
-    den = acc[..., -1:, :, :].clamp_min(1.0)  # >= 1 wherever a visible file reaches; 0 (-> 1) elsewhere
-    fg = acc[..., : C1 - 1, :, :]  # sum_n imp_n alpha_n rgb_n
+    den = imp.new_zeros(n_img * H * W).index_add_(0, pixel, imp)  # [P'·H·W] sum_n imp_n
+    # each entry's share of its pixel, imp_n alpha_n / max(1, sum imp): normalised per entry (E of
+    # them), not per pixel of every image, so no full-image division is needed
+    share = imp * alpha / den[pixel].clamp_min(1.0)  # [E]
+    C, HW = C1 - 1, H * W
+    image = owner[entry]  # [E]
+    at = (image * (C * HW) + (pixel - image * HW))[None] + torch.arange(C, device=pixel.device)[:, None] * HW  # [C, E]
+    fg = share.new_zeros(n_img * C * HW).index_add_(0, at.reshape(-1), (share * rgb).reshape(-1))
+    fg = fg.view(*P, C, H, W)  # sum_n share_n rgb_n, contiguous
     if background is None:
-        return fg / den
-    # fg / den + (1 - fg_alpha / den) * background, in two full-image passes
-    return torch.addcmul(fg, den - acc[..., C1 - 1 : C1, :, :], background) / den
+        return fg
+    cover = share.new_zeros(n_img * HW).index_add_(0, pixel, share).view(*P, 1, H, W)  # fg alpha / den
+    return torch.addcmul(fg, 1.0 - cover, background)
 
 
 def gaussian_log_likelihood(x: torch.Tensor, mean: torch.Tensor, sigma: float) -> torch.Tensor:
@@ -244,7 +247,9 @@ def gaussian_log_likelihood(x: torch.Tensor, mean: torch.Tensor, sigma: float) -
     tensor(-0.9189)
     """
     n = math.prod(mean.shape[-3:])
-    sq = (x - mean).square().sum(dim=(-3, -2, -1))
+    # the norm reduces mean - x in one pass, whatever its strides (no squared copy: 4x faster here
+    # than square().sum())
+    sq = torch.linalg.vector_norm(mean - x, dim=(-3, -2, -1)).square()
     return sq * (-0.5 / sigma**2) - n * (math.log(sigma) + 0.5 * math.log(2 * math.pi))
 
 
@@ -330,7 +335,7 @@ class Renderer(nn.Module):
             # decode only the visible files; scatter them back into a [*P, N] stack of glimpses
             idx = visible.reshape(-1).nonzero().squeeze(-1)  # [V]
             decoded = self.decoder(what.reshape(-1, self.what_dim)[idx])  # [V, 4, g, g]
-            glimpses = decoded.new_zeros(math.prod(dims), *decoded.shape[1:]).index_copy(0, idx, decoded)
+            glimpses = decoded.new_zeros(math.prod(dims), *decoded.shape[1:]).index_copy_(0, idx, decoded)
             glimpses = glimpses.view(*dims, *decoded.shape[1:])  # [*P, N, 4, g, g]; invisible rows 0
         else:
             glimpses = self.decoder(what)  # [*P, N, 4, g, g]
