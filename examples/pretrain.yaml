@@ -60,7 +60,7 @@ probe:                           # model.kind=aesmc only: the supervised positio
   lr: 0.001
   batch_size: 256
 eval:
-  episodes: 20                   # held-out tracking figures at the end (K = 10)
+  episodes: 50                   # held-out tracking figures at the end (K = 10): the 50 episodes of benchmarks/tracking_quick.py
   steps: 50
   every_minutes: 5               # ... and during training on progress_episodes (time-to-quality curve)
   progress_episodes: 10
