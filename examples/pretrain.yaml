@@ -28,7 +28,8 @@ test_overrides:                  # set on the trained model after training (infe
   match_distance_scale_hidden_y: 1.0 #     and 1.0 along y (unsure: unseen branches)
   match_carried_first: true      # a contested slot goes to a carried file before a birth
   imagination_keeps_appearance: true # an imagined file keeps its depth, scale and what
-  imagination_velocity_std: 0.05 # ... and moves on at its smoothed velocity, std 0.05 per step
+  imagination_velocity_std: 0.02 # ... and moves on at its smoothed velocity, std 0.02 per step along x
+  imagination_velocity_std_y: 0.15 #   and 0.15 along y (it may have taken a branch)
   velocity_smoothing: 0.8
   wrap_x: true                   # x on a circle, as the world
   reentry_velocity_std: 0.3      # a re-emerging file's velocity scored under std >= 0.3

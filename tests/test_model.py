@@ -549,6 +549,14 @@ def test_imagination_velocity_keeps_a_hidden_files_velocity_with_a_fixed_std():
     torch.testing.assert_close(b.loc[..., 5:], a.loc[..., 5:])
     with pytest.raises(ValueError, match="imagination_velocity_std"):
         CFG.replace(imagination_velocity_std=-0.1)
+    # per axis: imagination_velocity_std_y is the y std of a hidden file; the rest unchanged
+    imag.config = imag.config.replace(imagination_velocity_std_y=0.1)
+    c = imag._residual(stats, files, prior=True, box=None)
+    assert (c.scale[:, :, 1, 3] == 0.02).all() and (c.scale[:, :, 1, 4] == 0.1).all()
+    torch.testing.assert_close(c.loc, b.loc)
+    torch.testing.assert_close(c.scale[:, :, [0, 2]], b.scale[:, :, [0, 2]])
+    with pytest.raises(ValueError, match="imagination_velocity_std_y"):
+        CFG.replace(imagination_velocity_std_y=-0.1)
 
 
 def test_velocity_smoothing_is_the_bias_corrected_running_mean_of_visible_steps():

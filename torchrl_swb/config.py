@@ -46,6 +46,7 @@ class SWBConfig:
     prior_velocity_init_std: float = 0.1  #: ... except velocity: a broad one makes imagined files fly away
     prior_velocity_max: float = 0.0  #: > 0: the prior's velocity mean is squashed into (-c, c) per axis, c tanh(v / c) (not in the paper)
     imagination_velocity_std: float = 0.0  #: > 0: a file hidden at t-1 keeps its velocity plus N(0, s^2) per step, not the learned prior's (not in the paper)
+    imagination_velocity_std_y: float = 0.0  #: > 0: with imagination_velocity_std, the std along y (s then along x): a world whose hidden objects keep their x speed and branch in y; 0 = s on both axes (not in the paper)
     prior_velocity_max_std: float = 0.0  #: > 0: the prior's velocity std is softly capped here, s c / (s + c) (not in the paper)
     dynamics_sees_visibility: bool = True  #: False: the file interaction, prior / posterior heads and RNN get z^vis = 1 for every active file, so a hidden file is imagined by the dynamics learned on visible steps (matching still sees z^vis; not in the paper)
     wrap_x: bool = False  #: positions wrap in x (period 2, [-1, 1)): a world whose objects leave at the right border and re-enter at the left, as Branching Sprites (not in the paper)
@@ -108,7 +109,7 @@ class SWBConfig:
         if not 0.0 <= self.match_distance_mix < 1.0:
             raise ValueError(f"match_distance_mix must be in [0, 1), got {self.match_distance_mix!r}")
         for name in ("match_what_scale", "match_distance_scale", "match_distance_scale_hidden", "match_distance_scale_hidden_y",
-                     "imagination_velocity_std",
+                     "imagination_velocity_std", "imagination_velocity_std_y",
                      "prior_velocity_max", "reentry_velocity_std", "reentry_velocity_std_y", "prior_velocity_max_std",
                      "slot_nms_radius"):
             if not getattr(self, name) >= 0:

@@ -413,7 +413,8 @@ class SWBWorldModel(nn.Module):
         if prior and c.imagination_velocity_std > 0:  # hidden at t-1: constant velocity, fixed std (below)
             hidden = _hidden(files).unsqueeze(-1)  # [*B, K, N, 1]
             s_parts = list(scale.split((3, 2, scale.shape[-1] - 5), -1))
-            s_parts[1] = torch.where(hidden, torch.full_like(s_parts[1], c.imagination_velocity_std), s_parts[1])
+            fixed = s_parts[1].new_tensor([c.imagination_velocity_std, c.imagination_velocity_std_y or c.imagination_velocity_std])
+            s_parts[1] = torch.where(hidden, fixed.expand_as(s_parts[1]), s_parts[1])
             scale = torch.cat(s_parts, -1)
         if prior:
             parts[0] = parts[0] + files[keys.DEPTH]
