@@ -222,7 +222,8 @@ def main(cfg: DictConfig) -> None:
     wm_lr = cfg.optim.world_model_lr if cfg.optim.world_model_lr is not None else cfg.optim.lr
     optimizer = torch.optim.Adam([{"params": agent_params}, {"params": world_model_params, "lr": wm_lr}],
                                  lr=cfg.optim.lr, eps=cfg.optim.eps)
-    record = RunRecord(cfg.logger.out, backend=cfg.logger.backend, exp_name=cfg.logger.exp_name)
+    record = RunRecord(cfg.logger.out, backend=cfg.logger.backend, exp_name=cfg.logger.exp_name,
+                       resume=bool(cfg.resume))
     settings = OmegaConf.to_container(cfg, resolve=True)
     print(f"dvrl: AESMC world model {parameter_count(model):,} parameters ({cfg.model.checkpoint or cfg.model.preset}), "
           f"K = {cfg.model.num_particles}, elbo_coeff = {cfg.loss.elbo_coeff}")

@@ -66,7 +66,8 @@ def main(cfg: DictConfig) -> None:
     optimizer = torch.optim.Adam(loss_module.parameters(), lr=cfg.optim.lr, eps=cfg.optim.eps)
     buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(cfg.collector.frames_per_batch),
                                     sampler=SamplerWithoutReplacement(), batch_size=cfg.loss.mini_batch_size)
-    record = RunRecord(cfg.logger.out, backend=cfg.logger.backend, exp_name=cfg.logger.exp_name)
+    record = RunRecord(cfg.logger.out, backend=cfg.logger.backend, exp_name=cfg.logger.exp_name,
+                       resume=bool(cfg.resume))
     settings = OmegaConf.to_container(cfg, resolve=True)
 
     def checkpoint(frames):

@@ -18,7 +18,8 @@ writes OUT/refit.json; ``refit.checkpoint`` does that to a trained model without
 
 Writes OUT/model.pt (the world model, `SWBWorldModel.load`), OUT/train_state.pt (resumable),
 OUT/history.json (the training curve), OUT/eval.json (held-out tracking figures) and the
-logger's files under OUT/logs.
+logger's files under OUT/logs (a fresh run into a used OUT renames the old OUT/logs/pretrain to
+pretrain.old1, .old2, ...; ``resume=true`` appends to it).
 """
 import json
 import time
@@ -33,14 +34,18 @@ from torchrl_swb.data import load_dataset, record_dataset
 from torchrl_swb.evaluate import heldout_episodes, tracking_figures
 from torchrl_swb.model import SWBWorldModel
 from torchrl_swb.refit import refit_prior
-from torchrl_swb.train import TrainConfig, train
+from torchrl_swb.train import TrainConfig, set_aside_logs, train
 
 
-def make_logger(kind: str, out: Path):
+def make_logger(kind: str, out: Path, resume: bool = False):
     if kind == "none":
         return None
     from torchrl.record.loggers import get_logger
 
+    if not resume:  # a fresh run into a used OUT: keep the old logs beside, do not append to them
+        old = set_aside_logs(out / "logs", "pretrain")
+        if old is not None:
+            print(f"the previous logs of {out} are kept in {old}")
     return get_logger(kind, logger_name=str(out / "logs"), experiment_name="pretrain")
 
 
@@ -141,7 +146,7 @@ def main(cfg: DictConfig) -> None:
     if kind == "aesmc" and tcfg.space_iterations:
         print(f"model.kind=aesmc: no SPACE curriculum (train.space_iterations {tcfg.space_iterations} -> 0)")
         tcfg = TrainConfig(**{**OmegaConf.to_container(cfg.train), "space_iterations": 0})
-    logger = make_logger(cfg.logger, out)
+    logger = make_logger(cfg.logger, out, resume=bool(cfg.resume))
     t0 = time.time()
     test_overrides = OmegaConf.to_container(cfg.get("test_overrides") or {})
     on_log = heldout_progress(model, cfg, out, logger, tcfg.space_iterations, test_overrides) if kind == "swb" else None

@@ -305,11 +305,15 @@ class RunRecord:
     [{frames, mean}], losses: [{frames, loss_*...}]}``, written atomically at :meth:`finish`.
     """
 
-    def __init__(self, out, *, backend: str, exp_name: str):
+    def __init__(self, out, *, backend: str, exp_name: str, resume: bool = False):
         from torchrl.record.loggers import get_logger
+
+        from torchrl_swb.train import set_aside_logs
 
         self.out = Path(out)
         self.out.mkdir(parents=True, exist_ok=True)
+        if not resume and backend not in ("", "none", None):  # a fresh run: the old logs kept beside, not appended to
+            set_aside_logs(self.out / "logs", exp_name)
         self.logger = None if backend in ("", "none", None) else get_logger(
             backend, logger_name=str(self.out / "logs"), experiment_name=exp_name)
         self.eval_rewards, self.train_reward_curve, self.losses = [], [], []

@@ -192,3 +192,18 @@ def test_space_kl_warmup_ramps_the_cells_kl_weight_after_the_background_warmup(d
     train(model, dataset, small(iterations=5, space_iterations=5, space_background_iterations=1,
                                 space_kl_warmup_iterations=3), progress=False)
     assert calls == [(False, 1.0), (True, 1 / 3), (True, 2 / 3), (True, 1.0), (True, 1.0)]
+
+
+def test_set_aside_logs_keeps_every_previous_run_and_leaves_a_fresh_folder(tmp_path):
+    from torchrl_swb.train import set_aside_logs
+
+    assert set_aside_logs(tmp_path, "pretrain") is None  # nothing there yet
+    for run in (1, 2):
+        scalars = tmp_path / "pretrain" / "scalars"
+        scalars.mkdir(parents=True)
+        (scalars / "elbo.csv").write_text(f"run {run}\n")
+        moved = set_aside_logs(tmp_path, "pretrain")
+        assert moved == tmp_path / f"pretrain.old{run}"
+        assert not (tmp_path / "pretrain").exists()
+    assert (tmp_path / "pretrain.old1" / "scalars" / "elbo.csv").read_text() == "run 1\n"
+    assert (tmp_path / "pretrain.old2" / "scalars" / "elbo.csv").read_text() == "run 2\n"

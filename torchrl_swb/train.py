@@ -149,6 +149,27 @@ class SequenceSampler:
         return self._medians
 
 
+def set_aside_logs(log_dir, exp_name: str) -> Path | None:
+    """Rename a previous run's logger folder ``log_dir/exp_name`` to ``exp_name.old<i>`` (the first
+    free i) so that a new run does not append to its CSV files; returns the new path, or ``None``
+    when there was nothing to set aside. Call it for a fresh run, not for a resumed one.
+
+    >>> import tempfile
+    >>> d = Path(tempfile.mkdtemp())
+    >>> (d / "pretrain" / "scalars").mkdir(parents=True)
+    >>> set_aside_logs(d, "pretrain").name, set_aside_logs(d, "pretrain")
+    ('pretrain.old1', None)
+    """
+    folder = Path(log_dir) / exp_name
+    if not folder.exists():
+        return None
+    i = 1
+    while (target := folder.with_name(f"{exp_name}.old{i}")).exists():
+        i += 1
+    folder.rename(target)
+    return target
+
+
 def save_training_state(path, model, optimizer, iteration: int, sampler_gen, history: list, cfg: TrainConfig) -> None:
     """Atomically write everything :func:`train` needs to resume."""
     path = Path(path)
