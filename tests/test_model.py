@@ -159,6 +159,34 @@ def test_no_grad_filtering_skips_null_matched_glimpses_without_changing_the_beli
     assert torch.equal(part["files", keys.VISIBLE], full["files", keys.VISIBLE])
 
 
+def test_skipping_null_matched_glimpses_leaves_the_elbo_gradient_unchanged(monkeypatch):
+    """In training (flip signal, gradients on) the skipped glimpses change neither the ELBO nor
+    any parameter's gradient: a null-matched file's posterior and z^vis logit reach nothing."""
+    from torchrl_swb.nn.glimpse import GlimpseEncoder
+
+    torch.manual_seed(0)
+    model = SWBWorldModel(CFG.replace(null_slot_invisible=True, visibility_signal="flip")).train()
+    px = sprite_frames(4)
+    original = GlimpseEncoder.crop_and_encode
+    grads, counts = [], []
+    for skip in (False, True):
+        def patched(self, x, where, rows=None, _skip=skip):
+            counts.append(int(rows.sum()) if (_skip and rows is not None) else math.prod(where.shape[:-1]))
+            return original(self, x, where, rows if _skip else None)
+
+        monkeypatch.setattr(GlimpseEncoder, "crop_and_encode", patched)
+        model.zero_grad()
+        out = model.elbo(px, num_particles=3, generator=torch.Generator().manual_seed(4))
+        out.loss.backward()
+        grads.append((out.loss.detach(), {n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None}))
+    n = len(counts) // 2
+    assert sum(counts[n:]) < sum(counts[:n])  # glimpses were skipped
+    torch.testing.assert_close(grads[1][0], grads[0][0])
+    assert grads[0][1].keys() == grads[1][1].keys()
+    for name, g in grads[0][1].items():
+        torch.testing.assert_close(grads[1][1][name], g, atol=1e-5, rtol=1e-4, msg=name)
+
+
 def test_every_parameter_group_gets_gradient_from_the_elbo():
     torch.manual_seed(0)
     m = SWBWorldModel(CFG.replace(background=True))

@@ -552,9 +552,11 @@ class SWBWorldModel(nn.Module):
         prev_box = torch.cat((files[keys.POSITION], files[keys.SCALE]), -1)
         box = self.proposal(fvec, slots.box, m, file_box=prev_box)  # [*B, K, N, 4]
         if self.glimpse_encoder is not None:
-            # without gradients a null-matched file's posterior is unused (it is invisible, and its
-            # z^vis has no learning signal to compute): its glimpse is not encoded
-            rows = (m > 0) if c.null_slot_invisible and not torch.is_grad_enabled() else None
+            # with null_slot_invisible a null-matched file is invisible: its posterior never enters the
+            # weight, and its z^vis logit is a constant, so neither gradient nor learning signal
+            # reaches it (its flip counterfactual is multiplied by a zero gradient). Its glimpse is
+            # not encoded.
+            rows = (m > 0) if c.null_slot_invisible else None
             obs = self.glimpse_encoder.crop_and_encode(x, box, rows)  # [*B, K, N, Dg]
         else:
             obs = gather_slots(slots.u, m)  # [*B, K, N, Du]
