@@ -121,38 +121,38 @@ def test_determinism_by_seed(model):
     assert not torch.equal(belief["files", keys.POSITION], runs[0]["files", keys.POSITION])
 
 
+def _glimpse_rows(monkeypatch, skip: bool, counts: list) -> None:
+    """Patch GlimpseEncoder.crop_and_encode to honour ``rows`` only if ``skip``; count the glimpses encoded."""
+    from torchrl_swb.nn.glimpse import GlimpseEncoder
+
+    original = GlimpseEncoder.__dict__["crop_and_encode"]
+
+    def patched(self, x, where, rows=None):
+        rows = rows if skip else None
+        counts.append(math.prod(where.shape[:-1]) if rows is None else int(rows.sum()))
+        return original(self, x, where, rows)
+
+    monkeypatch.setattr(GlimpseEncoder, "crop_and_encode", patched)
+
+
 def test_no_grad_filtering_skips_null_matched_glimpses_without_changing_the_belief(monkeypatch):
     """Under no_grad a null-matched file is invisible and its posterior unused, so its glimpse is not
     encoded; the belief equals the one with every glimpse encoded (same draws, to float tolerance)."""
-    from torchrl_swb.nn.glimpse import GlimpseEncoder
-
     torch.manual_seed(0)
     model = SWBWorldModel(CFG.replace(null_slot_invisible=True)).eval()
     px = sprite_frames(4)
-    original = GlimpseEncoder.crop_and_encode
-    encoded = []
-
-    def run(skip: bool):
-        def patched(self, x, where, rows=None):
-            rows = rows if skip else None
-            encoded.append(int(rows.sum()) if rows is not None else rows_all(where))
-            return original(self, x, where, rows)
-
-        monkeypatch.setattr(GlimpseEncoder, "crop_and_encode", patched)
+    beliefs, counts = [], {}
+    for skip in (False, True):
+        _glimpse_rows(monkeypatch, skip, counts.setdefault(skip, []))
         g = torch.Generator().manual_seed(5)
         belief = model.init_belief([2], 3)
         with torch.no_grad():
             for t in range(4):
                 belief, _ = model.filter_step(belief, px[:, t], generator=g)
-        return belief
-
-    def rows_all(where):
-        return math.prod(where.shape[:-1])
-
-    full = run(False)
-    n_full, encoded[:] = sum(encoded), []
-    part = run(True)
-    assert sum(encoded) < n_full  # some files were matched to the null slot and skipped
+        beliefs.append(belief)
+        monkeypatch.undo()
+    full, part = beliefs
+    assert sum(counts[True]) < sum(counts[False])  # some files were matched to the null slot and skipped
     torch.testing.assert_close(part["files", keys.POSITION], full["files", keys.POSITION], atol=1e-5, rtol=1e-5)
     torch.testing.assert_close(part[keys.LOG_WEIGHTS], full[keys.LOG_WEIGHTS], atol=1e-4, rtol=1e-4)
     assert torch.equal(part["files", keys.ID], full["files", keys.ID])
@@ -162,25 +162,18 @@ def test_no_grad_filtering_skips_null_matched_glimpses_without_changing_the_beli
 def test_skipping_null_matched_glimpses_leaves_the_elbo_gradient_unchanged(monkeypatch):
     """In training (flip signal, gradients on) the skipped glimpses change neither the ELBO nor
     any parameter's gradient: a null-matched file's posterior and z^vis logit reach nothing."""
-    from torchrl_swb.nn.glimpse import GlimpseEncoder
-
     torch.manual_seed(0)
     model = SWBWorldModel(CFG.replace(null_slot_invisible=True, visibility_signal="flip")).train()
     px = sprite_frames(4)
-    original = GlimpseEncoder.crop_and_encode
-    grads, counts = [], []
+    grads, counts = [], {}
     for skip in (False, True):
-        def patched(self, x, where, rows=None, _skip=skip):
-            counts.append(int(rows.sum()) if (_skip and rows is not None) else math.prod(where.shape[:-1]))
-            return original(self, x, where, rows if _skip else None)
-
-        monkeypatch.setattr(GlimpseEncoder, "crop_and_encode", patched)
+        _glimpse_rows(monkeypatch, skip, counts.setdefault(skip, []))
         model.zero_grad()
         out = model.elbo(px, num_particles=3, generator=torch.Generator().manual_seed(4))
         out.loss.backward()
         grads.append((out.loss.detach(), {n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None}))
-    n = len(counts) // 2
-    assert sum(counts[n:]) < sum(counts[:n])  # glimpses were skipped
+        monkeypatch.undo()
+    assert sum(counts[True]) < sum(counts[False])  # glimpses were skipped
     torch.testing.assert_close(grads[1][0], grads[0][0])
     assert grads[0][1].keys() == grads[1][1].keys()
     for name, g in grads[0][1].items():

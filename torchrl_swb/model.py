@@ -175,6 +175,11 @@ def _hidden(files: TensorDict) -> torch.Tensor:
     return ~files[keys.VISIBLE] & (files[keys.ID] > 0)
 
 
+def _per_axis(like: torch.Tensor, x: float, y: float) -> torch.Tensor:
+    """``[x, y]`` as a tensor like ``like`` (for an (x, y) last dim); ``y <= 0`` means y = x."""
+    return like.new_tensor([x, y if y > 0 else x])
+
+
 def _logit(p: torch.Tensor, eps: float = 1e-3) -> torch.Tensor:
     p = p.clamp(eps, 1 - eps)
     return p.log() - (-p).log1p()
@@ -413,7 +418,7 @@ class SWBWorldModel(nn.Module):
         if prior and c.imagination_velocity_std > 0:  # hidden at t-1: constant velocity, fixed std (below)
             hidden = _hidden(files).unsqueeze(-1)  # [*B, K, N, 1]
             s_parts = list(scale.split((3, 2, scale.shape[-1] - 5), -1))
-            fixed = s_parts[1].new_tensor([c.imagination_velocity_std, c.imagination_velocity_std_y or c.imagination_velocity_std])
+            fixed = _per_axis(s_parts[1], c.imagination_velocity_std, c.imagination_velocity_std_y)
             s_parts[1] = torch.where(hidden, fixed.expand_as(s_parts[1]), s_parts[1])
             scale = torch.cat(s_parts, -1)
         if prior:
@@ -490,7 +495,7 @@ class SWBWorldModel(nn.Module):
             return None
         hidden = _hidden(files).unsqueeze(-1)  # [*B, K, N, 1]
         s_parts = list(prior.scale.split((3, 2, prior.scale.shape[-1] - 5), -1))
-        floor = s_parts[1].new_tensor([c.reentry_velocity_std, c.reentry_velocity_std_y or c.reentry_velocity_std])
+        floor = _per_axis(s_parts[1], c.reentry_velocity_std, c.reentry_velocity_std_y)
         s_parts[1] = torch.where(hidden, torch.maximum(s_parts[1], floor), s_parts[1])
         return prior._replace(scale=torch.cat(s_parts, -1))
 
@@ -642,7 +647,7 @@ class SWBWorldModel(nn.Module):
         for tau, tau_y, which in ((c.match_distance_scale, 0.0, files[keys.VISIBLE]),
                                   (c.match_distance_scale_hidden, c.match_distance_scale_hidden_y, ~files[keys.VISIBLE])):
             if tau > 0:
-                scaled = d / d.new_tensor([tau, tau_y if tau_y > 0 else tau])  # per axis
+                scaled = d / _per_axis(d, tau, tau_y)
                 out = out + torch.where((which & active).unsqueeze(-1), -0.5 * (scaled**2).sum(-1), zero)
         return F.pad(out, (1, 0))
 

@@ -13,7 +13,9 @@ import torch
 
 from torchrl_swb import SWBWorldModel
 from torchrl_swb.evaluate import filter_episodes, heldout_episodes
-from torchrl_swb.tracking import _Episode, lineage, reattachment_events
+from torchrl_swb.tracking import lineage, reattachment_events
+
+from _episodes import episodes
 
 torch.set_num_threads(1)
 m = SWBWorldModel.load(sys.argv[1])
@@ -25,10 +27,7 @@ eps = heldout_episodes("swb/BranchingSprites-NoSpawn2-v0", num_episodes=E, steps
 tr = filter_episodes(m, eps["pixels"], num_particles=K)
 kinds = collections.defaultdict(lambda: [0.0, 0])
 rows = []
-for e in range(E):
-    belief = {k: tr[k][e].numpy() for k in ("log_weights", "ids", "visible", "position", "ancestors")}
-    gt = {k: eps[k][e].numpy() for k in ("gt_position", "gt_visible", "gt_present")}
-    ep = _Episode(belief, gt, 0.3)
+for _, _, _, ep in episodes(tr, eps):
     for j, t1, t2 in reattachment_events(ep.gt_visible):
         back = t2 - 3
         before = ep.matched_id[t1, lineage(ep.ancestors, t1, t2), j]

@@ -7,7 +7,8 @@ after; then the heaviest particle of a few failed events.
 import sys, torch, numpy as np, collections
 from torchrl_swb import SWBWorldModel
 from torchrl_swb.evaluate import heldout_episodes, filter_episodes
-from torchrl_swb.tracking import reattachment_events, lineage, _Episode
+from torchrl_swb.tracking import reattachment_events, lineage
+from _episodes import episodes
 torch.set_num_threads(1)
 import os; m = SWBWorldModel.load(os.environ.get("CKPT", "checkpoints/branching_sprites.pt"))
 if len(sys.argv) > 1: m.config = m.config.replace(**eval("dict(" + sys.argv[1] + ")"))
@@ -15,10 +16,7 @@ E = 30
 eps = heldout_episodes("swb/BranchingSprites-NoSpawn2-v0", num_episodes=E, steps=50, image_size=64)
 tr = filter_episodes(m, eps["pixels"], num_particles=10)
 acc = collections.defaultdict(lambda: collections.Counter())
-for e in range(E):
-    belief = {k: tr[k][e].numpy() for k in ("log_weights", "ids", "visible", "position", "ancestors")}
-    gt = {k: eps[k][e].numpy() for k in ("gt_position", "gt_visible", "gt_present")}
-    ep = _Episode(belief, gt, 0.3)
+for e, belief, gt, ep in episodes(tr, eps):
     for j, t1, t2 in reattachment_events(ep.gt_visible):
         tr_ = t2 - 3
         for dt in range(-1, 4):
@@ -35,10 +33,7 @@ for dt in sorted(acc):
     tot = sum(acc[dt].values()); print("t_r%+d" % dt, {k: round(v / tot, 3) for k, v in sorted(acc[dt].items())})
 np.set_printoptions(precision=2, suppress=True)
 shown = 0
-for e in range(E):
-    belief = {k: tr[k][e].numpy() for k in ("log_weights", "ids", "visible", "position", "ancestors")}
-    gt = {k: eps[k][e].numpy() for k in ("gt_position", "gt_visible", "gt_present")}
-    ep = _Episode(belief, gt, 0.3)
+for e, belief, gt, ep in episodes(tr, eps):
     for j, t1, t2 in reattachment_events(ep.gt_visible):
         t = t2 - 3; lin = lineage(ep.ancestors, t1, t)
         k = int(np.argmax(ep.weights[t])); b = ep.matched_id[t1, lin, j][k]; a = ep.matched_id[t, k, j]
