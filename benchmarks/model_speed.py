@@ -14,7 +14,12 @@ One run measures, with the same threads (DESIGN.md "Performance notes"):
 3. one training iteration at the default training batch (examples/pretrain.yaml: batch 4,
    seq_len 30, K = 4): ``elbo(...).loss.backward()``, gradient clipping and an Adam step; its
    forward + backward FLOPs, median time and fraction of peak;
-4. time(K = 30) / time(K = 10) of the filter step.
+4. time(K = 30) / time(K = 10) of the filter step;
+5. where the filter step's and the training iteration's time goes (:func:`op_accounting`): the
+   number of top-level ops, the share of profiled time in matmul-class ops, and the fraction of
+   peak each would reach if all other ops were free (``ceiling_matmul_only``) or cost only their
+   call (``ceiling_with_op_floor``, one 1-element op each): the bound any fusion of the
+   elementwise work could reach without faster convolutions.
 
 Inputs are real held-out Branching Sprites frames (``evaluate.heldout_episodes``); the timed
 filter step starts from the belief after ``burn_in`` filtered frames and reuses one seed, so
@@ -109,23 +114,25 @@ def filter_workload(model: SWBWorldModel, pixels: torch.Tensor, num_particles: i
     return step
 
 
-def filter_figures(model, pixels, *, num_particles: int, burn_in: int, repeats: int, warmup: int, peak: float) -> dict:
+def filter_figures(model, pixels, *, num_particles: int, burn_in: int, repeats: int, warmup: int, peak: float,
+                   tiny_op_s: float) -> dict:
     step = filter_workload(model, pixels, num_particles, burn_in)
     flops = count_flops(step)
     new_belief, _ = step()
     sec, times = median_seconds(step, repeats=repeats, warmup=warmup)
     B = pixels.shape[0]
     files = new_belief["files"]
+    ops = op_accounting(step, flops=flops, peak=peak, tiny_op_s=tiny_op_s)
     return {"num_envs": B, "num_particles": num_particles, "num_files": files.batch_size[-1], "burn_in": burn_in,
             "repeats": repeats, "warmup": warmup, "median_s": sec, "times_s": times, "ms_per_env": 1e3 * sec / B,
             "gflop": flops / 1e9, "gflop_per_env": flops / B / 1e9, "gflops_achieved": flops / sec / 1e9,
             "fraction_of_peak": flops / sec / 1e9 / peak,
             "active_files": int((files["id"] > 0).sum()), "visible_files": int(files["visible"].sum()),
-            "file_slots": int(files["id"].numel())}
+            "file_slots": int(files["id"].numel()), "ops": ops}
 
 
-def train_figures(model, pixels, *, num_particles: int, repeats: int, warmup: int, peak: float, lr: float = 3e-4,
-                  grad_clip: float = 10.0) -> dict:
+def train_figures(model, pixels, *, num_particles: int, repeats: int, warmup: int, peak: float, tiny_op_s: float,
+                  lr: float = 3e-4, grad_clip: float = 10.0) -> dict:
     """One training iteration as ``torchrl_swb.train`` runs it: ELBO, backward, clip, Adam."""
     model.train()
     opt = torch.optim.Adam(model.parameters(), lr=lr)
@@ -144,12 +151,61 @@ def train_figures(model, pixels, *, num_particles: int, repeats: int, warmup: in
     flops = count_flops(forward_backward)
     opt.zero_grad(set_to_none=True)
     sec, times = median_seconds(iteration, repeats=repeats, warmup=warmup)
+    ops = op_accounting(iteration, flops=flops, peak=peak, tiny_op_s=tiny_op_s, repeats=1)
     model.eval()
     B, T = pixels.shape[:2]
     return {"batch_size": B, "seq_len": T, "num_particles": num_particles, "repeats": repeats, "warmup": warmup,
             "median_s": sec, "times_s": times, "ms_per_env_step": 1e3 * sec / (B * T), "gflop": flops / 1e9,
             "gflops_achieved": flops / sec / 1e9, "fraction_of_peak": flops / sec / 1e9 / peak,
-            "lr": lr, "grad_clip": grad_clip}
+            "lr": lr, "grad_clip": grad_clip, "ops": ops}
+
+
+#: the ops FlopCounterMode counts FLOPs for, as the profiler names them (wrappers and the kernels
+#: they call: their self times partition the time spent in matmul-class work)
+MATMUL_CLASS = {"aten::mm", "aten::addmm", "aten::bmm", "aten::baddbmm", "aten::matmul", "aten::linear",
+                "aten::conv2d", "aten::convolution", "aten::_convolution", "aten::mkldnn_convolution",
+                "aten::convolution_backward", "aten::mkldnn_convolution_backward"}
+
+
+def tiny_op_seconds(repeats: int = 2000) -> float:
+    """Median wall time of one eager op on 1-element tensors: the per-op floor of dispatch and Python."""
+    a, b = torch.ones(1), torch.ones(1)
+    return median_seconds(lambda: torch.add(a, b), repeats=repeats, warmup=100)[0]
+
+
+def op_accounting(step, *, flops: int, peak: float, tiny_op_s: float, repeats: int = 3) -> dict:
+    """Where a step's time goes: matmul-class ops against everything else, and the ceiling that implies.
+
+    Profiles ``repeats`` warm calls of ``step()`` and reports per call: the number of top-level
+    aten ops (each pays the dispatcher and Python), the profiled self time of the matmul-class
+    ops (:data:`MATMUL_CLASS`, the only ops whose FLOPs are counted) and of all ops. From these:
+
+    * ``ceiling_matmul_only``: FLOPs / matmul-class time / peak, the fraction of peak if every
+      other op took no time at all;
+    * ``ceiling_with_op_floor``: the same with each of the other top-level ops costing one
+      1-element op (``tiny_op_s``), the fraction if all their work were free but not their calls.
+
+    The profiler adds its own overhead per op, so the absolute times run high; the ceilings
+    depend on the matmul-class time, which is long per op and little inflated.
+    """
+    from torch.profiler import ProfilerActivity, profile
+
+    step()
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        for _ in range(repeats):
+            step()
+    events = [e for e in prof.events() if e.name.startswith("aten::")]
+    top = [e for e in events if e.cpu_parent is None or not e.cpu_parent.name.startswith("aten::")]
+    self_total = sum(e.self_cpu_time_total for e in events) / repeats / 1e6
+    self_mm = sum(e.self_cpu_time_total for e in events if e.name in MATMUL_CLASS) / repeats / 1e6
+    top_mm = sum(1 for e in top if e.name in MATMUL_CLASS) / repeats
+    n_top = len(top) / repeats
+    floor = self_mm + (n_top - top_mm) * tiny_op_s
+    return {"profiled_repeats": repeats, "top_level_ops": n_top, "matmul_class_top_level_ops": top_mm,
+            "profiled_self_s": self_total, "profiled_matmul_class_s": self_mm,
+            "matmul_class_share": self_mm / self_total if self_total else float("nan"),
+            "tiny_op_s": tiny_op_s, "ceiling_matmul_only": flops / self_mm / 1e9 / peak if self_mm else float("nan"),
+            "ceiling_with_op_floor": flops / floor / 1e9 / peak if floor else float("nan")}
 
 
 def profile_filter_step(model, pixels, *, num_particles: int, burn_in: int, row_limit: int = 15) -> list[dict]:
@@ -165,6 +221,13 @@ def profile_filter_step(model, pixels, *, num_particles: int, burn_in: int, row_
     rows = sorted(averages, key=lambda e: e.self_cpu_time_total, reverse=True)[:row_limit]
     return [{"op": e.key, "self_cpu_ms": e.self_cpu_time_total / 1e3, "cpu_total_ms": e.cpu_time_total / 1e3,
              "calls": e.count} for e in rows]
+
+
+def ops_line(ops: dict) -> str:
+    return (f"             {ops['top_level_ops']:.0f} top-level ops, {100 * ops['matmul_class_share']:.0f} % of profiled "
+            f"time in the {ops['matmul_class_top_level_ops']:.0f} matmul-class ones; ceiling if the rest were free "
+            f"{100 * ops['ceiling_matmul_only']:.0f} % of peak, if only their calls cost "
+            f"{100 * ops['ceiling_with_op_floor']:.0f} %")
 
 
 # ---------------------------------------------------------------------------------- main
@@ -196,21 +259,25 @@ def main(argv=None) -> dict:
     peak = matmul_peak(sz["matmul_n"], repeats=sz["matmul_repeats"])
     print(f"matmul {peak['n']}^2 fp32, {torch.get_num_threads()} threads: {peak['gflops']:.1f} GFLOP/s (median)")
     P = peak["gflops"]
+    tiny = tiny_op_seconds()
+    print(f"one eager op on 1-element tensors: {1e6 * tiny:.1f} us")
     fpix = pixels[: sz["num_envs"]]
-    kw = dict(burn_in=sz["burn_in"], repeats=sz["repeats"], warmup=sz["warmup"], peak=P)
+    kw = dict(burn_in=sz["burn_in"], repeats=sz["repeats"], warmup=sz["warmup"], peak=P, tiny_op_s=tiny)
     f10 = filter_figures(model, fpix, num_particles=FILTER_K, **kw)
     print(f"filter step  {f10['num_envs']} envs K={FILTER_K}: {1e3 * f10['median_s']:.1f} ms "
           f"({f10['ms_per_env']:.1f} ms/env), {f10['gflop']:.3f} GFLOP, {f10['gflops_achieved']:.1f} GFLOP/s "
           f"= {100 * f10['fraction_of_peak']:.1f} % of peak; visible files {f10['visible_files']}/{f10['file_slots']}")
+    print(ops_line(f10["ops"]))
     f30 = filter_figures(model, fpix, num_particles=LARGE_K, **kw)
     ratio = f30["median_s"] / f10["median_s"]
     print(f"filter step  {f30['num_envs']} envs K={LARGE_K}: {1e3 * f30['median_s']:.1f} ms; "
           f"time(K={LARGE_K}) / time(K={FILTER_K}) = {ratio:.2f} (FLOP ratio {f30['gflop'] / f10['gflop']:.2f})")
     tr = train_figures(model, pixels[: sz["train_batch"], : sz["train_seq_len"]], num_particles=TRAIN_K,
-                       repeats=sz["train_repeats"], warmup=sz["train_warmup"], peak=P)
+                       repeats=sz["train_repeats"], warmup=sz["train_warmup"], peak=P, tiny_op_s=tiny)
     print(f"train iter   batch {tr['batch_size']} x seq {tr['seq_len']} K={TRAIN_K}: {tr['median_s']:.2f} s "
           f"({tr['ms_per_env_step']:.1f} ms/env-step), {tr['gflop']:.2f} GFLOP fwd+bwd, "
           f"{tr['gflops_achieved']:.1f} GFLOP/s = {100 * tr['fraction_of_peak']:.1f} % of peak")
+    print(ops_line(tr["ops"]))
 
     results = {
         "mode": mode, "weights": args.checkpoint or "untrained weights (torch.manual_seed(0), SWBConfig.sprites()): "
@@ -220,7 +287,7 @@ def main(argv=None) -> dict:
         "torch_version": torch.__version__, "num_threads": torch.get_num_threads(), "python": platform.python_version(),
         "machine": platform.machine(), "cpu_count": os.cpu_count(),
         "flop_counter": "torch.utils.flop_counter.FlopCounterMode: matmul-class ops only (no elementwise, grid_sample)",
-        "matmul_peak": peak, "filter_step": f10, f"filter_step_K{LARGE_K}": f30,
+        "matmul_peak": peak, "tiny_op_s": tiny, "filter_step": f10, f"filter_step_K{LARGE_K}": f30,
         f"time_ratio_K{LARGE_K}_over_K{FILTER_K}": ratio, "train_iteration": tr,
     }
     if args.profile:

@@ -180,6 +180,38 @@ def test_skipping_null_matched_glimpses_leaves_the_elbo_gradient_unchanged(monke
         torch.testing.assert_close(grads[1][1][name], g, atol=1e-5, rtol=1e-4, msg=name)
 
 
+@pytest.mark.parametrize("batch", [(), (2,), (2, 1)])
+def test_elbo_encoding_the_sequence_at_once_equals_frame_by_frame(monkeypatch, batch):
+    """elbo() encodes all T frames in one batch; the ELBO, its terms and every parameter gradient
+    equal those of encoding each frame inside its filter step (float tolerance), for any batch dims."""
+    torch.manual_seed(0)
+    model = SWBWorldModel(CFG.replace(visibility_signal="flip")).train()
+    px = sprite_frames(4).reshape(*batch, 4, 32, 32, 3) if batch else sprite_frames(4, n=1)[0]
+    original = SWBWorldModel.filter_step
+    results, encoded_at_once = [], []
+    for at_once in (True, False):
+        if not at_once:  # the reference: drop the precomputed encoding, so each step encodes x_t itself
+            monkeypatch.setattr(SWBWorldModel, "filter_step",
+                                lambda self, *a, _encoded=None, **k: original(self, *a, **k))
+        calls = []
+        monkeypatch.setattr(model.encoder, "forward", lambda x, f=type(model.encoder).forward: calls.append(x.shape) or f(model.encoder, x))
+        model.zero_grad()
+        out = model.elbo(px, num_particles=3, generator=torch.Generator().manual_seed(4))
+        out.loss.backward()
+        results.append((out, {n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None}))
+        encoded_at_once.append(calls)
+        monkeypatch.undo()
+    assert [tuple(s) for s in encoded_at_once[0]] == [(*batch, 4, 3, 32, 32)]  # one call, the whole sequence
+    # the reference encodes frame by frame (after elbo's own sequence encoding, which it ignores)
+    assert [tuple(s) for s in encoded_at_once[1][1:]] == [(*batch, 3, 32, 32)] * 4
+    (fast, g_fast), (ref, g_ref) = results
+    torch.testing.assert_close(fast.terms, ref.terms, atol=1e-4, rtol=1e-5)
+    torch.testing.assert_close(fast.loss, ref.loss, atol=1e-4, rtol=1e-5)
+    assert g_fast.keys() == g_ref.keys()
+    for name, g in g_ref.items():
+        torch.testing.assert_close(g_fast[name], g, atol=1e-4, rtol=1e-3, msg=name)
+
+
 def test_every_parameter_group_gets_gradient_from_the_elbo():
     torch.manual_seed(0)
     m = SWBWorldModel(CFG.replace(background=True))

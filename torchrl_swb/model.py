@@ -60,7 +60,7 @@ from .nn.dynamics import (
     wrap_coordinate,
     update_invisible_steps,
 )
-from .nn.encoder import GridEncoder, SpaceLoss, select_top_m
+from .nn.encoder import GridCells, GridEncoder, Slots, SpaceLoss, select_top_m
 from .nn.glimpse import GlimpseEncoder, GlimpseProposal
 from .nn.matching import FileSlotMatcher, gather_slots
 from .nn.renderer import GlimpseDecoder, Renderer, gaussian_log_likelihood
@@ -500,8 +500,14 @@ class SWBWorldModel(nn.Module):
         return prior._replace(scale=torch.cat(s_parts, -1))
 
     # --------------------------------------------------------------------------- filtering
+    def _encode(self, x: torch.Tensor) -> tuple[GridCells, Slots]:
+        """The grid cells and the top-M slots of images ``x [*B, 3, S, S]`` (shared by the K particles)."""
+        cells = self.encoder(x)
+        return cells, select_top_m(cells, self.config.num_slots, self.config.slot_nms_radius)
+
     def filter_step(self, belief: TensorDict, pixels, action=None, *, alpha: float | None = None,
-                    generator: torch.Generator | None = None) -> tuple[TensorDict, StepOutput]:
+                    generator: torch.Generator | None = None,
+                    _encoded: tuple[GridCells, Slots] | None = None) -> tuple[TensorDict, StepOutput]:
         """One belief update b_{t-1} -> b_t with the observation x_t (paper §4.2).
 
         Args:
@@ -512,6 +518,8 @@ class SWBWorldModel(nn.Module):
         Keyword Args:
             alpha: soft-resampling α; default ``config.alpha`` in training mode, 1 in eval mode.
             generator: random generator for every sample of the step (determinism by seed).
+            _encoded: ``self._encode(x_t)`` computed beforehand (:meth:`elbo` encodes a whole
+                sequence in one batch); internal.
 
         Returns:
             ``(belief_t, StepOutput)``; the input belief is not modified.
@@ -535,8 +543,7 @@ class SWBWorldModel(nn.Module):
         files = prev[keys.FILES]
         ids, active = files[keys.ID], files[keys.ID] > 0
         # 2. slots, shared by the K particles of an env
-        cells = self.encoder(x)
-        slots = select_top_m(cells, c.num_slots, c.slot_nms_radius)  # u [*B, M+1, Du], box [*B, M+1, 4]
+        cells, slots = self._encode(x) if _encoded is None else _encoded  # slots: u [*B, M+1, Du], box [*B, M+1, 4]
         top = slots.cell_index[..., 1:, None].expand(*slots.cell_index.shape[:-1], c.num_slots, c.what_dim)
         slot_what = F.pad(cells.what_loc.gather(-2, top), (0, 0, 1, 0))  # [*B, M+1, Dw], null row 0
         # 3. match
@@ -893,10 +900,16 @@ class SWBWorldModel(nn.Module):
             raise ValueError(f"pixels must be [*B, T, H, W, 3] or [*B, T, 3, H, W], got shape {tuple(px.shape)}")
         batch, T = tuple(px.shape[:time_dim]), px.shape[time_dim]
         belief = self.init_belief(batch, num_particles)
+        # the encoder sees x_t alone: the whole sequence goes through it in one batch (forward and
+        # backward), ~1.7x faster here than T batches of B images
+        x = as_image(px, self.config.image_size)  # [*B, T, 3, S, S]
+        cells, slots = self._encode(x)
+        at = lambda nt, t: type(nt)(*(f.select(time_dim, t) for f in nt))  # noqa: E731  frame t of a NamedTuple
         terms, surrogate = [], []
         for t in range(T):  # a loop over time only
             a = None if actions is None else torch.as_tensor(actions).select(time_dim, t)
-            belief, out = self.filter_step(belief, px.select(time_dim, t), a, alpha=alpha, generator=generator)
+            belief, out = self.filter_step(belief, x.select(time_dim, t), a, alpha=alpha, generator=generator,
+                                           _encoded=(at(cells, t), at(slots, t)))
             terms.append(out.elbo_term)
             signal = self._learning_signal(out)  # [*B, K, N]
             if out.vis_signal is None:
