@@ -22,7 +22,6 @@ Writes into ``logger.out``: ``summary.json`` ({frames, eval_rewards, train_rewar
 actor, critic, optimizer, the curves so far and the RNG state, world model), ``world_model.pt``
 (``AESMCWorldModel.load``) and ``logs/`` (the TorchRL logger's files).
 """
-import functools
 import math
 import time
 from pathlib import Path
@@ -33,7 +32,6 @@ import tqdm
 from omegaconf import DictConfig, OmegaConf
 from rl_common import (
     ACTOR_EMBEDDING,
-    BATCHED_ENVS,
     CRITIC_EMBEDDING,
     LOGITS,
     RunRecord,
@@ -42,12 +40,14 @@ from rl_common import (
     crossed,
     evaluate,
     finish_run,
+    make_belief_env,
+    model_image_size,
     start_training,
     save_checkpoint,
 )
 from tensordict.nn import TensorDictModule, TensorDictSequential
 from torch import nn
-from torchrl.envs import Compose, RewardSum, StepCounter, TransformedEnv
+from torchrl.envs import TransformedEnv
 from torchrl.modules import MLP, ProbabilisticActor, ValueOperator
 from torchrl.objectives import A2CLoss
 from torchrl.objectives.value import GAE
@@ -55,7 +55,6 @@ from torchrl.objectives.value import GAE
 from torchrl_swb.baselines.aesmc import AESMCConfig, AESMCWorldModel, parameter_count
 from torchrl_swb.baselines.dvrl import AGGREGATIONS, AESMCBeliefEncoder, DVRLLoss, DVRLTransform
 from torchrl_swb.config import SWBConfig
-from torchrl_swb.envs import make_torchrl_env
 
 PRESETS = ("sprites", "tiny")
 
@@ -113,26 +112,17 @@ def make_env(env_id: str, model: AESMCWorldModel, *, num_envs: int = 4, batched:
              num_particles: int = 10, alpha: float = 1.0, seed: int = 0, max_steps: int = 100,
              image_size: int | None = None, observable: bool = False,
              record_draws: bool = True) -> tuple[TransformedEnv, DVRLTransform]:
-    """``TransformedEnv(ParallelEnv(num_envs, gym env), Compose(DVRLTransform, RewardSum, StepCounter))``
-    and its DVRLTransform (outside the batched env: the model runs in this process, on the live weights).
+    """``rl_common.make_belief_env`` with a DVRLTransform of ``model``, and that transform (outside the
+    batched env: the model runs in this process, on the live weights).
 
     Raises:
         ValueError: ``batched`` not "parallel" / "serial", ``num_envs < 1``, or an ``image_size``
             other than the model's.
     """
-    if batched not in BATCHED_ENVS:
-        raise ValueError(f"env.batched must be one of {sorted(BATCHED_ENVS)}, got {batched!r}")
-    if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
-        raise ValueError(f"env.num_envs must be a positive int, got {num_envs!r}")
-    size = model.config.image_size
-    if image_size is not None and image_size != size:
-        raise ValueError(f"env.image_size={image_size} but the world model reads {size}x{size} frames: "
-                         f"set env.image_size={size} (or null) or use a model of that size")
-    factory = functools.partial(make_torchrl_env, env_id, ground_truth=False, image_size=size,
-                                max_steps=max_steps, observable=observable)  # picklable for spawn
+    size = model_image_size(model, image_size)
     transform = DVRLTransform(model, num_particles=num_particles, alpha=alpha, seed=seed, record_draws=record_draws)
-    env = TransformedEnv(BATCHED_ENVS[batched](num_envs, factory), Compose(transform, RewardSum(), StepCounter()))
-    env.set_seed(seed)
+    env = make_belief_env(env_id, transform, image_size=size, num_envs=num_envs, batched=batched, seed=seed,
+                          max_steps=max_steps, observable=observable)
     return env, transform
 
 

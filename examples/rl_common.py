@@ -87,33 +87,54 @@ def load_world_model(*, checkpoint: str | None = None, pretrained: str | None = 
 
 
 # ------------------------------------------------------------------------------------------ envs
+def make_belief_env(env_id: str, transform, *, image_size: int, num_envs: int = 4, batched: str = "parallel",
+                    seed: int = 0, max_steps: int = 100, observable: bool = False) -> TransformedEnv:
+    """``TransformedEnv(ParallelEnv(num_envs, gym env), Compose(transform, RewardSum, StepCounter))``.
+
+    ``transform`` is the belief transform (``SWBTransform``, or ``DVRLTransform`` for the DVRL
+    baseline); it sits outside the batched env, so its model runs once per step for all envs in
+    this process (TORCHRL_NOTES). The envs render ``image_size`` frames.
+
+    Raises:
+        ValueError: ``batched`` not "parallel" / "serial" or ``num_envs < 1``.
+    """
+    if batched not in BATCHED_ENVS:
+        raise ValueError(f"env.batched must be one of {sorted(BATCHED_ENVS)}, got {batched!r}")
+    if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
+        raise ValueError(f"env.num_envs must be a positive int, got {num_envs!r}")
+    factory = functools.partial(make_torchrl_env, env_id, ground_truth=False, image_size=image_size,
+                                max_steps=max_steps, observable=observable)  # picklable for spawn
+    env = TransformedEnv(BATCHED_ENVS[batched](num_envs, factory), Compose(transform, RewardSum(), StepCounter()))
+    env.set_seed(seed)
+    return env
+
+
+def model_image_size(model, image_size: int | None) -> int:
+    """The frame size the world model reads; ``image_size`` (from the config) must be it or ``None``.
+
+    Raises:
+        ValueError: for an ``image_size`` other than the model's.
+    """
+    size = model.config.image_size
+    if image_size is not None and image_size != size:
+        raise ValueError(f"env.image_size={image_size} but the world model reads {size}x{size} frames: "
+                         f"set env.image_size={size} (or null) or use a model of that size")
+    return size
+
+
 def make_env(env_id: str, model: SWBWorldModel, *, num_envs: int = 4, batched: str = "parallel",
              num_particles: int = 10, num_files: int | None = None, seed: int = 0, max_steps: int = 100,
              image_size: int | None = None, observable: bool = False) -> TransformedEnv:
-    """``TransformedEnv(ParallelEnv(num_envs, gym env), Compose(SWBTransform, RewardSum, StepCounter))``.
-
-    The belief transform sits outside the batched env, so the world model runs once per step for
-    all envs in this process (TORCHRL_NOTES). ``image_size=None`` takes the model's.
+    """:func:`make_belief_env` with an ``SWBTransform`` of ``model``. ``image_size=None`` takes the model's.
 
     Raises:
         ValueError: ``batched`` not "parallel" / "serial", ``num_envs < 1``, or an ``image_size``
             other than the model's.
     """
-    if batched not in BATCHED_ENVS:
-        raise ValueError(f"env.batched must be one of {sorted(BATCHED_ENVS)}, got {batched!r}")
-    if not isinstance(num_envs, int) or num_envs < 1:
-        raise ValueError(f"env.num_envs must be a positive int, got {num_envs!r}")
-    size = model.config.image_size
-    if image_size is not None and image_size != size:
-        raise ValueError(f"env.image_size={image_size} but the world model reads {size}x{size} frames: "
-                         f"set env.image_size={size} (or null) or use a model of that size")
-    factory = functools.partial(make_torchrl_env, env_id, ground_truth=False, image_size=size,
-                                max_steps=max_steps, observable=observable)  # picklable for spawn
-    transforms = Compose(SWBTransform(model, num_particles=num_particles, num_files=num_files, seed=seed),
-                         RewardSum(), StepCounter())
-    env = TransformedEnv(BATCHED_ENVS[batched](num_envs, factory), transforms)
-    env.set_seed(seed)
-    return env
+    size = model_image_size(model, image_size)
+    transform = SWBTransform(model, num_particles=num_particles, num_files=num_files, seed=seed)
+    return make_belief_env(env_id, transform, image_size=size, num_envs=num_envs, batched=batched, seed=seed,
+                           max_steps=max_steps, observable=observable)
 
 
 # ---------------------------------------------------------------------------------------- agent

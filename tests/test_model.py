@@ -358,18 +358,26 @@ def test_match_collision_penalty_lowers_the_match_prior_of_shared_slots():
     assert torch.all(diff[~new["files", "visible"]] == 0)
 
 
+def _force_match(m, monkeypatch, slot: int, bonus: torch.Tensor | None = None) -> None:
+    """Make ``m``'s matcher put (almost) all probability on ``slot`` for every file; ``bonus [N]``
+    is added to the files' logits of that slot (the highest wins an exclusive match)."""
+    real = m.matcher.forward
+
+    def forced(fvec, u):
+        logits = real(fvec, u)
+        out = torch.full_like(logits, -1e3)
+        out[..., slot] = 1e3 if bonus is None else 1e3 + bonus
+        return out
+
+    monkeypatch.setattr(m.matcher, "forward", forced)
+
+
 @pytest.mark.parametrize("slot", [0, 1])
 def test_null_slot_invisible_ties_visibility_to_a_real_match(slot, monkeypatch):
     """Matching forced to one slot: the null slot makes every file invisible with log q(z^vis) = 0."""
     torch.manual_seed(0)
     m = SWBWorldModel(CFG.replace(null_slot_invisible=True))
-    real = m.matcher.forward
-
-    def forced(fvec, u):
-        logits = real(fvec, u)
-        return torch.full_like(logits, -1e3).index_fill(-1, torch.tensor([slot]), 1e3)
-
-    monkeypatch.setattr(m.matcher, "forward", forced)
+    _force_match(m, monkeypatch, slot)
     with torch.no_grad():
         m.posterior.mlp[-1].bias[-1] = 30.0  # the posterior wants every file visible
     px = sprite_frames(1)[:, 0]
@@ -388,13 +396,7 @@ def test_matched_slot_visible_makes_visibility_the_match(slot, monkeypatch):
     null_slot_invisible too, the null slot keeps them invisible."""
     torch.manual_seed(0)
     m = SWBWorldModel(CFG.replace(null_slot_invisible=True, matched_slot_visible=True))
-    real = m.matcher.forward
-
-    def forced(fvec, u):
-        logits = real(fvec, u)
-        return torch.full_like(logits, -1e3).index_fill(-1, torch.tensor([slot]), 1e3)
-
-    monkeypatch.setattr(m.matcher, "forward", forced)
+    _force_match(m, monkeypatch, slot)
     with torch.no_grad():
         m.posterior.mlp[-1].bias[-1] = -30.0  # the posterior wants every file invisible
     px = sprite_frames(1)[:, 0]
@@ -404,7 +406,7 @@ def test_matched_slot_visible_makes_visibility_the_match(slot, monkeypatch):
     torch.testing.assert_close(out.log_q_vis_files, torch.zeros_like(out.log_q_vis_files), atol=1e-6, rtol=0)
     off = SWBWorldModel(CFG.replace(null_slot_invisible=True))  # without the switch the posterior decides
     off.load_state_dict(m.state_dict())
-    monkeypatch.setattr(off.matcher, "forward", forced)
+    _force_match(off, monkeypatch, slot)
     new, _ = off.filter_step(off.init_belief([2], 3), px, generator=torch.Generator().manual_seed(0))
     assert not new["files", "visible"].any()
 
@@ -559,16 +561,7 @@ def test_exclusive_matching_gives_a_shared_slot_to_one_file_only(monkeypatch):
     others get the null slot (so, with null_slot_invisible, they are invisible); log q(m) is the draw's."""
     torch.manual_seed(0)
     m = SWBWorldModel(CFG.replace(match_exclusive=True, null_slot_invisible=True))
-    real = m.matcher.forward
-    bonus = torch.tensor([0.0, 2.0, 1.0])  # file 1 likes slot 1 most
-
-    def forced(fvec, u):
-        logits = real(fvec, u)
-        forced = torch.full_like(logits, -1e3)
-        forced[..., 1] = 1e3 + bonus
-        return forced
-
-    monkeypatch.setattr(m.matcher, "forward", forced)
+    _force_match(m, monkeypatch, 1, bonus=torch.tensor([0.0, 2.0, 1.0]))  # file 1 likes slot 1 most
     with torch.no_grad():
         m.posterior.mlp[-1].bias[-1] = 30.0  # the posterior wants every file visible
     new, out = m.filter_step(m.init_belief([2], 3), sprite_frames(1)[:, 0], generator=torch.Generator().manual_seed(0))
@@ -782,13 +775,7 @@ def test_dynamics_blind_to_visibility_imagines_a_hidden_file_as_if_seen():
 
 def _all_null(m, monkeypatch):
     """Force every file's match to the null slot (with null_slot_invisible: every file invisible)."""
-    real = m.matcher.forward
-
-    def forced(fvec, u):
-        logits = real(fvec, u)
-        return torch.full_like(logits, -1e3).index_fill(-1, torch.tensor([0]), 1e3)
-
-    monkeypatch.setattr(m.matcher, "forward", forced)
+    _force_match(m, monkeypatch, 0)
 
 
 @pytest.mark.parametrize("lineage", ["joint", "own"])
