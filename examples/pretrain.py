@@ -131,6 +131,16 @@ def main(cfg: DictConfig) -> None:
         model = AESMCWorldModel(AESMCConfig.matched_to(config))
     else:
         raise ValueError(f"model.kind must be 'swb' or 'aesmc', got {kind!r}")
+    if cfg.model.get("init"):  # fine-tuning: the weights of a model file, the config of this run
+        if kind != "swb":
+            raise ValueError("model.init needs model.kind=swb")
+        start = SWBWorldModel.load(cfg.model.init)
+        try:
+            model.load_state_dict(start.state_dict())
+        except RuntimeError as err:
+            raise ValueError(f"model.init={cfg.model.init!r} does not fit model.preset={cfg.model.preset!r} with "
+                             f"these overrides (another architecture): {err}") from None
+        print(f"model.init: started from the weights of {cfg.model.init}")
     # --- data ---------------------------------------------------------------------------------
     path = Path(cfg.data.path)
     if not path.exists():

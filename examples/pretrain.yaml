@@ -9,6 +9,7 @@ data:
 model:
   kind: swb                      # swb | aesmc (the unstructured baseline, capacity matched to the preset)
   preset: sprites                # sprites | maze | foodchase | tiny
+  init: null                     # a model file: start from its weights (fine-tuning; same architecture), this run's config
   overrides:                     # any SWBConfig field; a new one on the command line: +model.overrides.num_files=4
     # departures from the paper that measured better here (README "Pretraining"; docs/ARCHITECTURE.md)
     visibility_signal: flip      # z^vis learning signal from re-rendering with it flipped

@@ -23,4 +23,9 @@ train:
   space_kl_warmup_iterations: 500    # the cells' KL ramped 0 -> 1 over the 600 foreground steps (without it
                                      # every presence fell to the prior and no cell drew an object)
   visibility_warmup_iterations: 100  # the first ELBO steps: visible iff matched (without it every file turned off)
+test_overrides:                  # pretrain.yaml's sprite switches that do not hold here
+  wrap_x: false                  # no wrap-around: the room has walls
+  match_distance_scale_hidden_y: 0.0  # isotropic: the movers turn along both axes
+  imagination_velocity_std: 0.0  # the learned prior imagines a hidden mover (no constant-velocity walk)
+  imagination_velocity_std_y: 0.0
 out: outputs/pretrain_foodchase

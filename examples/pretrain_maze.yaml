@@ -18,6 +18,13 @@ model:
     background_grid: 8           # a spatial z^bg [4, 8, 8]: a new random maze each episode (16 numbers did not hold it)
     background_dim: 256
 train:
+  seq_len: 60                    # a training sequence must hold a vanish -> return (visible 15-30, hidden 25-40 steps):
+                                 # 79 % of 60-step windows hold one for some enemy, 2.5 % of pretrain.yaml's 30-step ones
   space_iterations: 850
   space_background_iterations: 250   # the walls to the background first, else the cells draw them
+test_overrides:                  # pretrain.yaml's sprite switches that do not hold here
+  wrap_x: false                  # no wrap-around: a maze has walls
+  match_distance_scale_hidden_y: 0.0  # isotropic: an enemy random-walks along both axes
+  imagination_velocity_std: 0.0  # the learned prior imagines a hidden enemy (no constant-velocity walk)
+  imagination_velocity_std_y: 0.0
 out: outputs/pretrain_maze

@@ -79,7 +79,29 @@ def test_pretrain_maze_config_trains_an_action_conditioned_model(tmp_path):
     c = model.config
     assert (c.num_files, c.grid_size, c.background, c.num_actions) == (8, 16, True, 5)
     assert c.prior_velocity_max == 0.5 and c.match_exclusive  # the maze yaml's value and pretrain.yaml's switch
+    # the maze yaml's test switches replace pretrain.yaml's sprite ones (no wrap, isotropic, learned imagination)
+    assert not c.wrap_x and c.match_distance_scale_hidden_y == 0.0 and c.imagination_velocity_std == 0.0
+    assert c.hidden_lineage == "own"  # pretrain.yaml's world-agnostic switches still apply
     assert json.loads((tmp_path / "ds" / "dataset.json").read_text())["env_id"] == "swb/Maze-v0"
+
+
+def test_pretrain_model_init_starts_from_a_model_files_weights(tmp_path):
+    """model.init=FILE: training starts from FILE's weights (with no training steps and no refit the
+    written model holds exactly them); a file of another architecture is refused, naming model.init."""
+    torch.manual_seed(3)
+    start = SWBWorldModel(SWBConfig.tiny()).save(tmp_path / "start.pt")
+    common = ["model.preset=tiny", f"data.path={tmp_path}/ds", "data.num_episodes=2", "data.max_steps=8",
+              "data.num_envs=1", "train.iterations=0", "train.space_iterations=0", "train.seq_len=3", "refit.iterations=0",
+              "eval.episodes=0", "eval.every_minutes=100", "progress=false", "logger=none", "threads=1",
+              f"hydra.run.dir={tmp_path}/hydra"]
+    out = run("pretrain.py", f"model.init={start}", f"out={tmp_path}/run", *common, cwd=tmp_path)
+    assert "started from the weights of" in out
+    got, want = SWBWorldModel.load(tmp_path / "run" / "model.pt").state_dict(), SWBWorldModel.load(start).state_dict()
+    assert got.keys() == want.keys() and all(torch.equal(got[k], want[k]) for k in want)
+    other = SWBWorldModel(SWBConfig.tiny().replace(hidden_dim=24)).save(tmp_path / "other.pt")
+    res = subprocess.run([sys.executable, str(ROOT / "examples" / "pretrain.py"), f"model.init={other}", f"out={tmp_path}/bad",
+                          *common], capture_output=True, text=True, timeout=600, cwd=tmp_path)
+    assert res.returncode != 0 and "model.init=" in res.stderr and "another architecture" in res.stderr
 
 
 def test_pretrain_example_smoke(tmp_path):
