@@ -81,6 +81,7 @@ def test_pretrain_maze_config_trains_an_action_conditioned_model(tmp_path):
     assert c.prior_velocity_max == 0.5 and c.match_exclusive  # the maze yaml's value and pretrain.yaml's switch
     # the maze yaml's test switches replace pretrain.yaml's sprite ones (no wrap, isotropic, learned imagination)
     assert not c.wrap_x and c.match_distance_scale_hidden_y == 0.0 and c.imagination_velocity_std == 0.0
+    assert c.clamp_position and c.match_unclaimed_bonus == 5.0
     assert c.hidden_lineage == "own"  # pretrain.yaml's world-agnostic switches still apply
     assert json.loads((tmp_path / "ds" / "dataset.json").read_text())["env_id"] == "swb/Maze-v0"
 

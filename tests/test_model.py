@@ -806,6 +806,37 @@ def test_hidden_lineage_own_keeps_k_imagined_trajectories_through_a_degenerate_r
         CFG.replace(hidden_lineage="mine")
 
 
+def test_match_unclaimed_term_closed_form():
+    """+b·presence on each real slot no visible file is predicted within the radius of, for the
+    hidden and inactive files; 0 for visible files and the null slot. filter_step adds it to q(m)."""
+    from torchrl_swb.nn.encoder import Slots
+
+    b, r = 5.0, 0.2
+    m = SWBWorldModel(CFG.replace(match_unclaimed_bonus=b, match_unclaimed_radius=r))
+    files = m.init_belief([1], 2)["files"].clone()  # K = 2, N = 3
+    files["id"] = torch.tensor([[1, 2, 0], [1, 0, 0]]).view(1, 2, 3)
+    files["visible"] = torch.tensor([[True, False, False], [False, False, False]]).view(1, 2, 3)
+    files["position"] = torch.tensor([[0.0, 0.0], [0.5, 0.5], [0.0, 0.0]]).repeat(2, 1, 1).view(1, 2, 3, 2)
+    files["velocity"] = torch.tensor([[0.1, 0.0], [0.0, 0.0], [0.0, 0.0]]).repeat(2, 1, 1).view(1, 2, 3, 2)
+    M = CFG.num_slots
+    box = torch.zeros(1, M + 1, 4)
+    box[0, 1:4, :2] = torch.tensor([[0.15, 0.05], [0.5, 0.5], [-0.8, 0.0]])  # slot 1 near file 0's prediction (0.1, 0)
+    box[0, 4:, :2] = 0.9
+    presence = torch.zeros(1, M + 1)
+    presence[0, 1:4] = torch.tensor([1.0, 0.5, 0.8])
+    slots = Slots(u=torch.zeros(1, M + 1, 1), box=box, presence=presence, cell_index=torch.zeros(1, M + 1, dtype=torch.long))
+    term = m._match_unclaimed_term(files, slots)[0]  # [K, N, M+1]
+    want_k0 = torch.zeros(M + 1)
+    want_k0[2], want_k0[3] = b * 0.5, b * 0.8  # slot 1 is claimed by the visible file 0 in particle 0
+    want_k1 = torch.zeros(M + 1)
+    want_k1[1:4] = b * torch.tensor([1.0, 0.5, 0.8])  # particle 1 has no visible file: nothing is claimed
+    torch.testing.assert_close(term[0, 0], torch.zeros(M + 1))  # a visible file gets nothing
+    torch.testing.assert_close(term[0, 1], want_k0)
+    torch.testing.assert_close(term[0, 2], want_k0)
+    torch.testing.assert_close(term[1, 0], want_k1)  # file 0 of particle 1 is hidden there
+    assert (term[..., 0] == 0).all()
+
+
 def test_match_distance_term_closed_form_and_the_proposal_it_shapes(monkeypatch):
     """-|c_m - (p + v)|^2 / (2 tau^2) per real slot for a file visible at t-1 (tau_h for a hidden
     one, the short way round with wrap_x), 0 for the null slot and inactive files; filter_step's

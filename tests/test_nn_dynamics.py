@@ -260,6 +260,24 @@ def test_wrap_x_puts_positions_on_a_circle_in_x_only():
     assert torch.equal(wrapped.velocity, plain.velocity)
 
 
+def test_clamp_position_keeps_positions_in_the_frame_and_leaves_the_rest():
+    """clamp_position: position = clamp(prev + velocity, -1, 1) per axis (y only with wrap_x);
+    velocity and every density term are those of the unclamped draw."""
+    p, q = _stats((B, K, N), 0.0), _stats((B, K, N), 0.0)
+    eps, u = torch.randn(B, K, N, DOBJ), torch.rand(B, K, N)
+    prev = torch.randn(B, K, N, 2) * 2
+    plain = sample_files(p, q, prev, what_dim=WHAT, eps=eps, uniform=u)
+    held = sample_files(p, q, prev, what_dim=WHAT, eps=eps, uniform=u, clamp_position=True)
+    torch.testing.assert_close(held.position, (prev + plain.velocity).clamp(-1, 1))
+    assert (plain.position.abs() > 1).any()  # the case is exercised
+    for name in ("velocity", "log_ratio_obj", "log_ratio_vis", "log_q_vis"):
+        assert torch.equal(getattr(held, name), getattr(plain, name)), name
+    both = sample_files(p, q, prev, what_dim=WHAT, eps=eps, uniform=u, clamp_position=True, wrap_x=True)
+    wrapped = sample_files(p, q, prev, what_dim=WHAT, eps=eps, uniform=u, wrap_x=True)
+    assert torch.equal(both.position[..., 0], wrapped.position[..., 0])  # x wraps, not clamped
+    torch.testing.assert_close(both.position[..., 1], plain.position[..., 1].clamp(-1, 1))
+
+
 def test_gradients_reparameterised_z_but_not_through_visibility_sample():
     torch.manual_seed(1)
     prior_head = PriorHead(6, what_dim=WHAT, dynamics_dim=DYN, hidden=8)

@@ -549,10 +549,13 @@ class SWBWorldModel(nn.Module):
         # 3. match
         state, fvec = self._file_vectors(files)
         logits = self.matcher(fvec, slots.u)  # [*B, K, N, M+1]
-        if c.match_distance_scale > 0 or c.match_distance_scale_hidden > 0 or c.match_what_scale > 0:
+        if c.match_distance_scale > 0 or c.match_distance_scale_hidden > 0 or c.match_what_scale > 0 \
+                or c.match_unclaimed_bonus > 0:
             term = self._match_distance_term(files, slots.box)
             if c.match_what_scale > 0:
                 term = term + self._match_what_term(files, slot_what)
+            if c.match_unclaimed_bonus > 0:
+                term = term + self._match_unclaimed_term(files, slots)
             logits = shape_match_logits(logits, term, c.match_distance_mix)
         m = torch.multinomial(logits.detach().softmax(-1).reshape(-1, logits.shape[-1]), 1, generator=generator)
         m = m.view(logits.shape[:-1])  # [*B, K, N]
@@ -599,7 +602,7 @@ class SWBWorldModel(nn.Module):
                                  device=prior.loc.device)
         prior, prior_vis = self._sampling_priors(prior, files)
         s = sample_files(prior, post, position_prev, what_dim=c.what_dim, scale_range=(c.min_scale, c.max_scale),
-                         eps=eps, uniform=uniform, generator=generator, prior_visible=prior_vis, wrap_x=c.wrap_x)
+                         eps=eps, uniform=uniform, generator=generator, prior_visible=prior_vis, wrap_x=c.wrap_x, clamp_position=c.clamp_position)
         new_files, next_id = self._commit(files, s, prev[NEXT_ID])
         # 8. render and weigh
         where = torch.cat((new_files[keys.POSITION], new_files[keys.SCALE], new_files[keys.DEPTH]), -1)
@@ -657,6 +660,22 @@ class SWBWorldModel(nn.Module):
                 scaled = d / _per_axis(d, tau, tau_y)
                 out = out + torch.where((which & active).unsqueeze(-1), -0.5 * (scaled**2).sum(-1), zero)
         return F.pad(out, (1, 0))
+
+    def _match_unclaimed_term(self, files: TensorDict, slots: Slots) -> torch.Tensor:
+        """+b·presence_m on the real slots no visible file claims, for the files not visible at t − 1
+        ``[*B, K, N, M+1]`` (b = ``match_unclaimed_bonus``). A slot is claimed in a particle when a
+        file visible at t − 1 is predicted (position + velocity) within ``match_unclaimed_radius``
+        of its centre. Visible files and the null slot get 0. No gradient: it shapes the proposal only."""
+        c = self.config
+        visible = files[keys.VISIBLE] & (files[keys.ID] > 0)  # [*B, K, N]
+        pred = (files[keys.POSITION] + self._carried_velocity(files)).detach()
+        d = slots.box[..., 1:, :2].detach()[..., None, None, :, :] - pred.unsqueeze(-2)  # [*B, K, N, M, 2]
+        if c.wrap_x:
+            d = torch.cat((wrap_coordinate(d[..., :1]), d[..., 1:]), -1)
+        claimed = ((d.norm(dim=-1) < c.match_unclaimed_radius) & visible.unsqueeze(-1)).any(-2)  # [*B, K, M]
+        bonus = c.match_unclaimed_bonus * slots.presence[..., 1:].detach().unsqueeze(-2) * ~claimed  # [*B, K, M]
+        term = torch.where(visible.unsqueeze(-1), 0.0, bonus.unsqueeze(-2))  # [*B, K, N, M]
+        return F.pad(term, (1, 0))
 
     def _match_what_term(self, files: TensorDict, slot_what: torch.Tensor) -> torch.Tensor:
         """−mean_d (w_m − w_n)² / (2σ_w²) per (particle, file, slot) ``[*B, K, N, M+1]``
@@ -805,7 +824,7 @@ class SWBWorldModel(nn.Module):
         prior, prior_vis = self._sampling_priors(prior, files)
         s = sample_files(prior, None, files[keys.POSITION], what_dim=c.what_dim,
                          scale_range=(c.min_scale, c.max_scale), generator=generator,
-                         prior_visible=prior_vis, wrap_x=c.wrap_x)
+                         prior_visible=prior_vis, wrap_x=c.wrap_x, clamp_position=c.clamp_position)
         new_files, next_id = self._commit(files, s, belief[NEXT_ID])
         where = torch.cat((new_files[keys.POSITION], new_files[keys.SCALE], new_files[keys.DEPTH]), -1)
         frame = self.renderer(new_files[keys.WHAT], where, new_files[keys.VISIBLE],
@@ -958,7 +977,7 @@ class SWBWorldModel(nn.Module):
         grow_stats = lambda f: FileStats(grow(f.loc), grow(f.scale), grow(f.vis_logits.unsqueeze(-1)).squeeze(-1))  # noqa: E731
         cf = sample_files(grow_stats(prior), grow_stats(post), grow(position_prev), what_dim=c.what_dim,
                           scale_range=(c.min_scale, c.max_scale), eps=grow(eps), uniform=uniform,
-                          prior_visible=None if prior_visible is None else grow_stats(prior_visible), wrap_x=c.wrap_x)
+                          prior_visible=None if prior_visible is None else grow_stats(prior_visible), wrap_x=c.wrap_x, clamp_position=c.clamp_position)
         where = torch.cat((cf.position, cf.scale, cf.depth), -1)  # [*B, K, R, N, 5]
         rendered = self.renderer(cf.what, where, cf.visible,
                                  background=None if bg_image is None else bg_image.unsqueeze(-4))

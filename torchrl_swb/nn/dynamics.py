@@ -429,6 +429,7 @@ def sample_files(
     generator: torch.Generator | None = None,
     prior_visible: FileStats | None = None,
     wrap_x: bool = False,
+    clamp_position: bool = False,
 ) -> FileSample:
     """Sample z^vis, then z^obj from the posterior where visible and from the prior elsewhere.
 
@@ -456,6 +457,8 @@ def sample_files(
             (``vis_logits`` are always ``prior``'s). ``None``: ``prior`` for both (the paper).
         wrap_x: the x coordinate lives on a circle: position x is wrapped into [-1, 1)
             (:func:`wrap_coordinate`).
+        clamp_position: a world with walls: position = clamp(position_prev + velocity, -1, 1) per
+            axis (y only with ``wrap_x``), so a file imagined against a wall stays at it.
 
     Returns:
         :class:`FileSample`.
@@ -519,6 +522,9 @@ def sample_files(
         lo, hi = scale_range
         scale = lo + (hi - lo) * torch.sigmoid(scale)
     position = position_prev + velocity  # velocity offset
+    if clamp_position:
+        position = torch.cat((position[..., :1] if wrap_x else position[..., :1].clamp(-1.0, 1.0),
+                              position[..., 1:].clamp(-1.0, 1.0)), -1)
     if wrap_x:
         position = torch.cat((wrap_coordinate(position[..., :1]), position[..., 1:]), -1)
     return FileSample(
