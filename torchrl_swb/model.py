@@ -602,7 +602,8 @@ class SWBWorldModel(nn.Module):
                                  device=prior.loc.device)
         prior, prior_vis = self._sampling_priors(prior, files)
         s = sample_files(prior, post, position_prev, what_dim=c.what_dim, scale_range=(c.min_scale, c.max_scale),
-                         eps=eps, uniform=uniform, generator=generator, prior_visible=prior_vis, wrap_x=c.wrap_x, clamp_position=c.clamp_position)
+                         eps=eps, uniform=uniform, generator=generator, prior_visible=prior_vis, wrap_x=c.wrap_x,
+                         clamp_position=c.clamp_position)
         new_files, next_id = self._commit(files, s, prev[NEXT_ID])
         # 8. render and weigh
         where = torch.cat((new_files[keys.POSITION], new_files[keys.SCALE], new_files[keys.DEPTH]), -1)
@@ -636,6 +637,15 @@ class SWBWorldModel(nn.Module):
         active = files[keys.ID] > 0
         return active.long() + (active & files[keys.VISIBLE]).long()
 
+    def _slot_offsets(self, files: TensorDict, slot_box: torch.Tensor) -> torch.Tensor:
+        """Each real slot's centre minus each file's predicted position (position + carried velocity;
+        the short way round with ``wrap_x``), detached: ``[*B, K, N, M, 2]``."""
+        pred = (files[keys.POSITION] + self._carried_velocity(files)).detach()  # [*B, K, N, 2]
+        d = slot_box[..., 1:, :2].detach()[..., None, None, :, :] - pred.unsqueeze(-2)
+        if self.config.wrap_x:
+            d = torch.cat((wrap_coordinate(d[..., :1]), d[..., 1:]), -1)
+        return d
+
     def _match_distance_term(self, files: TensorDict, slot_box: torch.Tensor) -> torch.Tensor:
         """−d² / (2τ²) per (particle, file, slot) ``[*B, K, N, M+1]``: d from a file to each real
         slot's centre, measured from where the file is predicted to be (position + velocity, the
@@ -646,11 +656,7 @@ class SWBWorldModel(nn.Module):
         null slot and inactive files get 0. No gradient: it shapes the proposal only, and the
         weight's p(m) / q(m) accounts for it."""
         c = self.config
-        pred = (files[keys.POSITION] + self._carried_velocity(files)).detach()  # [*B, K, N, 2]
-        centre = slot_box[..., 1:, :2].detach()  # [*B, M, 2]
-        d = centre[..., None, None, :, :] - pred.unsqueeze(-2)  # [*B, K, N, M, 2]
-        if c.wrap_x:
-            d = torch.cat((wrap_coordinate(d[..., :1]), d[..., 1:]), -1)
+        d = self._slot_offsets(files, slot_box)  # [*B, K, N, M, 2]
         active = files[keys.ID] > 0
         zero = d.new_zeros(d.shape[:-1])  # [*B, K, N, M]
         out = zero
@@ -668,10 +674,7 @@ class SWBWorldModel(nn.Module):
         of its centre. Visible files and the null slot get 0. No gradient: it shapes the proposal only."""
         c = self.config
         visible = files[keys.VISIBLE] & (files[keys.ID] > 0)  # [*B, K, N]
-        pred = (files[keys.POSITION] + self._carried_velocity(files)).detach()
-        d = slots.box[..., 1:, :2].detach()[..., None, None, :, :] - pred.unsqueeze(-2)  # [*B, K, N, M, 2]
-        if c.wrap_x:
-            d = torch.cat((wrap_coordinate(d[..., :1]), d[..., 1:]), -1)
+        d = self._slot_offsets(files, slots.box)  # [*B, K, N, M, 2]
         claimed = ((d.norm(dim=-1) < c.match_unclaimed_radius) & visible.unsqueeze(-1)).any(-2)  # [*B, K, M]
         bonus = c.match_unclaimed_bonus * slots.presence[..., 1:].detach().unsqueeze(-2) * ~claimed  # [*B, K, M]
         term = torch.where(visible.unsqueeze(-1), 0.0, bonus.unsqueeze(-2))  # [*B, K, N, M]
@@ -977,7 +980,8 @@ class SWBWorldModel(nn.Module):
         grow_stats = lambda f: FileStats(grow(f.loc), grow(f.scale), grow(f.vis_logits.unsqueeze(-1)).squeeze(-1))  # noqa: E731
         cf = sample_files(grow_stats(prior), grow_stats(post), grow(position_prev), what_dim=c.what_dim,
                           scale_range=(c.min_scale, c.max_scale), eps=grow(eps), uniform=uniform,
-                          prior_visible=None if prior_visible is None else grow_stats(prior_visible), wrap_x=c.wrap_x, clamp_position=c.clamp_position)
+                          prior_visible=None if prior_visible is None else grow_stats(prior_visible), wrap_x=c.wrap_x,
+                          clamp_position=c.clamp_position)
         where = torch.cat((cf.position, cf.scale, cf.depth), -1)  # [*B, K, R, N, 5]
         rendered = self.renderer(cf.what, where, cf.visible,
                                  background=None if bg_image is None else bg_image.unsqueeze(-4))
