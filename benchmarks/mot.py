@@ -59,7 +59,7 @@ def main() -> None:
     parser = parser_with_models(__doc__, episodes=30, steps=100, out="mot.json")
     parser.add_argument("--ks", type=int, nargs="+", default=[1, 3, 10])
     parser.add_argument("--invisibility-counter", action="store_true",
-                        help="test time: free the longest-hidden file when every file is taken (SWBConfig.invisibility_counter)")
+                        help="test time: free the longest-hidden file when every file is taken (FilterConfig.invisibility_counter)")
     args = parser.parse_args()
     if args.quick:
         args.episodes, args.steps, args.ks = 2, 12, [1, 3]
@@ -69,7 +69,7 @@ def main() -> None:
     if swb is None:
         raise SystemExit("no SWB model: pass --swb PATH")
     if args.invisibility_counter:
-        swb.config = swb.config.replace(invisibility_counter=True)
+        swb.filter_config = swb.filter_config.replace(invisibility_counter=True)
     rows = [(f"SWB K={k}", swb, k) for k in sorted(args.ks)]
     gswm = load_swb(args.gswm, "gswm_like_sprites", image_size=None if swb is None else swb.config.image_size)
     if gswm is not None:

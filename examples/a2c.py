@@ -22,20 +22,13 @@ import hydra
 import torch
 import tqdm
 from omegaconf import DictConfig, OmegaConf
-from rl_common import (
-    RunRecord,
-    build_run,
-    check_batch_sizes,
-    check_finite,
-    crossed,
-    evaluate,
-    finish_run,
-    gradient_step,
-    start_training,
-    save_checkpoint,
-)
 from torchrl.objectives import A2CLoss
 from torchrl.objectives.value import GAE
+
+if __package__:  # torchrl_swb.examples.a2c: the swb-a2c console script
+    from . import rl_common as rl
+else:  # python examples/a2c.py: examples/ is on sys.path
+    import rl_common as rl
 
 
 @hydra.main(config_path=".", config_name="a2c", version_base="1.3")
@@ -43,53 +36,57 @@ def main(cfg: DictConfig) -> None:
     torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.env.seed)
     t0 = time.time()
-    check_batch_sizes(frames_per_batch=cfg.collector.frames_per_batch, num_envs=cfg.env.num_envs,
-                      total_frames=cfg.collector.total_frames)
+    rl.check_batch_sizes(frames_per_batch=cfg.collector.frames_per_batch, num_envs=cfg.env.num_envs,
+                         total_frames=cfg.collector.total_frames)
 
     # --- world model, envs, agent ----------------------------------------------------------------
-    model, train_env, eval_env, actor, critic = build_run(cfg)
+    model, train_env, eval_env, actor, critic = rl.build_run(cfg)
+    collector = None
+    try:
+        # --- algorithm: GAE + A2C ----------------------------------------------------------------------
+        advantage = GAE(gamma=cfg.loss.gamma, lmbda=cfg.loss.gae_lambda, value_network=critic,
+                        average_gae=cfg.loss.average_gae)
+        loss_module = A2CLoss(actor_network=actor, critic_network=critic, entropy_coeff=cfg.loss.entropy_coeff,
+                              critic_coeff=cfg.loss.critic_coeff, loss_critic_type=cfg.loss.loss_critic_type)
+        optimizer = torch.optim.Adam(loss_module.parameters(), lr=cfg.optim.lr, eps=cfg.optim.eps)
+        record = rl.RunRecord(cfg.logger.out, backend=cfg.logger.backend, exp_name=cfg.logger.exp_name,
+                              resume=bool(cfg.resume), num_particles=cfg.world_model.num_particles,
+                              belief_model=model if cfg.logger.get("pictures", True) else None)
+        settings = OmegaConf.to_container(cfg, resolve=True)
 
-    # --- algorithm: GAE + A2C ----------------------------------------------------------------------
-    advantage = GAE(gamma=cfg.loss.gamma, lmbda=cfg.loss.gae_lambda, value_network=critic,
-                    average_gae=cfg.loss.average_gae)
-    loss_module = A2CLoss(actor_network=actor, critic_network=critic, entropy_coeff=cfg.loss.entropy_coeff,
-                          critic_coeff=cfg.loss.critic_coeff, loss_critic_type=cfg.loss.loss_critic_type)
-    optimizer = torch.optim.Adam(loss_module.parameters(), lr=cfg.optim.lr, eps=cfg.optim.eps)
-    record = RunRecord(cfg.logger.out, backend=cfg.logger.backend, exp_name=cfg.logger.exp_name,
-                       resume=bool(cfg.resume))
-    settings = OmegaConf.to_container(cfg, resolve=True)
+        def checkpoint(frames):
+            rl.save_checkpoint(record.out / "checkpoint.pt", actor=actor, critic=critic, optimizer=optimizer,
+                               frames=frames, world_model_config=model.config, settings=settings, record=record)
 
-    def checkpoint(frames):
-        save_checkpoint(record.out / "checkpoint.pt", actor=actor, critic=critic, optimizer=optimizer,
-                        frames=frames, world_model_config=model.config, settings=settings, record=record)
+        # --- training loop ---------------------------------------------------------------------------------
+        frames, collector, clock = rl.start_training(cfg, "a2c", train_env=train_env, actor=actor,
+                                                     critic=critic, optimizer=optimizer, record=record,
+                                                     settings=settings, eval_env=eval_env)
+        pbar = tqdm.tqdm(total=cfg.collector.total_frames, initial=frames, disable=not cfg.logger.progress)
+        for batch in collector or []:  # [num_envs, frames_per_batch // num_envs]
+            before, frames = frames, frames + batch.numel()
+            with torch.no_grad():
+                batch = advantage(batch)
+            losses = rl.gradient_step(loss_module, optimizer, batch.reshape(-1), max_grad_norm=cfg.optim.max_grad_norm)
+            rl.check_finite(losses, frames)
+            record.train_batch(frames, batch, losses)
+            collector.update_policy_weights_()
+            if rl.crossed(cfg.logger.test_interval, before, frames):
+                mean = record.evaluate(frames, actor, eval_env, max_steps=cfg.env.max_steps)
+                pbar.set_postfix(eval_reward=f"{mean:.2f}")
+            if clock.due(before, frames):
+                checkpoint(frames)
+            pbar.update(batch.numel())
+        pbar.close()
+        if collector is not None:
+            collector.shutdown()
 
-    # --- training loop ---------------------------------------------------------------------------------
-    frames, collector, clock = start_training(cfg, "a2c", train_env=train_env, actor=actor, critic=critic,
-                                              optimizer=optimizer, record=record, settings=settings,
-                                              eval_env=eval_env)
-    pbar = tqdm.tqdm(total=cfg.collector.total_frames, initial=frames, disable=not cfg.logger.progress)
-    for batch in collector or []:  # [num_envs, frames_per_batch // num_envs]
-        before, frames = frames, frames + batch.numel()
-        with torch.no_grad():
-            batch = advantage(batch)
-        losses = gradient_step(loss_module, optimizer, batch.reshape(-1), max_grad_norm=cfg.optim.max_grad_norm)
-        check_finite(losses, frames)
-        record.train_batch(frames, batch, losses)
-        collector.update_policy_weights_()
-        if crossed(cfg.logger.test_interval, before, frames):
-            mean = record.evaluation(frames, evaluate(actor, eval_env, max_steps=cfg.env.max_steps))
-            pbar.set_postfix(eval_reward=f"{mean:.2f}")
-        if clock.due(before, frames):
-            checkpoint(frames)
-        pbar.update(batch.numel())
-    pbar.close()
-    if collector is not None:
-        collector.shutdown()
-
-    # --- final evaluation, checkpoint, summary --------------------------------------------------------
-    path = finish_run(record, actor, eval_env, frames=frames, max_steps=cfg.env.max_steps, checkpoint=checkpoint)
-    print(f"a2c: {frames} frames in {time.time() - t0:.0f} s; eval reward {record.eval_rewards[0]['mean']:.2f} -> "
-          f"{record.eval_rewards[-1]['mean']:.2f}; last loss {record.losses[-1]['loss']:.4f}; wrote {path}")
+        # --- final evaluation, checkpoint, summary --------------------------------------------------------
+        path = rl.finish_run(record, actor, eval_env, frames=frames, max_steps=cfg.env.max_steps, checkpoint=checkpoint)
+        print(f"a2c: {frames} frames in {time.time() - t0:.0f} s; eval reward {record.eval_rewards[0]['mean']:.2f} -> "
+              f"{record.eval_rewards[-1]['mean']:.2f}; last loss {record.losses[-1]['loss']:.4f}; wrote {path}")
+    finally:  # every process ends: the collector's and the envs' workers (ParallelEnv)
+        rl.close_run(collector, train_env, eval_env)
 
 
 if __name__ == "__main__":

@@ -41,6 +41,7 @@ logger:
   num_test_episodes: 4           # greedy episodes per evaluation (a SerialEnv of that many)
   checkpoint_interval: 20_000    # frames between checkpoints (also one at the end)
   checkpoint_minutes: 10         # ... and every this many minutes of wall clock (0: never by time)
+  pictures: true                 # the belief picture of an evaluation episode to the logger (animation + strip)
   progress: true
 resume: false                    # true: continue the run in logger.out from its checkpoint.pt (same settings)
 threads: 2                       # torch threads; use 1 when another job shares the 2 cores
@@ -50,3 +51,42 @@ hydra:
     dir: ${logger.out}/hydra
   job:
     chdir: false
+  help:                          # `swb-a2c --help` and `python examples/a2c.py --help`: plain text
+    template: |-
+      swb-a2c: A2C on the Structured World Belief of the Branching Sprites Game: the agent
+      reads the belief, never the frame. TorchRL's stock recipe: a ParallelEnv of the game -> SWBTransform
+      (a frozen world model, K particles per env) -> RewardSum, StepCounter; actor and critic each encode
+      the belief; Collector -> GAE -> A2CLoss, one Adam step per batch.
+      At every evaluation (greedy episodes) the mean reward and the belief picture of one episode go
+      to the logger. Writes summary.json, checkpoint.pt (resumable) and logs/ (the TorchRL logger's
+      files) into logger.out.
+
+      Options (KEY=VALUE, hydra overrides; the defaults are examples/a2c.yaml's, [now] as set):
+        env.id=ID                     the game [${env.id}]
+        env.num_envs=N                training envs [${env.num_envs}]
+        env.batched=KIND              parallel (ParallelEnv) | serial (SerialEnv) [${env.batched}]
+        env.max_steps=T               episode length [${env.max_steps}]
+        env.observable=BOOL           hidden sprites drawn hollow [${env.observable}]
+        world_model.pretrained=NAME   a shipped world model [${world_model.pretrained}]
+        world_model.checkpoint=FILE   a model.pt of swb-pretrain (wins when set) [${world_model.checkpoint}]
+        world_model.num_particles=K   particles of the belief [${world_model.num_particles}]
+        world_model.random_init=BOOL  an untrained model (smoke tests only) [${world_model.random_init}]
+        collector.frames_per_batch=F  frames per update [${collector.frames_per_batch}]
+        collector.total_frames=F      frames in all [${collector.total_frames}]
+        optim.lr=LR                   Adam learning rate [${optim.lr}]
+        logger.backend=KIND           csv | tensorboard | wandb | none [${logger.backend}]
+        logger.out=DIR                where it writes (default: a dated folder)
+        logger.test_interval=F        frames between evaluations [${logger.test_interval}]
+        logger.pictures=BOOL          belief picture of an evaluation episode to the logger [${logger.pictures}]
+        resume=BOOL                   continue the run in logger.out [${resume}]
+        threads=N                     torch threads [${threads}]
+
+      Examples:
+        swb-a2c world_model.checkpoint=outputs/pretrain/model.pt
+        swb-a2c logger.out=RUN resume=true
+        swb-a2c world_model.random_init=true world_model.random_init_preset=tiny env.batched=serial \
+            env.num_envs=2 env.max_steps=10 collector.frames_per_batch=20 collector.total_frames=200 \
+            logger.num_test_episodes=2 logger.out=/tmp/a2c                        (a smoke run)
+        python examples/a2c.py env.observable=true          (the same job, from a checkout)
+
+      swb-a2c --cfg job prints the whole config; --hydra-help lists hydra's own flags.

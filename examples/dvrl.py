@@ -30,27 +30,17 @@ import hydra
 import torch
 import tqdm
 from omegaconf import DictConfig, OmegaConf
-from rl_common import (
-    ACTOR_EMBEDDING,
-    CRITIC_EMBEDDING,
-    LOGITS,
-    RunRecord,
-    check_batch_sizes,
-    check_finite,
-    crossed,
-    evaluate,
-    finish_run,
-    make_belief_env,
-    model_image_size,
-    start_training,
-    save_checkpoint,
-)
 from tensordict.nn import TensorDictModule, TensorDictSequential
 from torch import nn
 from torchrl.envs import TransformedEnv
 from torchrl.modules import MLP, ProbabilisticActor, ValueOperator
 from torchrl.objectives import A2CLoss
 from torchrl.objectives.value import GAE
+
+if __package__:  # torchrl_swb.examples.dvrl: the swb-dvrl console script
+    from . import rl_common as rl
+else:  # python examples/dvrl.py: examples/ is on sys.path
+    import rl_common as rl
 
 from torchrl_swb.baselines.aesmc import AESMCConfig, AESMCWorldModel, parameter_count
 from torchrl_swb.baselines.dvrl import AGGREGATIONS, AESMCBeliefEncoder, DVRLLoss, DVRLTransform
@@ -78,8 +68,8 @@ def check_settings(cfg) -> None:
         value = cfg.optim[name]
         if not isinstance(value, (int, float)) or not value > 0:
             raise ValueError(f"optim.{name} must be > 0, got {value!r}")
-    check_batch_sizes(frames_per_batch=cfg.collector.frames_per_batch, num_envs=cfg.env.num_envs,
-                      total_frames=cfg.collector.total_frames)
+    rl.check_batch_sizes(frames_per_batch=cfg.collector.frames_per_batch, num_envs=cfg.env.num_envs,
+                         total_frames=cfg.collector.total_frames)
 
 
 # --------------------------------------------------------------------------------- world model
@@ -119,10 +109,10 @@ def make_env(env_id: str, model: AESMCWorldModel, *, num_envs: int = 4, batched:
         ValueError: ``batched`` not "parallel" / "serial", ``num_envs < 1``, or an ``image_size``
             other than the model's.
     """
-    size = model_image_size(model, image_size)
+    size = rl.model_image_size(model, image_size)
     transform = DVRLTransform(model, num_particles=num_particles, alpha=alpha, seed=seed, record_draws=record_draws)
-    env = make_belief_env(env_id, transform, image_size=size, num_envs=num_envs, batched=batched, seed=seed,
-                          max_steps=max_steps, observable=observable)
+    env = rl.make_belief_env(env_id, transform, image_size=size, num_envs=num_envs, batched=batched, seed=seed,
+                             max_steps=max_steps, observable=observable)
     return env, transform
 
 
@@ -146,13 +136,15 @@ def make_actor_critic(model: AESMCWorldModel, num_actions: int, action_spec=None
                                             aggregation=aggregation)
 
     actor_body = TensorDictSequential(
-        encoder(ACTOR_EMBEDDING),
-        TensorDictModule(_head(embedding_dim, num_actions, hidden_dim), in_keys=[ACTOR_EMBEDDING], out_keys=[LOGITS]),
+        encoder(rl.ACTOR_EMBEDDING),
+        TensorDictModule(_head(embedding_dim, num_actions, hidden_dim), in_keys=[rl.ACTOR_EMBEDDING],
+                         out_keys=[rl.LOGITS]),
     )
-    actor = ProbabilisticActor(actor_body, in_keys=[LOGITS], spec=action_spec,
+    actor = ProbabilisticActor(actor_body, in_keys=[rl.LOGITS], spec=action_spec,
                                distribution_class=torch.distributions.Categorical, return_log_prob=True)
     critic = TensorDictSequential(
-        encoder(CRITIC_EMBEDDING), ValueOperator(_head(embedding_dim, 1, hidden_dim), in_keys=[CRITIC_EMBEDDING]))
+        encoder(rl.CRITIC_EMBEDDING),
+        ValueOperator(_head(embedding_dim, 1, hidden_dim), in_keys=[rl.CRITIC_EMBEDDING]))
     return actor, critic
 
 
@@ -193,66 +185,72 @@ def main(cfg: DictConfig) -> None:
                       max_steps=cfg.env.max_steps, image_size=cfg.env.image_size, observable=cfg.env.observable)
     train_env, transform = make_env(cfg.env.id, model, num_envs=cfg.env.num_envs, batched=cfg.env.batched,
                                     seed=cfg.env.seed, **env_kwargs)
-    eval_env, _ = make_env(cfg.env.id, model, num_envs=cfg.logger.num_test_episodes, batched="serial",
-                           seed=cfg.env.seed + 1000, record_draws=False, **env_kwargs)
-    actor, critic = make_actor_critic(model, train_env.action_spec.n, train_env.action_spec,
-                                      embedding_dim=cfg.agent.embedding_dim, hidden_dim=cfg.agent.hidden_dim,
-                                      aggregation=cfg.agent.aggregation)
+    eval_env = collector = None
+    try:
+        eval_env, _ = make_env(cfg.env.id, model, num_envs=cfg.logger.num_test_episodes, batched="serial",
+                               seed=cfg.env.seed + 1000, record_draws=False, **env_kwargs)
+        actor, critic = make_actor_critic(model, train_env.action_spec.n, train_env.action_spec,
+                                          embedding_dim=cfg.agent.embedding_dim, hidden_dim=cfg.agent.hidden_dim,
+                                          aggregation=cfg.agent.aggregation)
 
-    # --- algorithm: A2C + lambda * -ELBO on re-filtered beliefs ------------------------------------
-    advantage = GAE(gamma=cfg.loss.gamma, lmbda=cfg.loss.gae_lambda, value_network=critic,
-                    average_gae=cfg.loss.average_gae)
-    a2c = A2CLoss(actor_network=actor, critic_network=critic, entropy_coeff=cfg.loss.entropy_coeff,
-                  critic_coeff=cfg.loss.critic_coeff, loss_critic_type=cfg.loss.loss_critic_type)
-    loss_module = DVRLLoss(a2c, transform, elbo_coeff=float(cfg.loss.elbo_coeff),
-                           elbo_per_pixel=cfg.loss.elbo_per_pixel, value_estimator=advantage)
-    agent_params = list(a2c.parameters())
-    world_model_params = list(model.parameters())
-    assert not {id(p) for p in agent_params} & {id(p) for p in world_model_params}
-    wm_lr = cfg.optim.world_model_lr if cfg.optim.world_model_lr is not None else cfg.optim.lr
-    optimizer = torch.optim.Adam([{"params": agent_params}, {"params": world_model_params, "lr": wm_lr}],
-                                 lr=cfg.optim.lr, eps=cfg.optim.eps)
-    record = RunRecord(cfg.logger.out, backend=cfg.logger.backend, exp_name=cfg.logger.exp_name,
-                       resume=bool(cfg.resume))
-    settings = OmegaConf.to_container(cfg, resolve=True)
-    print(f"dvrl: AESMC world model {parameter_count(model):,} parameters ({cfg.model.checkpoint or cfg.model.preset}), "
-          f"K = {cfg.model.num_particles}, elbo_coeff = {cfg.loss.elbo_coeff}")
+        # --- algorithm: A2C + lambda * -ELBO on re-filtered beliefs ------------------------------------
+        advantage = GAE(gamma=cfg.loss.gamma, lmbda=cfg.loss.gae_lambda, value_network=critic,
+                        average_gae=cfg.loss.average_gae)
+        a2c = A2CLoss(actor_network=actor, critic_network=critic, entropy_coeff=cfg.loss.entropy_coeff,
+                      critic_coeff=cfg.loss.critic_coeff, loss_critic_type=cfg.loss.loss_critic_type)
+        loss_module = DVRLLoss(a2c, transform, elbo_coeff=float(cfg.loss.elbo_coeff),
+                               elbo_per_pixel=cfg.loss.elbo_per_pixel, value_estimator=advantage)
+        agent_params = list(a2c.parameters())
+        world_model_params = list(model.parameters())
+        assert not {id(p) for p in agent_params} & {id(p) for p in world_model_params}
+        wm_lr = cfg.optim.world_model_lr if cfg.optim.world_model_lr is not None else cfg.optim.lr
+        optimizer = torch.optim.Adam([{"params": agent_params}, {"params": world_model_params, "lr": wm_lr}],
+                                     lr=cfg.optim.lr, eps=cfg.optim.eps)
+        record = rl.RunRecord(cfg.logger.out, backend=cfg.logger.backend, exp_name=cfg.logger.exp_name,
+                              resume=bool(cfg.resume), num_particles=cfg.model.num_particles,
+                              belief_model=model if cfg.logger.get("pictures", True) else None)
+        settings = OmegaConf.to_container(cfg, resolve=True)
+        print(f"dvrl: AESMC world model {parameter_count(model):,} parameters "
+              f"({cfg.model.checkpoint or cfg.model.preset}), K = {cfg.model.num_particles}, "
+              f"elbo_coeff = {cfg.loss.elbo_coeff}")
 
-    def checkpoint(frames):
-        save_checkpoint(record.out / "checkpoint.pt", actor=actor, critic=critic, optimizer=optimizer,
-                        frames=frames, world_model_config=model.config, settings=settings, record=record,
-                        extra={"world_model": model.state_dict()})
-        model.save(record.out / "world_model.pt")
+        def checkpoint(frames):
+            rl.save_checkpoint(record.out / "checkpoint.pt", actor=actor, critic=critic, optimizer=optimizer,
+                               frames=frames, world_model_config=model.config, settings=settings, record=record,
+                               extra={"world_model": model.state_dict()})
+            model.save(record.out / "world_model.pt")
 
-    # --- training loop ---------------------------------------------------------------------------------
-    frames, collector, clock = start_training(cfg, "dvrl", train_env=train_env, actor=actor, critic=critic,
-                                              optimizer=optimizer, record=record, settings=settings,
-                                              eval_env=eval_env, world_model=model)
-    transform.pop_draw_states()  # the collection of the first batch starts here
-    pbar = tqdm.tqdm(total=cfg.collector.total_frames, initial=frames, disable=not cfg.logger.progress)
-    for batch in collector or []:  # [num_envs, frames_per_batch // num_envs]
-        before, frames = frames, frames + batch.numel()
-        losses = joint_step(loss_module, optimizer, batch, transform.pop_draw_states(), agent_params=agent_params,
-                            world_model_params=world_model_params, max_grad_norm=cfg.optim.max_grad_norm,
-                            world_model_max_grad_norm=cfg.optim.world_model_max_grad_norm)
-        check_finite(losses, frames)
-        record.train_batch(frames, batch, losses)
-        collector.update_policy_weights_()
-        if crossed(cfg.logger.test_interval, before, frames):
-            mean = record.evaluation(frames, evaluate(actor, eval_env, max_steps=cfg.env.max_steps))
-            pbar.set_postfix(eval_reward=f"{mean:.2f}", elbo=f"{losses['elbo']:.0f}")
-        if clock.due(before, frames):
-            checkpoint(frames)
-        pbar.update(batch.numel())
-    pbar.close()
-    if collector is not None:
-        collector.shutdown()
+        # --- training loop ---------------------------------------------------------------------------------
+        frames, collector, clock = rl.start_training(cfg, "dvrl", train_env=train_env, actor=actor,
+                                                     critic=critic, optimizer=optimizer, record=record,
+                                                     settings=settings, eval_env=eval_env, world_model=model)
+        transform.pop_draw_states()  # the collection of the first batch starts here
+        pbar = tqdm.tqdm(total=cfg.collector.total_frames, initial=frames, disable=not cfg.logger.progress)
+        for batch in collector or []:  # [num_envs, frames_per_batch // num_envs]
+            before, frames = frames, frames + batch.numel()
+            losses = joint_step(loss_module, optimizer, batch, transform.pop_draw_states(), agent_params=agent_params,
+                                world_model_params=world_model_params, max_grad_norm=cfg.optim.max_grad_norm,
+                                world_model_max_grad_norm=cfg.optim.world_model_max_grad_norm)
+            rl.check_finite(losses, frames)
+            record.train_batch(frames, batch, losses)
+            collector.update_policy_weights_()
+            if rl.crossed(cfg.logger.test_interval, before, frames):
+                mean = record.evaluate(frames, actor, eval_env, max_steps=cfg.env.max_steps)
+                pbar.set_postfix(eval_reward=f"{mean:.2f}", elbo=f"{losses['elbo']:.0f}")
+            if clock.due(before, frames):
+                checkpoint(frames)
+            pbar.update(batch.numel())
+        pbar.close()
+        if collector is not None:
+            collector.shutdown()
 
-    # --- final evaluation, checkpoint, summary --------------------------------------------------------
-    path = finish_run(record, actor, eval_env, frames=frames, max_steps=cfg.env.max_steps, checkpoint=checkpoint)
-    print(f"dvrl: {frames} frames in {time.time() - t0:.0f} s; eval reward {record.eval_rewards[0]['mean']:.2f} -> "
-          f"{record.eval_rewards[-1]['mean']:.2f}; last loss {record.losses[-1]['loss']:.4f}, "
-          f"elbo {record.losses[-1]['elbo']:.1f}; wrote {path}")
+        # --- final evaluation, checkpoint, summary --------------------------------------------------------
+        path = rl.finish_run(record, actor, eval_env, frames=frames, max_steps=cfg.env.max_steps, checkpoint=checkpoint)
+        print(f"dvrl: {frames} frames in {time.time() - t0:.0f} s; eval reward {record.eval_rewards[0]['mean']:.2f} -> "
+              f"{record.eval_rewards[-1]['mean']:.2f}; last loss {record.losses[-1]['loss']:.4f}, "
+              f"elbo {record.losses[-1]['elbo']:.1f}; wrote {path}")
+    finally:  # every process ends: the collector's and the envs' workers (ParallelEnv)
+        rl.close_run(collector, train_env, eval_env)
 
 
 if __name__ == "__main__":

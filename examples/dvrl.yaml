@@ -45,6 +45,7 @@ logger:
   num_test_episodes: 4           # greedy episodes per evaluation (a SerialEnv of that many)
   checkpoint_interval: 20_000    # frames between checkpoints (also one at the end)
   checkpoint_minutes: 10         # ... and every this many minutes of wall clock (0: never by time)
+  pictures: true                 # the belief picture of an evaluation episode to the logger (animation + strip)
   progress: true
 resume: false                    # true: continue the run in logger.out from its checkpoint.pt (same settings)
 threads: 2                       # torch threads; use 1 when another job shares the 2 cores
@@ -54,3 +55,40 @@ hydra:
     dir: ${logger.out}/hydra
   job:
     chdir: false
+  help:                          # `swb-dvrl --help` and `python examples/dvrl.py --help`: plain text
+    template: |-
+      swb-dvrl: DVRL, the paper's task-aware baseline: A2C whose AESMC world model (an unstructured
+      belief, capacity matched to SWB) is trained jointly with the agent, the reward loss plus
+      loss.elbo_coeff * -ELBO. ParallelEnv of the game -> DVRLTransform (K particles per env) -> RewardSum,
+      StepCounter; Collector -> DVRLLoss (re-filter the batch with gradients, GAE, A2CLoss) -> one Adam step.
+      At every evaluation the mean reward and the belief picture of one episode (observations above the
+      belief's reconstruction) go to the logger. Writes summary.json, checkpoint.pt (resumable),
+      world_model.pt and logs/ into logger.out.
+
+      Options (KEY=VALUE, hydra overrides; the defaults are examples/dvrl.yaml's, [now] as set):
+        env.id=ID                     the game [${env.id}]
+        env.num_envs=N                training envs [${env.num_envs}]
+        env.batched=KIND              parallel (ParallelEnv) | serial (SerialEnv) [${env.batched}]
+        env.max_steps=T               episode length [${env.max_steps}]
+        env.observable=BOOL           hidden sprites drawn hollow [${env.observable}]
+        model.preset=NAME             sprites (matched to SWB) | tiny [${model.preset}]
+        model.checkpoint=FILE         start from an AESMC model.pt [${model.checkpoint}]
+        model.num_particles=K         particles of the belief [${model.num_particles}]
+        loss.elbo_coeff=L             weight of -ELBO in the loss [${loss.elbo_coeff}]
+        collector.frames_per_batch=F  frames per update [${collector.frames_per_batch}]
+        collector.total_frames=F      frames in all [${collector.total_frames}]
+        optim.lr=LR                   Adam learning rate [${optim.lr}]
+        logger.backend=KIND           csv | tensorboard | wandb | none [${logger.backend}]
+        logger.out=DIR                where it writes (default: a dated folder)
+        logger.test_interval=F        frames between evaluations [${logger.test_interval}]
+        logger.pictures=BOOL          belief picture of an evaluation episode to the logger [${logger.pictures}]
+        resume=BOOL                   continue the run in logger.out [${resume}]
+        threads=N                     torch threads [${threads}]
+
+      Examples:
+        swb-dvrl
+        swb-dvrl logger.out=RUN resume=true
+        swb-dvrl model.checkpoint=outputs/aesmc/model.pt
+        python examples/dvrl.py env.observable=true          (the same job, from a checkout)
+
+      swb-dvrl --cfg job prints the whole config; --hydra-help lists hydra's own flags.

@@ -23,22 +23,15 @@ import hydra
 import torch
 import tqdm
 from omegaconf import DictConfig, OmegaConf
-from rl_common import (
-    RunRecord,
-    build_run,
-    check_batch_sizes,
-    check_finite,
-    crossed,
-    evaluate,
-    finish_run,
-    gradient_step,
-    start_training,
-    save_checkpoint,
-)
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.data.replay_buffers.samplers import SamplerWithoutReplacement
 from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
+
+if __package__:  # torchrl_swb.examples.ppo: the swb-ppo console script
+    from . import rl_common as rl
+else:  # python examples/ppo.py: examples/ is on sys.path
+    import rl_common as rl
 
 
 @hydra.main(config_path=".", config_name="ppo", version_base="1.3")
@@ -46,67 +39,71 @@ def main(cfg: DictConfig) -> None:
     torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.env.seed)
     t0 = time.time()
-    check_batch_sizes(frames_per_batch=cfg.collector.frames_per_batch, num_envs=cfg.env.num_envs,
-                      total_frames=cfg.collector.total_frames)
+    rl.check_batch_sizes(frames_per_batch=cfg.collector.frames_per_batch, num_envs=cfg.env.num_envs,
+                         total_frames=cfg.collector.total_frames)
     if cfg.loss.mini_batch_size < 1 or cfg.collector.frames_per_batch % cfg.loss.mini_batch_size:
         raise ValueError(f"loss.mini_batch_size={cfg.loss.mini_batch_size} must divide "
                          f"collector.frames_per_batch={cfg.collector.frames_per_batch}")
     num_mini_batches = cfg.collector.frames_per_batch // cfg.loss.mini_batch_size
 
     # --- world model, envs, agent ----------------------------------------------------------------
-    model, train_env, eval_env, actor, critic = build_run(cfg)
+    model, train_env, eval_env, actor, critic = rl.build_run(cfg)
+    collector = None
+    try:
+        # --- algorithm: GAE + clipped PPO on minibatches -----------------------------------------------
+        advantage = GAE(gamma=cfg.loss.gamma, lmbda=cfg.loss.gae_lambda, value_network=critic,
+                        average_gae=cfg.loss.average_gae)
+        loss_module = ClipPPOLoss(actor_network=actor, critic_network=critic, clip_epsilon=cfg.loss.clip_epsilon,
+                                  entropy_coeff=cfg.loss.entropy_coeff, critic_coeff=cfg.loss.critic_coeff,
+                                  loss_critic_type=cfg.loss.loss_critic_type,
+                                  normalize_advantage=cfg.loss.normalize_advantage)
+        optimizer = torch.optim.Adam(loss_module.parameters(), lr=cfg.optim.lr, eps=cfg.optim.eps)
+        buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(cfg.collector.frames_per_batch),
+                                        sampler=SamplerWithoutReplacement(), batch_size=cfg.loss.mini_batch_size)
+        record = rl.RunRecord(cfg.logger.out, backend=cfg.logger.backend, exp_name=cfg.logger.exp_name,
+                              resume=bool(cfg.resume), num_particles=cfg.world_model.num_particles,
+                              belief_model=model if cfg.logger.get("pictures", True) else None)
+        settings = OmegaConf.to_container(cfg, resolve=True)
 
-    # --- algorithm: GAE + clipped PPO on minibatches -----------------------------------------------
-    advantage = GAE(gamma=cfg.loss.gamma, lmbda=cfg.loss.gae_lambda, value_network=critic,
-                    average_gae=cfg.loss.average_gae)
-    loss_module = ClipPPOLoss(actor_network=actor, critic_network=critic, clip_epsilon=cfg.loss.clip_epsilon,
-                              entropy_coeff=cfg.loss.entropy_coeff, critic_coeff=cfg.loss.critic_coeff,
-                              loss_critic_type=cfg.loss.loss_critic_type,
-                              normalize_advantage=cfg.loss.normalize_advantage)
-    optimizer = torch.optim.Adam(loss_module.parameters(), lr=cfg.optim.lr, eps=cfg.optim.eps)
-    buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(cfg.collector.frames_per_batch),
-                                    sampler=SamplerWithoutReplacement(), batch_size=cfg.loss.mini_batch_size)
-    record = RunRecord(cfg.logger.out, backend=cfg.logger.backend, exp_name=cfg.logger.exp_name,
-                       resume=bool(cfg.resume))
-    settings = OmegaConf.to_container(cfg, resolve=True)
+        def checkpoint(frames):
+            rl.save_checkpoint(record.out / "checkpoint.pt", actor=actor, critic=critic, optimizer=optimizer,
+                               frames=frames, world_model_config=model.config, settings=settings, record=record)
 
-    def checkpoint(frames):
-        save_checkpoint(record.out / "checkpoint.pt", actor=actor, critic=critic, optimizer=optimizer,
-                        frames=frames, world_model_config=model.config, settings=settings, record=record)
+        # --- training loop ---------------------------------------------------------------------------------
+        frames, collector, clock = rl.start_training(cfg, "ppo", train_env=train_env, actor=actor,
+                                                     critic=critic, optimizer=optimizer, record=record,
+                                                     settings=settings, eval_env=eval_env)
+        pbar = tqdm.tqdm(total=cfg.collector.total_frames, initial=frames, disable=not cfg.logger.progress)
+        for batch in collector or []:  # [num_envs, frames_per_batch // num_envs]
+            before, frames = frames, frames + batch.numel()
+            steps = []
+            for _ in range(cfg.loss.ppo_epochs):
+                with torch.no_grad():  # advantages from the critic of this epoch
+                    batch = advantage(batch)
+                buffer.extend(batch.reshape(-1))  # overwrites the previous epoch's copy
+                for _ in range(num_mini_batches):
+                    steps.append(rl.gradient_step(loss_module, optimizer, buffer.sample(),
+                                                  max_grad_norm=cfg.optim.max_grad_norm))
+            losses = {k: sum(s[k] for s in steps) / len(steps) for k in steps[0]}  # mean over minibatches
+            rl.check_finite(losses, frames)
+            record.train_batch(frames, batch, losses)
+            collector.update_policy_weights_()
+            if rl.crossed(cfg.logger.test_interval, before, frames):
+                mean = record.evaluate(frames, actor, eval_env, max_steps=cfg.env.max_steps)
+                pbar.set_postfix(eval_reward=f"{mean:.2f}")
+            if clock.due(before, frames):
+                checkpoint(frames)
+            pbar.update(batch.numel())
+        pbar.close()
+        if collector is not None:
+            collector.shutdown()
 
-    # --- training loop ---------------------------------------------------------------------------------
-    frames, collector, clock = start_training(cfg, "ppo", train_env=train_env, actor=actor, critic=critic,
-                                              optimizer=optimizer, record=record, settings=settings,
-                                              eval_env=eval_env)
-    pbar = tqdm.tqdm(total=cfg.collector.total_frames, initial=frames, disable=not cfg.logger.progress)
-    for batch in collector or []:  # [num_envs, frames_per_batch // num_envs]
-        before, frames = frames, frames + batch.numel()
-        steps = []
-        for _ in range(cfg.loss.ppo_epochs):
-            with torch.no_grad():  # advantages from the critic of this epoch
-                batch = advantage(batch)
-            buffer.extend(batch.reshape(-1))  # overwrites the previous epoch's copy
-            for _ in range(num_mini_batches):
-                steps.append(gradient_step(loss_module, optimizer, buffer.sample(),
-                                           max_grad_norm=cfg.optim.max_grad_norm))
-        losses = {k: sum(s[k] for s in steps) / len(steps) for k in steps[0]}  # mean over minibatches
-        check_finite(losses, frames)
-        record.train_batch(frames, batch, losses)
-        collector.update_policy_weights_()
-        if crossed(cfg.logger.test_interval, before, frames):
-            mean = record.evaluation(frames, evaluate(actor, eval_env, max_steps=cfg.env.max_steps))
-            pbar.set_postfix(eval_reward=f"{mean:.2f}")
-        if clock.due(before, frames):
-            checkpoint(frames)
-        pbar.update(batch.numel())
-    pbar.close()
-    if collector is not None:
-        collector.shutdown()
-
-    # --- final evaluation, checkpoint, summary --------------------------------------------------------
-    path = finish_run(record, actor, eval_env, frames=frames, max_steps=cfg.env.max_steps, checkpoint=checkpoint)
-    print(f"ppo: {frames} frames in {time.time() - t0:.0f} s; eval reward {record.eval_rewards[0]['mean']:.2f} -> "
-          f"{record.eval_rewards[-1]['mean']:.2f}; last loss {record.losses[-1]['loss']:.4f}; wrote {path}")
+        # --- final evaluation, checkpoint, summary --------------------------------------------------------
+        path = rl.finish_run(record, actor, eval_env, frames=frames, max_steps=cfg.env.max_steps, checkpoint=checkpoint)
+        print(f"ppo: {frames} frames in {time.time() - t0:.0f} s; eval reward {record.eval_rewards[0]['mean']:.2f} -> "
+              f"{record.eval_rewards[-1]['mean']:.2f}; last loss {record.losses[-1]['loss']:.4f}; wrote {path}")
+    finally:  # every process ends: the collector's and the envs' workers (ParallelEnv)
+        rl.close_run(collector, train_env, eval_env)
 
 
 if __name__ == "__main__":

@@ -45,6 +45,7 @@ logger:
   num_test_episodes: 4           # greedy episodes per evaluation (a SerialEnv of that many)
   checkpoint_interval: 20_000    # frames between checkpoints (also one at the end)
   checkpoint_minutes: 10         # ... and every this many minutes of wall clock (0: never by time)
+  pictures: true                 # the belief picture of an evaluation episode to the logger (animation + strip)
   progress: true
 resume: false                    # true: continue the run in logger.out from its checkpoint.pt (same settings)
 threads: 2                       # torch threads; use 1 when another job shares the 2 cores
@@ -54,3 +55,42 @@ hydra:
     dir: ${logger.out}/hydra
   job:
     chdir: false
+  help:                          # `swb-ppo --help` and `python examples/ppo.py --help`: plain text
+    template: |-
+      swb-ppo: PPO (clipped) on the Structured World Belief of the Branching Sprites Game: the agent
+      reads the belief, never the frame. TorchRL's stock recipe: a ParallelEnv of the game -> SWBTransform
+      (a frozen world model, K particles per env) -> RewardSum, StepCounter; actor and critic each encode
+      the belief; Collector -> GAE -> ClipPPOLoss on minibatches,
+      loss.ppo_epochs passes over each batch.
+      At every evaluation (greedy episodes) the mean reward and the belief picture of one episode go
+      to the logger. Writes summary.json, checkpoint.pt (resumable) and logs/ (the TorchRL logger's
+      files) into logger.out.
+
+      Options (KEY=VALUE, hydra overrides; the defaults are examples/ppo.yaml's, [now] as set):
+        env.id=ID                     the game [${env.id}]
+        env.num_envs=N                training envs [${env.num_envs}]
+        env.batched=KIND              parallel (ParallelEnv) | serial (SerialEnv) [${env.batched}]
+        env.max_steps=T               episode length [${env.max_steps}]
+        env.observable=BOOL           hidden sprites drawn hollow [${env.observable}]
+        world_model.pretrained=NAME   a shipped world model [${world_model.pretrained}]
+        world_model.checkpoint=FILE   a model.pt of swb-pretrain (wins when set) [${world_model.checkpoint}]
+        world_model.num_particles=K   particles of the belief [${world_model.num_particles}]
+        world_model.random_init=BOOL  an untrained model (smoke tests only) [${world_model.random_init}]
+        collector.frames_per_batch=F  frames per update [${collector.frames_per_batch}]
+        collector.total_frames=F      frames in all [${collector.total_frames}]
+        optim.lr=LR                   Adam learning rate [${optim.lr}]
+        logger.backend=KIND           csv | tensorboard | wandb | none [${logger.backend}]
+        logger.out=DIR                where it writes (default: a dated folder)
+        logger.test_interval=F        frames between evaluations [${logger.test_interval}]
+        logger.pictures=BOOL          belief picture of an evaluation episode to the logger [${logger.pictures}]
+        resume=BOOL                   continue the run in logger.out [${resume}]
+        threads=N                     torch threads [${threads}]
+        loss.mini_batch_size=M        minibatch size (divides frames_per_batch) [${loss.mini_batch_size}]
+        loss.ppo_epochs=E             passes over each batch [${loss.ppo_epochs}]
+
+      Examples:
+        swb-ppo world_model.checkpoint=outputs/pretrain/model.pt
+        swb-ppo logger.out=RUN resume=true
+        python examples/ppo.py env.observable=true          (the same job, from a checkout)
+
+      swb-ppo --cfg job prints the whole config; --hydra-help lists hydra's own flags.

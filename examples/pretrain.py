@@ -19,7 +19,11 @@ writes OUT/refit.json; ``refit.checkpoint`` does that to a trained model without
 Writes OUT/model.pt (the world model, `SWBWorldModel.load`), OUT/train_state.pt (resumable),
 OUT/history.json (the training curve), OUT/eval.json (held-out tracking figures) and the
 logger's files under OUT/logs (a fresh run into a used OUT renames the old OUT/logs/pretrain to
-pretrain.old1, .old2, ...; ``resume=true`` appends to it).
+pretrain.old1, .old2, ...; ``resume=true`` appends to it). At every held-out evaluation the
+logger also gets the belief picture of held-out episode 0 (``eval.pictures``; an animation and a
+strip: TensorBoard's Images tab, W&B media, or for ``logger=csv`` the files
+OUT/logs/pretrain/videos/heldout/belief_IT.gif and belief_strip_IT.png, mp4 / pt by the CSV
+logger's video format when it can write them; the end-of-run one as videos/final/).
 """
 import json
 import time
@@ -35,6 +39,7 @@ from torchrl_swb.evaluate import heldout_episodes, tracking_figures
 from torchrl_swb.model import SWBWorldModel
 from torchrl_swb.refit import refit_prior
 from torchrl_swb.train import TrainConfig, set_aside_logs, train
+from torchrl_swb.viz import log_belief
 
 
 def make_logger(kind: str, out: Path, resume: bool = False):
@@ -57,13 +62,17 @@ def heldout_progress(model, cfg: DictConfig, out: Path, logger, space_iterations
     curriculum), the quick tracking figures (with ``test_overrides`` set; before the refit) on
     ``eval.progress_episodes`` held-out episodes (K = 10)
     go into the log row (``row["heldout"]``, so history.json carries the time-to-quality curve),
-    the logger (``heldout/NAME``) and a snapshot ``OUT/model_latest.pt``."""
+    the logger (``heldout/NAME``) and a snapshot ``OUT/model_latest.pt``; with ``eval.pictures``
+    the belief picture of the first of those episodes (K = 10, filtered as the figures) goes to the
+    logger too, as ``heldout/belief`` (every step) and ``heldout/belief_strip`` (every 5th step),
+    at the iteration (:func:`torchrl_swb.viz.log_belief`)."""
     every = cfg.eval.get("every_minutes")
     if not every or cfg.eval.get("progress_episodes", 0) <= 0:
         return None
     episodes = heldout_episodes(cfg.data.env_id, num_episodes=cfg.eval.progress_episodes, steps=cfg.eval.steps,
                                 image_size=model.config.image_size)
     last = {"wall": None}
+    pictures = logger is not None and cfg.eval.get("pictures", True)
 
     def on_log(row: dict) -> None:
         if row["iteration"] <= space_iterations:
@@ -76,6 +85,8 @@ def heldout_progress(model, cfg: DictConfig, out: Path, logger, space_iterations
         model.config = trained.replace(**test_overrides)  # filter as the finished model will
         try:
             figures = tracking_figures(model, episodes, num_particles=10)
+            if pictures:
+                log_belief(logger, model, episodes[0], step=row["iteration"], num_particles=10, name="heldout/belief")
         finally:
             model.config = trained
         row["heldout"] = {k: figures[k] for k in FIGURES}
@@ -199,6 +210,9 @@ def main(cfg: DictConfig) -> None:
         figures = tracking_figures(model, episodes, num_particles=10)
         (out / "eval.json").write_text(json.dumps(figures, indent=2, default=float))
         print("held-out: " + ", ".join(f"{k} {figures[k]:.3f}" for k in FIGURES))
+        if logger is not None and cfg.eval.get("pictures", True):  # the finished model's belief, after the refit
+            step = history[-1]["iteration"] if history else 0
+            log_belief(logger, model, episodes[0], step=step, num_particles=10, name="final/belief")
 
 
 if __name__ == "__main__":

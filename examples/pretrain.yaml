@@ -66,6 +66,7 @@ eval:
   steps: 50
   every_minutes: 5               # ... and during training on progress_episodes (time-to-quality curve)
   progress_episodes: 10
+  pictures: true                 # ... and the belief picture of held-out episode 0 to the logger (animation + strip)
 out: outputs/pretrain
 resume: false
 logger: csv                      # csv | tensorboard | none
@@ -77,3 +78,39 @@ hydra:
     dir: outputs/hydra/pretrain/${now:%Y-%m-%d_%H-%M-%S}
   job:
     chdir: false
+  help:                          # `swb-pretrain --help` and `python examples/pretrain.py --help`: plain text
+    template: |-
+      swb-pretrain: pretrain the SWB world model on a recorded dataset (recorded first if missing).
+
+      A SPACE curriculum, then the AESMC ELBO; after training the inference switches (test_overrides)
+      are set on the model and its prior head is refit on visible transitions. Every eval.every_minutes
+      the quick tracking figures of held-out episodes go to the log and the logger, with the belief
+      picture of held-out episode 0 (an animation and a strip). Writes OUT/model.pt, OUT/train_state.pt
+      (resumable), OUT/history.json, OUT/eval.json and the logger's files under OUT/logs.
+      Other configs: --config-name pretrain_maze | pretrain_foodchase.
+
+      Options (KEY=VALUE, hydra overrides; the defaults are examples/pretrain.yaml's, [now] as set):
+        model.preset=NAME         sprites | maze | foodchase | tiny [${model.preset}]
+        model.kind=KIND           swb | aesmc (the unstructured baseline) [${model.kind}]
+        model.init=FILE           start from a model file's weights [${model.init}]
+        data.path=DIR             the dataset (recorded there if missing) [${data.path}]
+        data.env_id=ID            the env it records [${data.env_id}]
+        data.num_episodes=E       episodes to record [${data.num_episodes}]
+        train.iterations=N        training steps [${train.iterations}]
+        train.space_iterations=N  of those, SPACE curriculum steps [${train.space_iterations}]
+        train.max_minutes=M       wall-clock cap (checkpointed) [${train.max_minutes}]
+        refit.iterations=N        prior refit steps after training (0: off) [${refit.iterations}]
+        eval.every_minutes=M      held-out figures and belief picture every M min [${eval.every_minutes}]
+        eval.pictures=BOOL        belief pictures to the logger [${eval.pictures}]
+        logger=KIND               csv | tensorboard | wandb | none [${logger}]
+        out=DIR                   where it writes [${out}]
+        resume=BOOL               continue a killed run in OUT [${resume}]
+        threads=N                 torch threads [${threads}]
+
+      Examples:
+        swb-pretrain
+        swb-pretrain resume=true
+        swb-pretrain model.preset=tiny train.iterations=20 data.num_episodes=4 data.path=/tmp/d out=/tmp/p
+        python examples/pretrain.py --config-name pretrain_maze          (the same job, from a checkout)
+
+      swb-pretrain --cfg job prints the whole config; --hydra-help lists hydra's own flags.

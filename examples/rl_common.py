@@ -7,16 +7,27 @@ own trainable :class:`~torchrl_swb.agent.BeliefEncoder`. Everything after that i
     world model  = load_world_model(...)           # a checkpoint, a shipped name, or random (smoke only)
     env          = make_env(...)                   # TransformedEnv(ParallelEnv(n, gym), Compose(SWB, ...))
     actor, critic = make_actor_critic(...)          # ProbabilisticActor / ValueOperator over the belief
-    evaluate(actor, eval_env)                       # one episode per eval env, mean episode reward
+    record.evaluate(frames, actor, eval_env)        # one episode per eval env; rewards and the belief picture
     save_checkpoint(path, ...), RunRecord           # atomic files in the run's folder
+    close_run(collector, train_env, eval_env)       # in a ``finally``: no ParallelEnv worker outlives the run
 
 Gradients: the world model is frozen (``SWBTransform`` computes the belief without gradients), so
 the losses' gradients stop at the belief and train only the two encoders and their heads.
 
-Nothing here reads a hydra config: every function takes plain keyword arguments.
+Belief pictures: at every evaluation :class:`RunRecord` logs the belief of the first evaluation
+episode (env 0 of the greedy rollout, played to its end) through the TorchRL logger, as
+``eval/belief`` (an animation of every step) and ``eval/belief_strip`` (every 5th step), with
+:func:`torchrl_swb.viz.log_belief`: the episode's frames and actions are filtered again with the
+run's world model and K (seed 0), so the picture is a fresh draw of the belief the agent read on
+that episode, with each particle's lineage (the transform keeps no ancestors). The CSV logger
+puts them under ``logger.out/logs/EXP/videos/eval/``; ``logger.pictures=false`` turns them off.
+
+Nothing here reads a hydra config: every function takes plain keyword arguments (except
+:func:`build_run` and :func:`start_training`, which read the scripts' config).
 """
 from __future__ import annotations
 
+import contextlib
 import functools
 import json
 import math
@@ -39,6 +50,7 @@ from torchrl_swb.config import SWBConfig
 from torchrl_swb.envs import make_torchrl_env
 from torchrl_swb.model import SWBWorldModel
 from torchrl_swb.transform import SWBTransform
+from torchrl_swb.viz import episode_from_rollout, log_belief
 
 #: keys of the two embeddings (distinct, so the critic never overwrites the actor's in a batch)
 ACTOR_EMBEDDING, CRITIC_EMBEDDING, LOGITS = "actor_belief_embedding", "critic_belief_embedding", "logits"
@@ -150,10 +162,16 @@ def build_run(cfg) -> tuple:
                       image_size=cfg.env.image_size, observable=cfg.env.observable)
     train_env = make_env(cfg.env.id, model, num_envs=cfg.env.num_envs, batched=cfg.env.batched,
                          seed=cfg.env.seed, **env_kwargs)
-    eval_env = make_env(cfg.env.id, model, num_envs=cfg.logger.num_test_episodes, batched="serial",
-                        seed=cfg.env.seed + 1000, **env_kwargs)
-    actor, critic = make_actor_critic(model.config, train_env.action_spec.n, train_env.action_spec,
-                                      embedding_dim=cfg.model.embedding_dim, hidden_dim=cfg.model.hidden_dim)
+    eval_env = None
+    try:
+        eval_env = make_env(cfg.env.id, model, num_envs=cfg.logger.num_test_episodes, batched="serial",
+                            seed=cfg.env.seed + 1000, **env_kwargs)
+        actor, critic = make_actor_critic(model.config, train_env.action_spec.n, train_env.action_spec,
+                                          embedding_dim=cfg.model.embedding_dim, hidden_dim=cfg.model.hidden_dim)
+    except BaseException:  # no worker of the training env left running
+        with contextlib.suppress(Exception):
+            close_run(None, train_env, eval_env)
+        raise
     return model, train_env, eval_env, actor, critic
 
 
@@ -194,18 +212,54 @@ def finished_episode_rewards(batch: TensorDictBase) -> torch.Tensor:
 
 
 @torch.no_grad()
+def evaluation_rollout(actor, env: TransformedEnv, *, max_steps: int) -> TensorDictBase:
+    """One episode per env of ``env`` with the greedy (mode) action: the rollout ``[E, max_steps]``."""
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        return env.rollout(max_steps, actor, auto_reset=True, break_when_any_done=False)
+
+
+def rollout_rewards(rollout: TensorDictBase, max_steps: int) -> list[float]:
+    """The total rewards of the episodes that end in an evaluation rollout.
+
+    Raises:
+        RuntimeError: no episode ended within ``max_steps`` steps (``max_steps`` below the env's).
+    """
+    rewards = finished_episode_rewards(rollout)  # the game truncates every episode at env.max_steps
+    if rewards.numel() == 0:
+        raise RuntimeError(f"no evaluation episode ended within {max_steps} steps: pass the env's max_steps")
+    return [float(r) for r in rewards]
+
+
 def evaluate(actor, env: TransformedEnv, *, max_steps: int) -> list[float]:
     """One episode per env of ``env`` with the greedy (mode) action; returns their total rewards.
 
     Raises:
         RuntimeError: no episode ended within ``max_steps`` steps (``max_steps`` below the env's).
     """
-    with set_exploration_type(ExplorationType.DETERMINISTIC):
-        rollout = env.rollout(max_steps, actor, auto_reset=True, break_when_any_done=False)
-    rewards = finished_episode_rewards(rollout)  # the game truncates every episode at env.max_steps
-    if rewards.numel() == 0:
-        raise RuntimeError(f"no evaluation episode ended within {max_steps} steps: pass the env's max_steps")
-    return [float(r) for r in rewards]
+    return rollout_rewards(evaluation_rollout(actor, env, max_steps=max_steps), max_steps)
+
+
+def close_run(collector=None, *envs) -> None:
+    """Shut the collector down and close every env not closed yet (``None`` entries skipped).
+
+    Call it in a ``finally``: a ``ParallelEnv`` left open keeps its worker processes, and the
+    interpreter then hangs at exit. Every step runs even when an earlier one fails; the first error
+    is raised at the end.
+    """
+    errors = []
+    if collector is not None:
+        try:
+            collector.shutdown()
+        except Exception as err:  # noqa: BLE001 - the envs are still closed below
+            errors.append(err)
+    for env in envs:
+        try:
+            if env is not None and not env.is_closed:
+                env.close()
+        except Exception as err:  # noqa: BLE001
+            errors.append(err)
+    if errors:
+        raise errors[0]
 
 
 # ------------------------------------------------------------------------------------ run files
@@ -296,7 +350,7 @@ def start_training(cfg, name: str, *, train_env, actor, critic, optimizer, recor
                             record=record, settings=settings, world_model=world_model)
         print(f"{name}: resumed at {frames} frames from {record.out / 'checkpoint.pt'}")
     else:
-        record.evaluation(frames, evaluate(actor, eval_env, max_steps=cfg.env.max_steps))  # the untrained policy
+        record.evaluate(frames, actor, eval_env, max_steps=cfg.env.max_steps)  # the untrained policy
     remaining = cfg.collector.total_frames - frames
     collector = None if remaining <= 0 else Collector(
         train_env, actor, frames_per_batch=cfg.collector.frames_per_batch, total_frames=remaining,
@@ -320,13 +374,17 @@ class CheckpointClock:
 
 
 class RunRecord:
-    """The curves of a run, the TorchRL logger (``get_logger``: csv, tensorboard, or none) and the summary.
+    """The curves of a run, the TorchRL logger (``get_logger``: csv, tensorboard, wandb, or none) and the summary.
 
     ``summary.json`` = ``{frames, eval_rewards: [{frames, mean, episodes}], train_reward_curve:
     [{frames, mean}], losses: [{frames, loss_*...}]}``, written atomically at :meth:`finish`.
+
+    With ``belief_model`` (and a logger), :meth:`evaluate` also logs the belief picture of the
+    first evaluation episode, filtered with ``num_particles`` particles (the module docstring).
     """
 
-    def __init__(self, out, *, backend: str, exp_name: str, resume: bool = False):
+    def __init__(self, out, *, backend: str, exp_name: str, resume: bool = False, belief_model=None,
+                 num_particles: int = 10):
         from torchrl.record.loggers import get_logger
 
         from torchrl_swb.train import set_aside_logs
@@ -338,6 +396,7 @@ class RunRecord:
         self.logger = None if backend in ("", "none", None) else get_logger(
             backend, logger_name=str(self.out / "logs"), experiment_name=exp_name)
         self.eval_rewards, self.train_reward_curve, self.losses = [], [], []
+        self.belief_model, self.num_particles = belief_model, num_particles
         self.started, self.wall_before = time.time(), 0.0  # wall clock of this process, and of the run before a resume
 
     def wall_s(self) -> float:
@@ -362,6 +421,17 @@ class RunRecord:
         mean = sum(episode_rewards) / len(episode_rewards)
         self.eval_rewards.append({"frames": frames, "mean": mean, "episodes": episode_rewards})
         self.log(frames, **{"eval/reward": mean})
+        return mean
+
+    def evaluate(self, frames: int, actor, env: TransformedEnv, *, max_steps: int) -> float:
+        """Greedy episodes on ``env`` (:func:`evaluation_rollout`): their rewards into the curves and
+        the logger (:meth:`evaluation`), and the belief picture of env 0's episode into the logger
+        (``eval/belief``, ``eval/belief_strip`` at ``frames``). Returns the mean episode reward."""
+        rollout = evaluation_rollout(actor, env, max_steps=max_steps)
+        mean = self.evaluation(frames, rollout_rewards(rollout, max_steps))
+        if self.logger is not None and self.belief_model is not None:
+            log_belief(self.logger, self.belief_model, episode_from_rollout(rollout), step=frames,
+                       num_particles=self.num_particles, name="eval/belief")
         return mean
 
     def state(self) -> dict:
@@ -422,7 +492,7 @@ def finish_run(record: "RunRecord", actor, eval_env, *, frames: int, max_steps: 
     """End of a training run: a last evaluation (unless one ran at ``frames``), close the eval env,
     a last checkpoint (``checkpoint(frames)``) and the summary; returns the summary's path."""
     if record.eval_rewards[-1]["frames"] != frames:
-        record.evaluation(frames, evaluate(actor, eval_env, max_steps=max_steps))
-    eval_env.close()
+        record.evaluate(frames, actor, eval_env, max_steps=max_steps)
+    close_run(None, eval_env)
     checkpoint(frames)
     return record.finish(frames, wall_s=record.wall_s())

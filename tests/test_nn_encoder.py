@@ -212,26 +212,13 @@ def test_bad_images_are_refused():
         GridEncoder(image_size=64, grid_size=12)
 
 
-@pytest.mark.parametrize("from_glimpse", [False, True])
-def test_what_from_glimpse_reads_the_image_inside_the_cells_box_only(from_glimpse):
-    """With the backbone silenced (every cell's features equal on any image), z_what can only
-    come from the crop: with ``what_from_glimpse`` it changes when the pixels inside a cell's box
-    change and not when pixels far outside it do; without it, it changes for neither."""
-    enc = _small_encoder(image_size=32, grid_size=4, what_from_glimpse=from_glimpse, max_scale=0.2)
+def test_what_reads_the_cells_features_only():
+    """With the backbone silenced (every cell's features equal on any image), z_what is the same
+    whatever the pixels: it comes from the cell's features alone (the paper's encoder)."""
+    enc = _small_encoder(image_size=32, grid_size=4, max_scale=0.2)
     with torch.no_grad():
         for p in enc.backbone.parameters():
             p.zero_()
     x = torch.rand(1, 3, 32, 32, generator=torch.Generator().manual_seed(1))
-    cells = enc(x)
-    c = 0  # the top-left cell: its box lies inside the top-left 8 x 8 pixels (centre +- 0.2 of the image)
-    assert bool((cells.position[0, c] - cells.scale[0, c] / 2 > -1).all())
-    inside, outside = x.clone(), x.clone()
-    inside[..., :8, :8] = 1.0 - inside[..., :8, :8]
-    outside[..., 16:, 16:] = 1.0 - outside[..., 16:, 16:]
-    what = lambda img: enc(img).what_loc[0, c]  # noqa: E731
-    torch.testing.assert_close(what(outside), cells.what_loc[0, c])
-    changed = (what(inside) - cells.what_loc[0, c]).abs().max().item()
-    assert (changed > 1e-3) if from_glimpse else (changed == 0.0)
-    if from_glimpse:  # and the crop encoder trains through the SPACE loss
-        enc.space_loss(x, generator=torch.Generator().manual_seed(0)).loss.backward()
-        assert enc.what_glimpse.net[0].weight.grad.abs().sum() > 0
+    other = 1.0 - x
+    torch.testing.assert_close(enc(other).what_loc, enc(x).what_loc)

@@ -195,36 +195,14 @@ def test_compositing_gradients_pass_gradcheck():
     assert torch.autograd.gradcheck(f, (glimpses, where, presence, bg), eps=1e-6, atol=1e-5)
 
 
-def test_sum_compositing_adds_duplicates_where_depth_compositing_is_idempotent():
-    """Two opaque copies of one glimpse: 'depth' renders one copy, 'sum' twice its colour."""
+def test_depth_compositing_is_idempotent_a_duplicate_costs_the_likelihood_nothing():
+    """Two opaque copies of one glimpse at one place render exactly like one copy."""
     rgba = _opaque([0.4, 0.2, 0.1])
     g = torch.stack([rgba, rgba])[None]  # [1, 2, 4, 8, 8]
     w = torch.stack([_where(4, 4, 8, 0.0), _where(4, 4, 8, 0.0)])[None]
     depth = composite_glimpses(g, w, S)[0]
-    summed = composite_glimpses(g, w, S, mode="sum")[0]
     torch.testing.assert_close(depth[:, 4:12, 4:12], rgba[:3], atol=1e-5, rtol=0)
-    torch.testing.assert_close(summed[:, 4:12, 4:12], 2 * rgba[:3], atol=1e-5, rtol=0)
-    # a duplicate is rejected by the likelihood under 'sum' only
     x = composite_glimpses(g[:, :1], w[:, :1], S)[0]
     one = gaussian_log_likelihood(x, x, 0.05)
     assert torch.isclose(gaussian_log_likelihood(x, depth, 0.05), one, atol=1e-2)
-    assert gaussian_log_likelihood(x, summed, 0.05) < one - 1000
-
-
-def test_sum_compositing_matches_depth_without_overlap_and_follows_its_formula():
-    gen = torch.Generator().manual_seed(1)
-    g = torch.rand(1, 2, 4, 8, 8, generator=gen)
-    w = torch.stack([_where(0, 0, 8, 0.3), _where(16, 16, 8, 0.0)])[None]  # disjoint boxes
-    bg = torch.rand(3, S, S, generator=gen)
-    torch.testing.assert_close(composite_glimpses(g, w, S, background=bg, mode="sum"),
-                               composite_glimpses(g, w, S, background=bg), atol=1e-5, rtol=0)
-    # overlapping half-transparent glimpses: mu = sum a_n rgb_n + (1 - min(1, sum a_n)) bg
-    g[..., 3, :, :] = torch.tensor([0.3, 0.9]).view(2, 1, 1)
-    w = torch.stack([_where(4, 4, 8, 0.0), _where(4, 4, 8, 0.5)])[None]
-    img = composite_glimpses(g, w, S, background=bg, mode="sum")[0]
-    a, rgb = g[0, :, 3:, :, :], g[0, :, :3, :, :]
-    want = (a * rgb).sum(0) + (1 - a.sum(0).clamp(max=1)) * bg[:, 4:12, 4:12]
-    torch.testing.assert_close(img[:, 4:12, 4:12], want, atol=1e-5, rtol=0)
-    with pytest.raises(ValueError, match="mode"):
-        composite_glimpses(g, w, S, mode="over")
 

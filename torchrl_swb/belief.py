@@ -128,7 +128,7 @@ def log_mean_exp(x: torch.Tensor, dim: int = -1, keepdim: bool = False) -> torch
         ``x`` reduced over ``dim``.
 
     >>> import torch
-    >>> log_mean_exp(torch.tensor([0.0, math.log(3.0)])).exp()
+    >>> log_mean_exp(torch.tensor([0.0, math.log(3.0)])).exp().round(decimals=4)  # float32 log/exp: ~1 ulp
     tensor(2.)
     """
     return torch.logsumexp(x, dim=dim, keepdim=keepdim) - math.log(x.shape[dim])
@@ -151,8 +151,8 @@ def elbo_term(log_weights: torch.Tensor, log_weight_increments: torch.Tensor) ->
 
     >>> import torch
     >>> uniform = torch.full((4,), -math.log(4.0))
-    >>> elbo_term(uniform, torch.zeros(4))  # weights unchanged: log 1
-    tensor(0.)
+    >>> bool(elbo_term(uniform, torch.zeros(4)).abs() < 1e-6)  # weights unchanged: log 1 = 0 (to float32 ulps)
+    True
     """
     if log_weights.shape != log_weight_increments.shape:
         raise ValueError(
@@ -180,7 +180,7 @@ def effective_sample_size(log_weights: torch.Tensor) -> torch.Tensor:
         ValueError: as :func:`normalize_log_weights`.
 
     >>> import torch
-    >>> effective_sample_size(torch.zeros(5))
+    >>> effective_sample_size(torch.zeros(5)).round(decimals=4)  # float32 log/exp: ~1 ulp
     tensor(5.)
     >>> effective_sample_size(torch.tensor([0.0, -float("inf"), -float("inf")]))
     tensor(1.)

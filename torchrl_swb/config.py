@@ -1,12 +1,19 @@
-"""Sizes and switches of the SWB world model (seed appendix "Hyper-Parameters").
+"""The two configurations of the SWB world model: its architecture and how its filter runs.
+
+:class:`SWBConfig` is what the weights depend on (the paper's sizes, appendix "Hyper-Parameters",
+and the named departures the shipped models were trained with); :class:`FilterConfig` is how
+:meth:`~torchrl_swb.model.SWBWorldModel.filter_step` uses a trained model (proposal shaping,
+imagination, lineage, geometry). A checkpoint stores both, under their own names.
 
 Example:
-    >>> from torchrl_swb.config import SWBConfig
+    >>> from torchrl_swb.config import FilterConfig, SWBConfig
     >>> cfg = SWBConfig.sprites()
     >>> (cfg.num_files, cfg.grid_size, cfg.sigma, cfg.background)
     (4, 8, 0.05, False)
     >>> SWBConfig.maze().replace(num_files=6).num_files
     6
+    >>> FilterConfig(imagination_velocity_std=0.02).imagination_velocity_std   # a number: both axes
+    (0.02, 0.02)
 """
 from __future__ import annotations
 
@@ -14,25 +21,34 @@ import dataclasses
 from dataclasses import dataclass
 
 
+#: SWBConfig fields that are not in the paper (each is measured in docs/experiments/; the shipped
+#: models were trained with the values their checkpoint stores). Everything else is the paper's.
+DEPARTURES = (
+    "slot_nms_radius", "prior_velocity_max", "prior_velocity_max_std", "background_posterior_reads_state", "background_grid",
+    "visibility_signal", "match_collision_penalty", "match_collision_radius", "new_id_log_prior",
+    "match_exclusive", "null_slot_invisible",
+)
+
+
 @dataclass(frozen=True)
 class SWBConfig:
-    """Every size and switch of :class:`~torchrl_swb.model.SWBWorldModel`.
+    """The architecture of :class:`~torchrl_swb.model.SWBWorldModel`: what its weights depend on.
 
-    Paper values (appendix table) are the defaults of the presets; the ``tiny`` preset is for tests.
+    The paper's sizes (appendix table; the presets) and the departures the shipped models were
+    trained with (:data:`DEPARTURES`, each marked "not in the paper"). How the filter *uses* a
+    trained model (proposal shaping, imagination, lineage, geometry) is a :class:`FilterConfig`.
+    A model's config is fixed when it is built.
     """
 
     # --- image and encoder (appendix "Image Encoder") -------------------------------------------
     image_size: int = 64  #: side S of the square RGB input
     grid_size: int = 8  #: G: the encoder's G x G cells
     num_slots: int = 8  #: M: top-M cells by presence become slots (+ the null slot)
-    slot_nms_radius: float = 0.0  #: > 0: a cell within this of a stronger cell's centre is no slot (not in the paper)
     feature_dim: int = 64  #: per-cell feature size of the encoder
     encoder_channels: tuple[int, ...] = (32, 64, 64)  #: CNN channels (one stride-2 conv each)
     min_scale: float = 0.05  #: smallest box side (fraction of the image) the encoder proposes
     max_scale: float = 0.25  #: largest box side (fraction of the image) the encoder proposes
     space_prior_presence: float = 0.1  #: SPACE curriculum: prior presence probability
-    glimpse_alpha_init: float = -3.0  #: initial bias of the decoded alpha logit (glimpses start faint)
-    what_from_glimpse: bool = False  #: True: each cell's z_what also reads a CNN encoding of the image crop at its box, as SPACE infers z_what (off: from the cell's features only; not in the paper)
     # --- object files (appendix table) ----------------------------------------------------------
     num_files: int = 4  #: N: object files per particle
     what_dim: int = 32  #: size of the `what` attribute
@@ -42,57 +58,38 @@ class SWBConfig:
     glimpse_dim: int = 128  #: glimpse encoding size
     mlp_dim: int = 128  #: width of the prior / posterior / interaction MLPs
     match_dim: int = 64  #: width of the file-slot matching MLPs
-    prior_init_std: float = 1.0  #: std of the prior at initialisation (its means start at residual 0)
-    prior_velocity_init_std: float = 0.1  #: ... except velocity: a broad one makes imagined files fly away
-    prior_velocity_max: float = 0.0  #: > 0: the prior's velocity mean is squashed into (-c, c) per axis, c tanh(v / c) (not in the paper)
-    imagination_velocity_std: float = 0.0  #: > 0: a file hidden at t-1 keeps its velocity plus N(0, s^2) per step, not the learned prior's (not in the paper)
-    imagination_velocity_std_y: float = 0.0  #: > 0: with imagination_velocity_std, the std along y (s then along x): a world whose hidden objects keep their x speed and branch in y; 0 = s on both axes (not in the paper)
-    prior_velocity_max_std: float = 0.0  #: > 0: the prior's velocity std is softly capped here, s c / (s + c) (not in the paper)
-    dynamics_sees_visibility: bool = True  #: False: the file interaction, prior / posterior heads and RNN get z^vis = 1 for every active file, so a hidden file is imagined by the dynamics learned on visible steps (matching still sees z^vis; not in the paper)
-    clamp_position: bool = False  #: positions are clamped to [-1, 1] per axis after each step (y only with wrap_x): a world with walls, where an imagined file must not drift out of the frame (the maze's learned prior took hidden files to x, y ~ 25; not in the paper)
-    wrap_x: bool = False  #: positions wrap in x (period 2, [-1, 1)): a world whose objects leave at the right border and re-enter at the left, as Branching Sprites (not in the paper)
-    velocity_smoothing: float = 0.0  #: β in (0, 1): each file keeps a bias-corrected running mean of its velocity over consecutive visible steps (steps > 0.5 per axis skipped as jumps), and with imagination_velocity_std > 0 a hidden file moves on at that mean instead of its last velocity (not in the paper)
-    reentry_velocity_std: float = 0.0  #: > 0: a file hidden at t-1 and visible at t has velocity std max(s, c) in p(z | z^vis = 1): it may re-emerge away from its imagined place (not in the paper)
-    reentry_velocity_std_y: float = 0.0  #: > 0: c along y only (reentry_velocity_std then along x), for a world whose hidden objects drift in y more than in x; 0 = the same c on both axes (not in the paper)
-    imagination_keeps_appearance: bool = False  #: True: a file hidden at t-1 and imagined at t keeps its depth, scale and `what` (the prior mean without its residual, no noise); its re-emergence is still scored under the learned prior (not in the paper)
-    posterior_init_std: float = 0.1  #: std of the posterior at initialisation (its means start at residual 0)
     # --- background (appendix "Background") -----------------------------------------------------
     background: bool = False  #: the background module (off for sprites, on for maze and 3D)
     background_dim: int = 16  #: background state size
-    background_posterior_reads_state: bool = True  #: False: q(z^bg_t | x_t) without z^bg_{t-1} (the prior keeps it): the inferred background cannot drift over an episode (not in the paper)
-    background_grid: int = 0  #: 0: z^bg a vector (paper); s > 0: a spatial [background_dim / s², s, s] map with convolutional prior / posterior (not in the paper; the maze's random walls)
     background_context_dim: int = 32  #: per-file background context size
-    # --- likelihood and SMC ---------------------------------------------------------------------
-    compositing: str = "depth"  #: "depth" (paper: depth-weighted mix) or "sum" (duplicates add up; not the paper's)
+    # --- likelihood and SMC in training ---------------------------------------------------------
     sigma: float = 0.05  #: fixed std of the Gaussian pixel likelihood ("Reconstruction Sigma")
     num_particles: int = 10  #: K used in training
     alpha: float = 0.6  #: soft-resampling trade-off in training (1 = plain resampling)
-    hidden_lineage: str = "joint"  #: "joint" (paper): resampling copies whole particles; "own": in eval mode a file hidden in a particle and in its ancestor, with the same id, keeps its own particle's state, so hidden objects keep K imagined trajectories (``belief.keep_hidden_lineage``; not in the paper)
-    # --- switches for baselines and ablations ---------------------------------------------------
-    object_permanence: bool = True  #: off: a file is deleted when its object turns invisible
-    match_interaction: bool = True  #: off: matching without the interaction summary
-    use_glimpse: bool = True  #: off: files are updated from the matched slot directly
-    invisibility_counter: bool = False  #: free the longest-invisible file when capacity is full
     num_actions: int = 0  #: > 0: one-hot actions condition the dynamics (the agent's object)
-    visibility_signal: str = "vimco"  #: REINFORCE signal of z^vis: "vimco" (leave-one-out) or "flip" (re-render flipped)
-    match_collision_penalty: float = 0.0  #: > 0: nats off log p(m) of a visible file per other visible file on its slot (not in the paper)
+    # --- switches of the baselines and ablations (paper §6) -------------------------------------
+    object_permanence: bool = True  #: off: a file is deleted when its object turns invisible (GSWM-like)
+    match_interaction: bool = True  #: off: matching without the interaction summary (No-Match-Interaction)
+    use_glimpse: bool = True  #: off: files are updated from the matched slot directly (No-Glimpse)
+    # --- initialisation (the paper leaves it open) ----------------------------------------------
+    glimpse_alpha_init: float = -3.0  #: offset of the decoded alpha logit (glimpses start faint)
+    prior_init_std: float = 1.0  #: std of the prior at initialisation (its means start at residual 0)
+    prior_velocity_init_std: float = 0.1  #: ... except velocity: a broad one makes imagined files fly away
+    posterior_init_std: float = 0.1  #: std of the posterior at initialisation (its means start at residual 0)
+    # --- departures from the paper the shipped models are trained with (DEPARTURES; 0 / False = off)
+    slot_nms_radius: float = 0.0  #: > 0: a cell within this of a stronger cell's centre is no slot
+    prior_velocity_max: float = 0.0  #: > 0: the prior's velocity mean is squashed into (-c, c) per axis, c tanh(v / c)
+    prior_velocity_max_std: float = 0.0  #: > 0: the prior's velocity std is softly capped here, s c / (s + c)
+    background_posterior_reads_state: bool = True  #: False: q(z^bg_t | x_t) without z^bg_{t-1} (the prior keeps it)
+    background_grid: int = 0  #: 0: z^bg a vector (paper); s > 0: a spatial [background_dim / s², s, s] map (the maze's random walls)
+    visibility_signal: str = "vimco"  #: REINFORCE signal of z^vis: "vimco" (the paper's leave-one-out) or "flip" (re-render flipped)
+    match_collision_penalty: float = 0.0  #: > 0: nats off log p(m) of a visible file per other visible file on its slot
     match_collision_radius: float = 0.0  #: > 0: visible files closer than this also collide (same object, other slot)
     new_id_log_prior: float = 0.0  #: <= 0: log p(i) of a file taking a new id (a birth), carried ids 0 (w^ID; the paper leaves p(i) open)
-    match_distance_scale: float = 0.0  #: τ > 0: the match proposal q(m) of a file visible at t-1 gets −d² / (2τ²) on each real slot's logit, d the distance from the file's predicted position (position + velocity) to the slot's centre; the weight keeps p(m) / q(m), so the SMC stays exact (not in the paper)
-    match_distance_mix: float = 0.0  #: ε in [0, 1): with a distance term, q(m) = (1 − ε) q_distance(m) + ε q_learned(m), a defensive mixture that keeps proposing far slots (an object that jumps, e.g. wraps at a border; not in the paper)
-    match_distance_scale_hidden: float = 0.0  #: τ_h > 0: the same term for a file hidden at t-1, from its imagined position (wider: imagination drifts; not in the paper)
-    match_distance_scale_hidden_y: float = 0.0  #: > 0: τ_h along y only (τ_h then along x): an anisotropic term for a hidden file, whose imagined x is sure (constant speed) and y not (branches); 0 = τ_h on both axes (not in the paper)
-    match_unclaimed_bonus: float = 0.0  #: b > 0: the match logits of a file not visible at t-1 (hidden or inactive) get +b·presence on each real slot that no file visible at t-1 in its particle explains (none predicted within match_unclaimed_radius): a proposal that looks for returning and new objects where the carried files are not; the weight keeps p(m) / q(m) (not in the paper)
-    match_unclaimed_radius: float = 0.2  #: the radius of match_unclaimed_bonus: a slot within it of a visible file's predicted position is claimed
-    match_what_scale: float = 0.0  #: σ_w > 0: the match logits of a file hidden at t-1 also get −mean_d (w_slot − w_file)² / (2σ_w²), its remembered `what` against each slot's (re-identification by appearance; not in the paper)
-    match_exclusive: bool = False  #: a slot drawn by several files goes to the one of highest q; the others get the null slot (not in the paper)
-    match_carried_first: bool = False  #: with match_exclusive: a slot drawn by several files goes first to a file visible at t-1, then to a hidden one, then to an inactive one (a carried id before a birth), ties by q (not in the paper)
-    null_slot_invisible: bool = False  #: a file matched to the null slot is invisible, q(z^vis=1 | m=0) = 0 (not in the paper)
-    matched_slot_visible: bool = False  #: a file matched to a real slot is visible, q(z^vis=1 | m>0) = 1 (not in the paper; on during TrainConfig.visibility_warmup_iterations)
+    match_exclusive: bool = False  #: a slot drawn by several files goes to the one of highest q; the others get the null slot
+    null_slot_invisible: bool = False  #: a file matched to the null slot is invisible, q(z^vis=1 | m=0) = 0
 
     def __post_init__(self) -> None:
-        if not 0.0 <= self.velocity_smoothing < 1.0:
-            raise ValueError(f"velocity_smoothing must be in [0, 1), got {self.velocity_smoothing!r}")
         if not isinstance(self.background_grid, int) or self.background_grid < 0:
             raise ValueError(f"background_grid must be an int >= 0, got {self.background_grid!r}")
         if self.background_grid and self.background_dim % self.background_grid**2:
@@ -109,24 +106,26 @@ class SWBConfig:
             raise ValueError(f"alpha must be in (0, 1], got {self.alpha}")
         if not self.sigma > 0:
             raise ValueError(f"sigma must be > 0, got {self.sigma}")
-        if not 0.0 <= self.match_distance_mix < 1.0:
-            raise ValueError(f"match_distance_mix must be in [0, 1), got {self.match_distance_mix!r}")
-        for name in ("match_what_scale", "match_distance_scale", "match_distance_scale_hidden", "match_distance_scale_hidden_y",
-                     "imagination_velocity_std", "imagination_velocity_std_y",
-                     "prior_velocity_max", "reentry_velocity_std", "reentry_velocity_std_y", "prior_velocity_max_std",
-                     "slot_nms_radius"):
+        for name in ("prior_velocity_max", "prior_velocity_max_std", "slot_nms_radius"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)!r}")
-        if self.hidden_lineage not in ("joint", "own"):
-            raise ValueError(f"hidden_lineage must be 'joint' or 'own', got {self.hidden_lineage!r}")
-        if self.compositing not in ("depth", "sum"):
-            raise ValueError(f"compositing must be 'depth' or 'sum', got {self.compositing!r}")
         if self.visibility_signal not in ("vimco", "flip"):
             raise ValueError(f"visibility_signal must be 'vimco' or 'flip', got {self.visibility_signal!r}")
         if not self.new_id_log_prior <= 0:
             raise ValueError(f"new_id_log_prior must be <= 0 (a log prior), got {self.new_id_log_prior!r}")
-        if self.num_actions < 0:
-            raise ValueError(f"num_actions must be >= 0, got {self.num_actions}")
+        if not isinstance(self.num_actions, int) or isinstance(self.num_actions, bool) or self.num_actions < 0:
+            raise ValueError(f"num_actions must be an int >= 0, got {self.num_actions!r}")
+
+    def departures(self) -> dict:
+        """The departures from the paper this config takes: ``{field: value}`` of the :data:`DEPARTURES`
+        that are on (not at their default, which is the paper's behaviour).
+
+        Example:
+            >>> SWBConfig.sprites(match_exclusive=True, sigma=0.1).departures()
+            {'match_exclusive': True}
+        """
+        defaults = {f.name: f.default for f in dataclasses.fields(self)}
+        return {k: getattr(self, k) for k in DEPARTURES if getattr(self, k) != defaults[k]}
 
     def replace(self, **changes) -> "SWBConfig":
         """A copy with some fields changed (validated again)."""
@@ -173,3 +172,127 @@ class SWBConfig:
                     num_files=3, what_dim=8, dynamics_dim=4, hidden_dim=16, glimpse_size=8, glimpse_dim=16,
                     mlp_dim=32, match_dim=16, background_dim=4, background_context_dim=8, num_particles=4)
         return cls(**{**base, **changes})
+
+
+def _pair(name: str, value) -> tuple[float, float]:
+    """``value`` as an (x, y) pair of floats >= 0: a number means both axes; both 0 = off."""
+    if isinstance(value, (int, float)) and not isinstance(value, bool):
+        value = (value, value)
+    try:
+        x, y = (float(v) for v in value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a number or an (x, y) pair of numbers, got {value!r}") from None
+    if not (x >= 0 and y >= 0) or ((x > 0) != (y > 0)):
+        raise ValueError(f"{name} must be (0, 0) (off) or two numbers > 0, got {value!r}")
+    return (x, y)
+
+
+#: FilterConfig fields that are (x, y) pairs.
+_PAIRS = ("match_distance_scale_hidden", "imagination_velocity_std", "reentry_velocity_std")
+
+
+@dataclass(frozen=True)
+class FilterConfig:
+    """How :meth:`~torchrl_swb.model.SWBWorldModel.filter_step` uses a trained model (no weight
+    depends on these). The defaults are the paper's filter; each other value is a departure (not in
+    the paper) chosen on validation episodes per world and stored in the shipped checkpoint
+    (``model.filter_config``). Proposal settings keep the SMC exact: the weight holds p / q of the
+    proposal used. Pairs are (x, y); a number sets both axes.
+
+    Example:
+        >>> fc = FilterConfig(match_distance_scale=0.5, wrap_x=True)
+        >>> fc.replace(hidden_lineage="own").hidden_lineage, fc.match_distance_scale_hidden
+        ('own', (0.0, 0.0))
+        >>> FilterConfig(reentry_velocity_std=(0.3, 0.0))
+        Traceback (most recent call last):
+        ...
+        ValueError: reentry_velocity_std must be (0, 0) (off) or two numbers > 0, got (0.3, 0.0)
+    """
+
+    # --- resampling and the files' lineage ------------------------------------------------------
+    hidden_lineage: str = "joint"  #: "joint" (paper): resampling copies whole particles; "own": in eval mode a file hidden in a particle and in its ancestor, with the same id, keeps its own particle's state, so hidden objects keep K imagined trajectories (``belief.keep_hidden_lineage``)
+    invisibility_counter: bool = False  #: free the longest-invisible file when every file is taken
+    # --- the match proposal q(m) ----------------------------------------------------------------
+    match_distance_scale: float = 0.0  #: τ > 0: q(m) of a file visible at t-1 gets −d² / (2τ²) on each real slot's logit, d from the file's predicted position (position + velocity) to the slot's centre
+    match_distance_scale_hidden: tuple[float, float] = (0.0, 0.0)  #: (τ_x, τ_y) > 0: the same term for a file hidden at t-1, from its imagined position (wider: imagination drifts)
+    match_unclaimed_bonus: float = 0.0  #: b > 0: q(m) of a file not visible at t-1 gets +b·presence on each real slot no file visible at t-1 in its particle explains (none predicted within match_unclaimed_radius)
+    match_unclaimed_radius: float = 0.2  #: the radius of match_unclaimed_bonus: a slot within it of a visible file's predicted position is claimed
+    match_carried_first: bool = False  #: with a model trained with match_exclusive: a contested slot goes first to a file visible at t-1, then to a hidden one, then to an inactive one (a carried id before a birth), ties by q
+    # --- imagination of hidden files ------------------------------------------------------------
+    imagination_velocity_std: tuple[float, float] = (0.0, 0.0)  #: (s_x, s_y) > 0: a file hidden at t-1 keeps its (smoothed) velocity plus N(0, s²) per step, not the learned prior's; (0, 0): the learned prior
+    velocity_smoothing: float = 0.0  #: β in [0, 1): each file keeps a bias-corrected running mean of its velocity over consecutive visible steps (steps > 0.5 per axis skipped as jumps), what a hidden file moves on at with imagination_velocity_std and what the match distance predicts from
+    imagination_keeps_appearance: bool = False  #: a file hidden at t-1 keeps its depth, scale and `what` (the prior mean without its residual, no noise); its re-emergence is still scored under the learned prior
+    reentry_velocity_std: tuple[float, float] = (0.0, 0.0)  #: (c_x, c_y) > 0: a file hidden at t-1 and visible at t has velocity std max(s, c) in p(z | z^vis = 1): it may re-emerge away from its imagined place
+    # --- geometry of the world ------------------------------------------------------------------
+    wrap_x: bool = False  #: positions wrap in x (period 2, [-1, 1)): objects leave at the right border and re-enter at the left, as Branching Sprites
+    clamp_position: bool = False  #: positions are clamped to [-1, 1] per axis after each step (y only with wrap_x): a world with walls
+    # --- training ---------------------------------------------------------------------------------
+    visibility_from_match: bool = False  #: a file is visible iff matched to a real slot, q(z^vis = 1 | m) = [m > 0] (the trainer's TrainConfig.visibility_warmup_iterations)
+
+    def __post_init__(self) -> None:
+        for name in _PAIRS:
+            object.__setattr__(self, name, _pair(name, getattr(self, name)))
+        if self.hidden_lineage not in ("joint", "own"):
+            raise ValueError(f"hidden_lineage must be 'joint' or 'own', got {self.hidden_lineage!r}")
+        if not (isinstance(self.velocity_smoothing, (int, float)) and 0.0 <= self.velocity_smoothing < 1.0):
+            raise ValueError(f"velocity_smoothing must be in [0, 1), got {self.velocity_smoothing!r}")
+        for name in ("match_distance_scale", "match_unclaimed_bonus", "match_unclaimed_radius"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not value >= 0:
+                raise ValueError(f"{name} must be a number >= 0, got {value!r}")
+        for f in dataclasses.fields(self):
+            if f.type == "bool" and not isinstance(getattr(self, f.name), bool):
+                raise ValueError(f"{f.name} must be True or False, got {getattr(self, f.name)!r}")
+
+    def replace(self, **changes) -> "FilterConfig":
+        """A copy with some fields changed (validated again)."""
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict:
+        return {k: list(v) if k in _PAIRS else v for k, v in dataclasses.asdict(self).items()}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "FilterConfig":
+        """From :meth:`to_dict` (or a yaml block); an unknown name is refused, listing the known ones."""
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise ValueError(f"unknown FilterConfig fields {unknown}; known: {sorted(known)}")
+        return cls(**d)
+
+
+#: Version-1 checkpoints (one SWBConfig with every switch) -> today's two configs: the fields that
+#: moved to FilterConfig, the three ``_y`` companions that became pairs, and the fields deleted
+#: because no shipped model or result used them (their measurements are in docs/experiments/).
+_V1_FILTER_FIELDS = ("hidden_lineage", "invisibility_counter", "match_distance_scale", "match_unclaimed_bonus",
+                     "match_unclaimed_radius", "match_carried_first", "velocity_smoothing",
+                     "imagination_keeps_appearance", "wrap_x", "clamp_position")
+_V1_PAIRS = {"match_distance_scale_hidden": "match_distance_scale_hidden_y",
+             "imagination_velocity_std": "imagination_velocity_std_y",
+             "reentry_velocity_std": "reentry_velocity_std_y"}
+_V1_DELETED = {"what_from_glimpse": False, "dynamics_sees_visibility": True, "compositing": "depth",
+               "match_distance_mix": 0.0, "match_what_scale": 0.0, "matched_slot_visible": False}
+
+
+def migrate_v1_config(d: dict) -> tuple[SWBConfig, FilterConfig]:
+    """Split a version-1 checkpoint's config dict into ``(SWBConfig, FilterConfig)``.
+
+    A ``_y`` companion of 0 meant "the x value on both axes". A deleted field at a value other than
+    the one every shipped model used cannot be represented: refused with its name.
+
+    Example:
+        >>> arch, filt = migrate_v1_config({"num_files": 6, "wrap_x": True, "imagination_velocity_std": 0.02,
+        ...                                 "imagination_velocity_std_y": 0.15, "reentry_velocity_std": 0.3})
+        >>> arch.num_files, filt.wrap_x, filt.imagination_velocity_std, filt.reentry_velocity_std
+        (6, True, (0.02, 0.15), (0.3, 0.3))
+    """
+    d = dict(d)
+    filt = {k: d.pop(k) for k in _V1_FILTER_FIELDS if k in d}
+    for name, companion in _V1_PAIRS.items():
+        x, y = float(d.pop(name, 0.0)), float(d.pop(companion, 0.0))
+        filt[name] = (x, y if y > 0 else x) if x > 0 else (0.0, 0.0)
+    for name, used in _V1_DELETED.items():
+        if name in d and d.pop(name) != used:
+            raise ValueError(f"this checkpoint sets {name}, a switch that was removed (it helped no shipped "
+                             f"model; see docs/experiments/); it cannot be loaded by this version")
+    return SWBConfig.from_dict(d), FilterConfig.from_dict(filt)

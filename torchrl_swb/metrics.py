@@ -112,7 +112,7 @@ def log_uniform_kernel(y: np.ndarray, bandwidth: float) -> np.ndarray:
     Returns:
         ``[...]``.
 
-    >>> float(log_uniform_kernel(np.zeros(2), 0.05)) == float(np.log(0.25))  # centre: density 1/4
+    >>> bool(np.isclose(log_uniform_kernel(np.zeros(2), 0.05), np.log(0.25), rtol=1e-12, atol=0))  # centre: 1/4
     True
     >>> round(float(log_uniform_kernel(np.array([1.0, 0.0]), 0.05) - np.log(0.125)), 6)  # edge
     0.0

@@ -35,7 +35,8 @@ from tensordict import TensorDict
 
 from . import keys
 from .belief import gather_particles
-from .model import SWBWorldModel, _logit
+from .filter import logit as _logit
+from .model import SWBWorldModel
 
 __all__ = ["collect_visible_transitions", "prior_nll", "refit_prior"]
 
@@ -50,7 +51,7 @@ def collect_visible_transitions(model: SWBWorldModel, pixels, actions=None, *, n
     """Filter ``pixels [E, T, ...]`` (eval mode) and gather the visible-to-visible file steps.
 
     Returns a TensorDict of batch ``[P]``: ``e`` (the prior head's input), ``files`` (the file
-    at t − 1 after resampling, what :meth:`SWBWorldModel._residual` needs), ``z`` (the sampled
+    at t − 1 after resampling, what the prior's residuals need), ``z`` (the sampled
     z^obj_t in the prior's layout) and ``action`` when the model takes actions. Files visible at
     t − 1 but hidden at t are kept too, with ``visible_next`` False (for the z^vis term only).
     """
@@ -98,7 +99,7 @@ def collect_visible_transitions(model: SWBWorldModel, pixels, actions=None, *, n
 def prior_nll(model: SWBWorldModel, data: TensorDict) -> torch.Tensor:
     """Mean negative log-likelihood (nats per transition) of ``data`` under the prior head:
     z^obj of the visible-to-visible steps plus z^vis of every step of a file visible at t − 1."""
-    stats = model._residual(model.prior(data["e"]), data["files"], prior=True, box=None)
+    stats = model.belief_filter().dynamics.prior(data["e"], data["files"])
     z, vis = data["z"], data["visible_next"]
     lp = -0.5 * ((z - stats.loc) / stats.scale) ** 2 - stats.scale.log() - 0.5 * math.log(2 * math.pi)
     obj = torch.where(vis, lp.sum(-1), torch.zeros_like(lp[..., 0]))

@@ -163,7 +163,7 @@ def smc_step(
     ...     def init(self, batch_shape, k): return torch.zeros(*batch_shape, k)
     ...     def propose(self, s, x, t): return s + 1, -(s + 1)
     >>> out = smc_step(Walk(), torch.zeros(2, 3), None, None, 0)
-    >>> out.elbo_term, out.ess
+    >>> out.elbo_term.round(decimals=4), out.ess.round(decimals=4)  # float32 log/exp: ~1 ulp
     (tensor([-1., -1.]), tensor([3., 3.]))
     """
     _check_alpha(alpha)
@@ -253,7 +253,7 @@ def smc_filter(
     ...     def init(self, batch_shape, k): return torch.zeros(*batch_shape, k)
     ...     def propose(self, s, x, t): return s + 1, -(s + 1)
     >>> out = smc_filter(Walk(), torch.zeros(2, 3), num_particles=4, batch_shape=[2])
-    >>> out.log_marginal_likelihood, out.elbo, out.elbo_terms.shape
+    >>> out.log_marginal_likelihood.round(decimals=4), out.elbo.round(decimals=4), out.elbo_terms.shape
     (tensor([-6., -6.]), tensor([-2., -2.]), torch.Size([2, 3]))
     """
     if not isinstance(model, SMCModel):

@@ -15,13 +15,13 @@ from __future__ import annotations
 
 import os
 import time
-from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import torch
 from tensordict import TensorDict
 
+from .config import FilterConfig
 from .model import SWBWorldModel
 
 
@@ -39,7 +39,7 @@ class TrainConfig:
     space_lr: float = 1e-3  #: Adam learning rate of the SPACE curriculum
     space_background_iterations: int = 0  #: with the background module: the first curriculum steps train the background alone, to reconstruct each frame's episode median (not in the paper, see SWBWorldModel.space_loss)
     space_kl_warmup_iterations: int = 0  #: the first foreground curriculum steps weight the cells' where / depth / what KL by a β rising linearly from 0 to 1, so cells on objects learn to draw them before the KL of every cell can switch all presences off (not in the paper; measured on Food Chase, README "Pretraining")
-    visibility_warmup_iterations: int = 0  #: the first ELBO steps tie visibility to the match (SWBConfig matched_slot_visible and null_slot_invisible on), so renderer and prior learn the objects before the visibility posterior may turn files off (not in the paper; measured on Food Chase, README "Pretraining")
+    visibility_warmup_iterations: int = 0  #: the first ELBO steps tie visibility to the match (FilterConfig.visibility_from_match), so renderer and prior learn the objects before the visibility posterior may turn files off (not in the paper; measured on Food Chase, README "Pretraining")
     grad_clip: float = 10.0  #: max gradient norm
     seed: int = 0  #: seeds the sampler and the model's noise
     log_every: int = 10  #: iterations between log lines
@@ -62,22 +62,10 @@ def space_kl_weight(cfg: TrainConfig, it: int, model: SWBWorldModel) -> float:
     return min(1.0, (it - first + 1) / cfg.space_kl_warmup_iterations)
 
 
-_VISIBILITY_FROM_MATCH = {"matched_slot_visible": True, "null_slot_invisible": True}
-
-
-@contextmanager
-def _config_changed(model: SWBWorldModel, **changes):
-    """``model.config`` with ``changes`` inside the block (the model reads its config at every step),
-    the original one after it, also on an exception; nothing changes without ``changes``."""
-    if not changes:
-        yield
-        return
-    original = model.config
-    model.config = original.replace(**changes)
-    try:
-        yield
-    finally:
-        model.config = original
+#: The filter the ELBO phase trains with: the paper's (inference settings are chosen after training),
+#: and during ``visibility_warmup_iterations`` a file is visible iff matched to a real slot.
+TRAIN_FILTER = FilterConfig()
+WARMUP_FILTER = FilterConfig(visibility_from_match=True)
 
 
 class SequenceSampler:
@@ -218,6 +206,7 @@ def train(model: SWBWorldModel, dataset: TensorDict, cfg: TrainConfig, *, state_
         gen.set_state(st["sampler_rng"])
         torch.set_rng_state(st["torch_rng"])
     use_actions = model.config.num_actions > 0
+    is_swb = isinstance(model, SWBWorldModel)
     model.train()
     t_begin = last_ckpt = time.time()
     elapsed0 = history[-1]["wall_s"] if history else 0.0
@@ -239,8 +228,8 @@ def train(model: SWBWorldModel, dataset: TensorDict, cfg: TrainConfig, *, state_
                 batch = sampler.sample()
                 actions = batch["action"] if use_actions else None
                 warmup = it < cfg.space_iterations + cfg.visibility_warmup_iterations
-                with _config_changed(model, **(_VISIBILITY_FROM_MATCH if warmup else {})):
-                    out = model.elbo(batch["pixels"], actions, num_particles=cfg.num_particles)
+                kw = {"filter_config": WARMUP_FILTER if warmup else TRAIN_FILTER} if is_swb else {}
+                out = model.elbo(batch["pixels"], actions, num_particles=cfg.num_particles, **kw)
                 loss, phase, value = out.loss, "elbo", out.elbo.mean().item()
             optimizer.zero_grad(set_to_none=True)
             loss.backward()

@@ -31,6 +31,7 @@ from torchrl.data import Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
 from . import keys
+from .config import FilterConfig
 from .model import SWBWorldModel
 
 
@@ -62,6 +63,9 @@ class SWBTransform(Transform):
         alpha: resampling α of the filter (default 1: plain resampling).
         seed: seeds the transform's own generator (determinism); ``None`` = torch's global RNG.
         frozen: put the model in eval mode without gradients (default True).
+        filter_config: the filter's inference settings, a :class:`~torchrl_swb.config.FilterConfig`
+            (default: the model's own, ``model.filter_config``: a shipped model's are the ones
+            chosen for its world). SWB models only.
 
     Raises:
         TypeError: if ``model`` is neither an SWBWorldModel nor an AESMCWorldModel.
@@ -71,13 +75,15 @@ class SWBTransform(Transform):
 
     def __init__(self, model: SWBWorldModel, *, num_particles: int = 10, num_files: int | None = None,
                  in_keys: Sequence = ("pixels",), out_key=keys.BELIEF, action_key="action", alpha: float = 1.0,
-                 seed: int | None = None, frozen: bool = True):
+                 seed: int | None = None, frozen: bool = True, filter_config: FilterConfig | None = None):
         from .baselines.aesmc import AESMCWorldModel
 
         if not isinstance(model, (SWBWorldModel, AESMCWorldModel)):
             raise TypeError(f"model must be an SWBWorldModel (or an AESMCWorldModel), got {type(model).__name__}")
-        if isinstance(model, AESMCWorldModel) and num_files is not None:
-            raise ValueError(f"num_files applies to SWB's object files; an AESMC belief has none (got {num_files})")
+        if isinstance(model, AESMCWorldModel) and (num_files is not None or filter_config is not None):
+            raise ValueError("num_files and filter_config apply to SWB's object files; an AESMC belief has none")
+        if filter_config is not None:
+            model.belief_filter(filter_config)  # a FilterConfig this model can run (raises now, not at reset)
         in_keys = list(in_keys)
         if len(in_keys) != 1:
             raise ValueError(f"in_keys must name one pixel key, got {in_keys}")
@@ -87,6 +93,8 @@ class SWBTransform(Transform):
         self.model = model
         self.num_particles, self.num_files = num_particles, num_files
         self.action_key, self.alpha, self.frozen = action_key, alpha, frozen
+        self.filter_config = filter_config
+        self._filter_kwargs = {} if filter_config is None else {"filter_config": filter_config}
         self.generator = None if seed is None else torch.Generator().manual_seed(seed)
         if frozen:
             model.eval()
@@ -95,7 +103,7 @@ class SWBTransform(Transform):
     # ------------------------------------------------------------------------------ specs
     def _belief_spec(self, batch_size, device) -> Composite:
         with torch.no_grad():
-            template = self.model.init_belief(tuple(batch_size), self.num_particles, self.num_files)
+            template = self.model.init_belief(tuple(batch_size), self.num_particles, self.num_files, **self._filter_kwargs)
         return _spec_like(template, device)
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
@@ -128,7 +136,7 @@ class SWBTransform(Transform):
         with torch.set_grad_enabled(not self.frozen):
             new, _ = model.filter_step(belief.to(model_device), pixels.to(model_device),
                                        None if a is None else a.to(model_device), alpha=self.alpha,
-                                       generator=self.generator)
+                                       generator=self.generator, **self._filter_kwargs)
         return new.to(pixels.device)
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
@@ -136,7 +144,7 @@ class SWBTransform(Transform):
         pixels = tensordict_reset.get(self.in_keys[0])
         batch = tuple(tensordict_reset.batch_size)
         device = next(self.model.parameters()).device
-        belief = self.model.init_belief(batch, self.num_particles, self.num_files).to(device)
+        belief = self.model.init_belief(batch, self.num_particles, self.num_files, **self._filter_kwargs).to(device)
         action = None
         if self.model.config.num_actions > 0:  # no action before the first frame: action 0
             action = torch.zeros(batch, dtype=torch.long, device=device)

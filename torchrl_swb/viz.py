@@ -462,21 +462,10 @@ def belief_figure_from_model(model, episode, num_particles: int = 10, path="outp
     """
     from .evaluate import filter_episodes
 
-    import torch
-
-    valid = torch.as_tensor(_as_numpy(episode["valid"])).bool() if "valid" in episode.keys() else slice(None)
-    pixels = episode["pixels"][valid]
-    actions = None
-    if "action" in episode.keys():
-        actions = torch.as_tensor(_as_numpy(episode["action"]))
-        if "valid" in episode.keys():  # a dataset episode stores a_t beside x_t; the filter reads a_{t-1}
-            actions = torch.cat([torch.zeros_like(actions[:1]), actions[:-1]])
-        actions = actions[valid][None]
+    pixels, actions, valid = _episode_inputs(episode)
     traj = filter_episodes(model, pixels[None], actions, num_particles=num_particles, seed=seed)
     traj = {k: v[0].numpy() for k, v in traj.items()}
-    gt = None
-    if show_gt and "gt_position" in episode.keys():
-        gt = {k: _as_numpy(episode[k][valid]) for k in ("gt_position", "gt_visible", "gt_present")}
+    gt = _episode_ground_truth(episode, valid) if show_gt else None
     rows = None
     if segments:
         width = model.config.image_size * kwargs.get("scale", 4)
@@ -485,6 +474,34 @@ def belief_figure_from_model(model, episode, num_particles: int = 10, path="outp
     return save_belief_figure(path, _as_numpy(pixels), traj["position"], traj["ids"], traj["visible"],
                               traj["log_weights"], gt=gt, ancestors=traj["ancestors"] if lineage else None,
                               segments=rows, **kwargs)
+
+
+def _episode_inputs(episode):
+    """``(pixels [T, S, S, 3], actions [1, T] or None, valid)`` of an episode for the filter.
+
+    A dataset episode (it has ``valid``) stores a_t beside x_t: its actions are shifted to the
+    a_{t-1} the filter reads and its padding steps dropped; any other episode (``heldout_episodes``,
+    :func:`episode_from_rollout`) already holds a_{t-1}.
+    """
+    import torch
+
+    valid = torch.as_tensor(_as_numpy(episode["valid"])).bool() if "valid" in episode.keys() else slice(None)
+    pixels = torch.as_tensor(_as_numpy(episode["pixels"]))[valid]
+    actions = None
+    if "action" in episode.keys():
+        actions = torch.as_tensor(_as_numpy(episode["action"]))
+        if "valid" in episode.keys():  # a dataset episode stores a_t beside x_t; the filter reads a_{t-1}
+            actions = torch.cat([torch.zeros_like(actions[:1]), actions[:-1]])
+        actions = actions[valid][None]
+    return pixels, actions, valid
+
+
+def _episode_ground_truth(episode, valid):
+    """The ``gt_*`` arrays :func:`belief_panels` marks, or ``None`` when the episode has none."""
+    if "gt_position" not in episode.keys():
+        return None
+    return {k: _as_numpy(episode[k])[_as_numpy(valid) if not isinstance(valid, slice) else valid]
+            for k in ("gt_position", "gt_visible", "gt_present")}
 
 
 def _segments_per_step(model, pixels, actions, num_particles: int, seed: int):
@@ -510,6 +527,258 @@ def _segments_per_step(model, pixels, actions, num_particles: int, seed: int):
                 yield images, ids, belief[keys.FILES, keys.VISIBLE][0, k].numpy()
     finally:
         model.train(was_training)
+
+
+
+# ------------------------------------------------------------------------------------------------
+# Belief pictures in a TorchRL logger (TensorBoard, W&B, CSV), at every evaluation of a run
+# ------------------------------------------------------------------------------------------------
+def _is_aesmc(model) -> bool:
+    from .baselines.aesmc import AESMCWorldModel
+
+    return isinstance(model, AESMCWorldModel)
+
+
+def reconstruction_panels(model, pixels, actions=None, *, num_particles: int = 10, seed: int = 0, scale: int = 4,
+                          gap: int = 2) -> np.ndarray:
+    """The picture of an unstructured (AESMC) belief: each observation above the belief's reconstruction.
+
+    The reconstruction of step t is the weight-averaged decoded mean of the K particles just
+    filtered with x_t (:class:`~torchrl_swb.baselines.aesmc.AESMCStepOutput` ``rendered``, weighted
+    by the new normalised weights): what the belief holds of the frame, with no object to mark.
+
+    Args:
+        model: an :class:`~torchrl_swb.baselines.aesmc.AESMCWorldModel` (eval mode while filtering).
+        pixels: uint8 ``[T, S, S, 3]``. actions: ``[1, T]`` (a_{t-1} beside x_t) or ``None``.
+
+    Returns:
+        uint8 ``[T, 2 * S * scale + gap, S * scale, 3]``, the layout of :func:`belief_panels`.
+    """
+    import torch
+
+    from . import keys
+
+    pixels = torch.as_tensor(_as_numpy(pixels))
+    was_training = model.training
+    model.eval()
+    g = torch.Generator().manual_seed(seed)
+    belief = model.init_belief([1], num_particles)
+    out = []
+    try:
+        with torch.no_grad():
+            for t in range(pixels.shape[0]):  # a loop over time only
+                a = None if actions is None or model.config.num_actions == 0 else actions[:, t]
+                belief, step = model.filter_step(belief, pixels[t][None], a, generator=g)
+                w = belief[keys.LOG_WEIGHTS].exp()[..., None, None, None]  # [1, K, 1, 1, 1]
+                out.append((w * step.rendered).sum(-4)[0])  # [3, S, S]
+    finally:
+        model.train(was_training)
+    recon = (torch.stack(out).clamp(0, 1) * 255).round().to(torch.uint8).permute(0, 2, 3, 1).numpy()
+    up = lambda f: f.repeat(scale, axis=1).repeat(scale, axis=2)  # noqa: E731
+    obs = up(_as_numpy(pixels))
+    sep = np.full((obs.shape[0], gap, obs.shape[2], 3), _GAP_GREY, np.uint8)
+    return np.concatenate((obs, sep, up(recon)), axis=1)
+
+
+def belief_frames(model, episode, *, num_particles: int = 10, seed: int = 0, lineage: bool = True,
+                  show_gt: bool = True, **kwargs) -> np.ndarray:
+    """Filter one episode with ``model`` and draw its belief, one panel per step.
+
+    An :class:`~torchrl_swb.model.SWBWorldModel` gives :func:`belief_panels` (the belief trails of
+    :func:`belief_figure_from_model`, without the segment rows); an
+    :class:`~torchrl_swb.baselines.aesmc.AESMCWorldModel` gives :func:`reconstruction_panels`.
+
+    Args:
+        model: the world model. episode: a TensorDict / mapping ``[T]`` with ``pixels`` (and
+            ``action``, ``gt_*``, ``valid`` when present) as :func:`belief_figure_from_model` takes.
+
+    Keyword Args:
+        num_particles: K. seed: the filter's seed. lineage: trails follow each particle's ancestors.
+        show_gt: mark the ground truth when the episode has it.
+        kwargs: to :func:`belief_panels` (``history``, ``scale``, ``radius``, ...); an AESMC model
+            takes only ``scale`` and ``gap``.
+
+    Returns:
+        uint8 ``[T, H, W, 3]``.
+    """
+    from .evaluate import filter_episodes
+
+    pixels, actions, valid = _episode_inputs(episode)
+    if _is_aesmc(model):
+        return reconstruction_panels(model, pixels, actions, num_particles=num_particles, seed=seed,
+                                     **{k: kwargs[k] for k in ("scale", "gap") if k in kwargs})
+    traj = filter_episodes(model, pixels[None], actions, num_particles=num_particles, seed=seed)
+    traj = {k: v[0].numpy() for k, v in traj.items()}
+    return belief_panels(_as_numpy(pixels), traj["position"], traj["ids"], traj["visible"], traj["log_weights"],
+                         gt=_episode_ground_truth(episode, valid) if show_gt else None,
+                         ancestors=traj["ancestors"] if lineage else None, **kwargs)
+
+
+def episode_from_rollout(rollout, index: int = 0, *, pixels_key="pixels", action_key="action") -> dict:
+    """The first episode of env ``index`` in a TorchRL rollout ``[E, T]`` (or ``[T]``), as the
+    filter reads it: ``{"pixels": x_{0:n}, "action": a_{t-1} (0 at t = 0)}``.
+
+    The episode ends at the first ``("next", "done")`` (the whole rollout when none). A one-hot
+    action becomes its index.
+    """
+    import torch
+
+    row = rollout[index] if rollout.batch_dims > 1 else rollout
+    T = row.batch_size[0]
+    done = row["next", "done"].reshape(T, -1).any(-1)
+    n = int(done.nonzero()[0, 0]) + 1 if bool(done.any()) else T
+    action = row[action_key][:n]
+    if action.dim() > 1:  # one-hot [n, A]
+        action = action.long().argmax(-1)
+    action = action.long()
+    return {"pixels": row[pixels_key][:n], "action": torch.cat([torch.zeros_like(action[:1]), action[:-1]])}
+
+
+def _even(frames: np.ndarray) -> np.ndarray:
+    """``[..., H, W, 3]`` padded (grey) to an even height and width: the H.264 encoder needs them."""
+    H, W = frames.shape[-3:-1]
+    if H % 2 == 0 and W % 2 == 0:
+        return frames
+    pad = [(0, 0)] * (frames.ndim - 3) + [(0, H % 2), (0, W % 2), (0, 0)]
+    return np.pad(frames, pad, constant_values=_GAP_GREY)
+
+
+def _video_tensor(frames: np.ndarray):
+    """uint8 ``[T, H, W, 3]`` -> the ``[1, T, 3, H, W]`` tensor ``Logger.log_video`` takes."""
+    import torch
+
+    return torch.from_numpy(np.ascontiguousarray(frames)).permute(0, 3, 1, 2)[None]
+
+
+def _gif_bytes(frames: np.ndarray, fps: int) -> bytes:
+    import imageio.v3 as iio
+
+    return iio.imwrite("<bytes>", frames, extension=".gif", duration=1000 / fps, loop=0)
+
+
+def log_pictures(logger, frames: np.ndarray, strip: np.ndarray, *, step: int, name: str = "belief",
+                 fps: int = 5) -> dict:
+    """Write an animation ``frames`` (uint8 ``[T, H, W, 3]``) and a picture ``strip`` (uint8
+    ``[h, w, 3]``) to a TorchRL logger, as ``name`` and ``name + "_strip"`` at ``step``.
+
+    What each logger gets:
+
+    - ``TensorboardLogger``: the animation as an animated GIF image summary (what
+      ``SummaryWriter.add_video`` writes, encoded here with imageio, so moviepy is not needed) and
+      the strip through ``add_image``: both in TensorBoard's Images tab.
+    - ``WandbLogger``: ``wandb.Video`` of a GIF (written under the run's folder) and
+      ``wandb.Image`` of the strip, in one ``log`` call at ``step``.
+    - ``CSVLogger``: ``log_video`` of ``[1, T, 3, H, W]`` and of the strip as a 1-frame video
+      ``[1, 1, 3, h, w]`` (the CSV logger has no images): ``<exp>/videos/NAME_STEP.pt`` (or
+      ``.mp4``, ``.memmap``, by its ``video_format``). ``get_logger("csv")`` asks for mp4, which needs
+      torchcodec; without it the two files are written as ``<exp>/videos/NAME_STEP.gif`` and
+      ``<exp>/videos/NAME_strip_STEP.png`` instead.
+    - any other logger: ``log_video`` of both, as for CSV.
+
+    Videos are padded (grey) to an even height and width. ``logger=None`` writes nothing.
+
+    Returns:
+        ``{"frames": T, "size": (H, W), "video": where, "strip": where}``, ``where`` a path for
+        the CSV logger and the tag otherwise (``{}`` for ``logger=None``).
+    """
+    import importlib.util
+
+    from torchrl.record.loggers import CSVLogger, TensorboardLogger, WandbLogger
+
+    if logger is None:
+        return {}
+    frames, strip = np.asarray(frames, np.uint8), np.asarray(strip, np.uint8)
+    if frames.ndim != 4 or frames.shape[-1] != 3 or strip.ndim != 3 or strip.shape[-1] != 3:
+        raise ValueError(f"frames must be [T, H, W, 3] and strip [h, w, 3], got {frames.shape} and {strip.shape}")
+    info = {"frames": int(frames.shape[0]), "size": tuple(int(d) for d in frames.shape[1:3]),
+            "video": name, "strip": f"{name}_strip"}
+    step = int(step)
+    if isinstance(logger, TensorboardLogger):
+        from tensorboard.compat.proto.summary_pb2 import Summary
+
+        writer = logger.experiment
+        T, H, W, C = frames.shape
+        image = Summary.Image(height=H, width=W, colorspace=C, encoded_image_string=_gif_bytes(frames, fps))
+        writer._get_file_writer().add_summary(Summary(value=[Summary.Value(tag=name, image=image)]), step)
+        writer.add_image(f"{name}_strip", strip, global_step=step, dataformats="HWC")
+        writer.flush()
+        return info
+    if isinstance(logger, WandbLogger):
+        import wandb
+
+        run = logger.experiment
+        gif = Path(run.dir) / "belief_gifs" / f"{name.replace('/', '_')}_{step}.gif"
+        gif.parent.mkdir(parents=True, exist_ok=True)
+        gif.write_bytes(_gif_bytes(frames, fps))
+        payload = {name: wandb.Video(str(gif), fps=fps, format="gif"), f"{name}_strip": wandb.Image(strip)}
+        log = getattr(logger, "_log_payload", None)  # TorchRL's per-group step bookkeeping, as log_scalar
+        log(payload, step=step) if log is not None else run.log(payload, step=step)
+        return info
+    if isinstance(logger, CSVLogger):
+        exp = logger.experiment
+        videos = Path(exp.log_dir) / "videos"
+        if exp.video_format == "mp4" and importlib.util.find_spec("torchcodec") is None:
+            import imageio.v3 as iio
+
+            gif, png = videos / f"{name}_{step}.gif", videos / f"{name}_strip_{step}.png"
+            gif.parent.mkdir(parents=True, exist_ok=True)
+            gif.write_bytes(_gif_bytes(frames, fps))
+            iio.imwrite(png, strip)
+            return {**info, "video": gif, "strip": png}
+        ext = {"pt": ".pt", "memmap": ".memmap", "mp4": ".mp4"}.get(exp.video_format, "")
+        kwargs = {"fps": fps} if exp.video_format == "mp4" else {}
+        logger.log_video(name, _video_tensor(_even(frames)), step=step, **kwargs)
+        logger.log_video(f"{name}_strip", _video_tensor(_even(strip[None])), step=step, **kwargs)
+        return {**info, "video": videos / f"{name}_{step}{ext}", "strip": videos / f"{name}_strip_{step}{ext}"}
+    logger.log_video(name, _video_tensor(_even(frames)), step=step)
+    logger.log_video(f"{name}_strip", _video_tensor(_even(strip[None])), step=step)
+    return info
+
+
+def log_belief(logger, model, episode, *, step: int, num_particles: int = 10, name: str = "belief", seed: int = 0,
+               every: int = 5, max_frames: int = 12, fps: int = 5, scale: int = 2, **kwargs) -> dict:
+    """Filter one episode and log its belief picture through a TorchRL logger (:func:`log_pictures`).
+
+    The animation is :func:`belief_frames` (every step: the observation above the belief trails,
+    or above an AESMC model's reconstruction); the strip is every ``every``-th of its panels (at
+    most ``max_frames``), the PNG of :func:`save_belief_figure`. The global torch RNG is left as it
+    was (the filter draws from its own generator), so a run's random stream does not depend on
+    whether it logs pictures.
+
+    Args:
+        logger: a TorchRL ``Logger`` (``CSVLogger``, ``TensorboardLogger``, ``WandbLogger``, ...) or
+            ``None`` (nothing is filtered or written).
+        model: the world model. episode: a TensorDict / mapping ``[T]`` (:func:`belief_frames`), e.g.
+            ``heldout_episodes(...)[0]`` or :func:`episode_from_rollout` of an evaluation rollout.
+
+    Keyword Args:
+        step: the logger's step (iteration, frames). num_particles: K. name: the tag.
+        seed, kwargs: to :func:`belief_frames` (``lineage``, ``show_gt``, ``history``, ...).
+        every, max_frames: the strip's columns. fps: the animation's speed. scale: upscaling.
+
+    Returns:
+        what :func:`log_pictures` returns.
+
+    Example:
+        >>> import tempfile
+        >>> from torchrl.record.loggers import CSVLogger
+        >>> from torchrl_swb import SWBConfig, SWBWorldModel
+        >>> from torchrl_swb.evaluate import heldout_episodes
+        >>> from torchrl_swb.viz import log_belief
+        >>> episode = heldout_episodes("swb/BranchingSprites-NoSpawn2-v0", num_episodes=1, steps=3, image_size=32)[0]
+        >>> logger = CSVLogger("run", log_dir=tempfile.mkdtemp(), video_format="pt")
+        >>> out = log_belief(logger, SWBWorldModel(SWBConfig.tiny()), episode, step=7, num_particles=2)
+        >>> out["frames"], out["size"], out["video"].name                  # [T, 2 * 32 * 2 + 2, 32 * 2]
+        (3, (130, 64), 'belief_7.pt')
+    """
+    import torch
+
+    if logger is None:
+        return {}
+    with torch.random.fork_rng(devices=[]):
+        frames = belief_frames(model, episode, num_particles=num_particles, seed=seed, scale=scale, **kwargs)
+    strip = episode_strip(frames, every=every, max_frames=max_frames)
+    return log_pictures(logger, frames, strip, step=step, name=name, fps=fps)
 
 
 if __name__ == "__main__":

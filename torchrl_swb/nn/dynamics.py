@@ -411,8 +411,8 @@ def wrap_coordinate(x: torch.Tensor) -> torch.Tensor:
 
     Also the shortest signed difference on the circle when applied to a difference.
 
-    >>> wrap_coordinate(torch.tensor([0.5, 1.0, 1.3, -1.2, 2.0])).tolist()
-    [0.5, -1.0, -0.7000000476837158, 0.7999999523162842, 0.0]
+    >>> [round(v, 6) for v in wrap_coordinate(torch.tensor([0.5, 1.0, 1.3, -1.2, 2.0])).tolist()]  # float32
+    [0.5, -1.0, -0.7, 0.8, 0.0]
     """
     return torch.remainder(x + 1.0, 2.0) - 1.0
 

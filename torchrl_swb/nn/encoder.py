@@ -23,10 +23,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from ._checks import check_float, check_shape
-from .glimpse import GlimpseEncoder
 from .renderer import GlimpseDecoder, composite_glimpses, gaussian_log_likelihood
 
-WHAT_GLIMPSE_DIM = 32  #: size of the crop encoding the what head reads with ``what_from_glimpse``
 
 __all__ = ["GridCells", "Slots", "SpaceLoss", "select_top_m", "suppress_overlapping_cells", "GridEncoder"]
 
@@ -187,11 +185,6 @@ class GridEncoder(nn.Module):
             keep their KL terms). Saves most of the decoder's cost at G = 16.
         decoder: a :class:`~torchrl_swb.nn.renderer.GlimpseDecoder` to use (e.g. the
             renderer's, so the curriculum pretrains it); ``None`` builds one.
-        what_from_glimpse: the what head reads, beside the cell's features, a small CNN's
-            encoding (:data:`WHAT_GLIMPSE_DIM`) of the image cropped at the cell's box (its mean,
-            the box detached), as SPACE infers z_what from the glimpse. Without it the colour of
-            an object reaches z_what only through the backbone's features. Built to test that as
-            the cause of the missed Food Chase food; it was not (README "Pretraining").
 
     Gradients: every output is differentiable w.r.t. the parameters; the top-M choice and the
     SPACE samples' noise are not.
@@ -229,7 +222,6 @@ class GridEncoder(nn.Module):
         depth_temperature: float = 1.0,
         max_rendered_cells: int | None = None,
         decoder: GlimpseDecoder | None = None,
-        what_from_glimpse: bool = False,
     ) -> None:
         super().__init__()
         ratio = image_size // grid_size
@@ -254,11 +246,7 @@ class GridEncoder(nn.Module):
         self.head = nn.Conv2d(c_in, 11 + feature_dim, 1)
         with torch.no_grad():  # start at the prior presence: a dark first reconstruction, less collapse
             self.head.bias[0] = math.log(prior_pres_prob) - math.log1p(-prior_pres_prob)
-        self.what_glimpse = (  # what_from_glimpse: a CNN over the crop at each cell's box
-            GlimpseEncoder(glimpse_size=glimpse_size, out_dim=WHAT_GLIMPSE_DIM, channels=(16, 32))
-            if what_from_glimpse else None
-        )
-        self.what_head = nn.Linear(feature_dim + (WHAT_GLIMPSE_DIM if what_from_glimpse else 0), 2 * what_dim)
+        self.what_head = nn.Linear(feature_dim, 2 * what_dim)
         self.decoder = decoder if decoder is not None else GlimpseDecoder(what_dim=what_dim, glimpse_size=glimpse_size)
         if self.decoder.what_dim != what_dim:
             raise ValueError(f"decoder.what_dim = {self.decoder.what_dim} but what_dim = {what_dim}")
@@ -296,11 +284,7 @@ class GridEncoder(nn.Module):
             [1, 4, 4, 1, 1, self.feature_dim], dim=-1
         )
         position, scale = self.box(where_loc)
-        what_in = features
-        if self.what_glimpse is not None:  # the image at each cell's (mean) box, detached: [*B, C, E]
-            box = torch.cat((position, scale), -1).detach()
-            what_in = torch.cat((features, self.what_glimpse.crop_and_encode(x, box)), -1)
-        what_loc, what_std = self.what_head(what_in).chunk(2, dim=-1)  # [*B, C, Dw] each
+        what_loc, what_std = self.what_head(features).chunk(2, dim=-1)  # [*B, C, Dw] each
         return GridCells(
             pres_logits=pres_logits.squeeze(-1),
             position=position,

@@ -130,7 +130,7 @@ class FileSlotMatcher(nn.Module):
         >>> logits.shape
         torch.Size([2, 3, 4, 7])
         >>> m = matcher.sample(logits, generator=torch.Generator().manual_seed(0))
-        >>> m.index.shape, bool((m.log_p == -math.log(7)).all())
+        >>> m.index.shape, torch.allclose(m.log_p, torch.tensor(-math.log(7)), rtol=0, atol=1e-6)
         (torch.Size([2, 3, 4]), True)
     """
 

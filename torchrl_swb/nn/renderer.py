@@ -10,14 +10,9 @@ weights softmax(-depth / temperature) restricted to where they are opaque:
 
 so smaller depth is nearer, one file with alpha = 1 shows its RGB, and where no file is opaque
 the background shows. This mix is idempotent: two opaque copies of one object at one place render
-exactly like one, so a duplicate file costs the likelihood nothing. ``compositing="sum"`` is the
-non-idempotent alternative (not the paper's; see ``SWBConfig.compositing``):
-
-    mu    = sum_n alpha_n rgb_n + (1 - min(1, sum_n alpha_n)) * background
-
-under which a duplicate doubles its object's brightness and the likelihood rejects it; distinct
-objects that overlap add up instead of occluding. Invisible files are dropped before decoding and placing (no compute, no
-effect). ``where = [..., 5] = (x, y, w, h, depth)``, the box convention of :mod:`.glimpse`.
+exactly like one, so a duplicate file costs the likelihood nothing (a non-idempotent "sum" mix was
+built and measured, and helped no shipped model: docs/experiments/pretraining_sprites.md).
+Invisible files are dropped before decoding and placing (no compute, no effect). ``where = [..., 5] = (x, y, w, h, depth)``, the box convention of :mod:`.glimpse`.
 """
 from __future__ import annotations
 
@@ -127,9 +122,8 @@ def composite_glimpses(
     presence: torch.Tensor | None = None,
     background: torch.Tensor | None = None,
     depth_temperature: float = 1.0,
-    mode: str = "depth",
 ) -> torch.Tensor:
-    """Place the glimpses of N files per image by ``where`` and composite them by depth (or sum them).
+    """Place the glimpses of N files per image by ``where`` and composite them by depth.
 
     Only the visible files are placed (a gather of the visible rows), each only on a window
     around its box (:func:`~torchrl_swb.nn.glimpse.place_window`), and summed into the images
@@ -145,8 +139,6 @@ def composite_glimpses(
         presence: ``[*P, N]`` float in [0, 1] multiplying each file's alpha (SPACE's z_pres).
         background: broadcastable to ``[*P, C, H, W]``; ``None`` = black.
         depth_temperature: T in softmax(-depth / T); small T gives a hard z-buffer.
-        mode: ``"depth"`` (the depth-weighted mix above) or ``"sum"`` (alpha-weighted colours
-            added up; depth unused).
 
     Returns:
         the mean image ``[*P, C, H, W]``; differentiable w.r.t. glimpses, where, presence and
@@ -163,8 +155,6 @@ def composite_glimpses(
             [0., 0., 1., 1.],
             [0., 0., 1., 1.]])
     """
-    if mode not in ("depth", "sum"):
-        raise ValueError(f"mode must be 'depth' or 'sum', got {mode!r}")
     check_float("glimpses", glimpses)
     file_dims = check_shape("glimpses", glimpses, (None, None, None), "[*P, N, C + 1, g, g]", min_batch=1)
     wdims = check_shape("where", where, (5,), "[*P, N, 5]", min_batch=1)
@@ -202,14 +192,6 @@ def composite_glimpses(
     rgb, alpha = layers[:-1], layers[-1]
     if presence is not None:
         alpha = alpha * presence.reshape(-1)[idx][entry]
-    if mode == "sum":
-        terms = torch.cat((alpha * rgb, alpha[None]), dim=0)  # [C + 1, E]
-        acc = terms.new_zeros(C1, n_img * H * W).index_add_(1, pixel, terms)
-        acc = acc.view(C1, *P, H, W).movedim(0, -3)  # [*P, C + 1, H, W]
-        fg = acc[..., : C1 - 1, :, :]
-        if background is None:
-            return fg
-        return torch.addcmul(fg, 1.0 - acc[..., C1 - 1 :, :, :].clamp(max=1.0), background)
     depth = flat_w[idx, 4][entry]  # [E]
     # imp_n = alpha_n exp(-depth_n / T), scaled per pixel by the largest one (w is invariant to
     # this): every scaled imp is in [0, 1], the top file's is 1, so nothing overflows or vanishes
@@ -262,7 +244,6 @@ class Renderer(nn.Module):
         glimpse_size: decoded glimpse side (16).
         sigma: fixed likelihood std (0.05 sprites, 0.075 maze, 0.1 3D).
         depth_temperature: T of the depth softmax (1.0).
-        compositing: ``"depth"`` (the paper's, default) or ``"sum"`` (see the module docstring).
         decoder: a :class:`GlimpseDecoder` to use (e.g. shared with the encoder's SPACE
             objective); ``None`` builds one.
 
@@ -288,7 +269,6 @@ class Renderer(nn.Module):
         glimpse_size: int = 16,
         sigma: float = 0.05,
         depth_temperature: float = 1.0,
-        compositing: str = "depth",
         decoder: GlimpseDecoder | None = None,
     ) -> None:
         super().__init__()
@@ -297,9 +277,7 @@ class Renderer(nn.Module):
             raise ValueError(f"decoder.what_dim = {self.decoder.what_dim} but what_dim = {what_dim}")
         self.what_dim = what_dim
         self.image_size = (image_size, image_size) if isinstance(image_size, int) else tuple(image_size)
-        if compositing not in ("depth", "sum"):
-            raise ValueError(f"compositing must be 'depth' or 'sum', got {compositing!r}")
-        self.sigma, self.depth_temperature, self.compositing = sigma, depth_temperature, compositing
+        self.sigma, self.depth_temperature = sigma, depth_temperature
 
     def forward(
         self,
@@ -341,7 +319,7 @@ class Renderer(nn.Module):
             glimpses = self.decoder(what)  # [*P, N, 4, g, g]
         return composite_glimpses(
             glimpses, where, self.image_size, visible=visible, background=background,
-            depth_temperature=self.depth_temperature, mode=self.compositing,
+            depth_temperature=self.depth_temperature,
         )
 
     def log_likelihood(self, x: torch.Tensor, mean: torch.Tensor) -> torch.Tensor:
