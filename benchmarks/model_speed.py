@@ -5,7 +5,7 @@
     python benchmarks/model_speed.py --quick              # fewer repeats, smaller sizes (< 60 s)
     python benchmarks/model_speed.py --profile            # + top-15 ops of one filter step
 
-One run measures, with the same threads (DESIGN.md "Performance notes"):
+One run measures, with the same threads:
 
 1. the fp32 matmul peak: median GFLOP/s of a 2048 x 2048 @ 2048 x 2048 matmul;
 2. one filter step (8 envs, K = 10, N = 4, 64 x 64, ``SWBConfig.sprites()``) under no_grad:

@@ -1,5 +1,8 @@
 """A2C on the Structured World Belief: the agent reads the belief, never the frame (paper §5, §6.2).
 
+Installed (``pip install torchrl_swb``), the same job is the console script ``swb-a2c``
+(``swb-a2c --help`` lists its options); ``python -m torchrl_swb.examples.a2c`` too.
+
     python examples/a2c.py world_model.checkpoint=outputs/pretrain/model.pt          # the game
     python examples/a2c.py logger.out=RUN resume=true                                # continue a killed run from RUN/checkpoint.pt
     python examples/a2c.py world_model.checkpoint=outputs/pretrain/model.pt env.observable=true

@@ -34,7 +34,7 @@ loss:
   entropy_coeff: 0.01
   loss_critic_type: l2
 logger:
-  backend: csv                   # csv | tensorboard (needs `pip install tensorboard`) | none
+  backend: csv                   # csv | tensorboard | wandb (`pip install "torchrl_swb[tensorboard]"` or [wandb]) | none
   out: outputs/a2c/${now:%Y-%m-%d_%H-%M-%S}
   exp_name: a2c_swb
   test_interval: 10_000          # frames between evaluations (also one at 0 and one at the end)

@@ -1,5 +1,8 @@
 """DVRL: A2C whose AESMC world model is trained with the agent (paper §6.2; Igl et al. 2018).
 
+Installed (``pip install torchrl_swb``), the same job is the console script ``swb-dvrl``
+(``swb-dvrl --help`` lists its options); ``python -m torchrl_swb.examples.dvrl`` too.
+
     python examples/dvrl.py                                       # the game, AESMC matched to SWB, from scratch
     python examples/dvrl.py logger.out=RUN resume=true            # continue a killed run from RUN/checkpoint.pt
     python examples/dvrl.py env.observable=true                   # the fully observable game

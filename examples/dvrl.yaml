@@ -38,7 +38,7 @@ loss:
   elbo_coeff: 1.0                # lambda of lambda * (-ELBO); 0: only the RL loss trains the world model
   elbo_per_pixel: true           # lambda multiplies the ELBO per pixel value (ELBO / 3 S^2); false: per frame
 logger:
-  backend: csv                   # csv | tensorboard (needs `pip install tensorboard`) | none
+  backend: csv                   # csv | tensorboard | wandb (`pip install "torchrl_swb[tensorboard]"` or [wandb]) | none
   out: outputs/dvrl/${now:%Y-%m-%d_%H-%M-%S}
   exp_name: dvrl
   test_interval: 10_000          # frames between evaluations (also one at 0 and one at the end)

@@ -1,5 +1,8 @@
 """PPO on the Structured World Belief: the agent reads the belief, never the frame (paper §5, §6.2).
 
+Installed (``pip install torchrl_swb``), the same job is the console script ``swb-ppo``
+(``swb-ppo --help`` lists its options); ``python -m torchrl_swb.examples.ppo`` too.
+
     python examples/ppo.py world_model.checkpoint=outputs/pretrain/model.pt          # the game
     python examples/ppo.py logger.out=RUN resume=true                                # continue a killed run from RUN/checkpoint.pt
     python examples/ppo.py world_model.checkpoint=outputs/pretrain/model.pt env.observable=true

@@ -1,5 +1,8 @@
 """Pretrain the SWB world model (AESMC ELBO after a SPACE curriculum) on a recorded dataset.
 
+Installed (``pip install torchrl_swb``), the same job is the console script ``swb-pretrain``
+(``swb-pretrain --help`` lists its options); ``python -m torchrl_swb.examples.pretrain`` too.
+
     python examples/pretrain.py                                   # the embedded default
     python examples/pretrain.py resume=true                       # continue a killed run
     python examples/pretrain.py train.iterations=20 data.num_episodes=4 out=/tmp/p   # smoke run

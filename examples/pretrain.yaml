@@ -69,7 +69,7 @@ eval:
   pictures: true                 # ... and the belief picture of held-out episode 0 to the logger (animation + strip)
 out: outputs/pretrain
 resume: false
-logger: csv                      # csv | tensorboard | none
+logger: csv                      # csv | tensorboard | wandb (`pip install "torchrl_swb[tensorboard]"` or [wandb]) | none
 progress: true
 threads: 2                       # torch threads; use 1 when another job shares the 2 cores
 

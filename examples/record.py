@@ -1,5 +1,8 @@
 """Record a dataset of random-policy episodes through TorchRL, then draw one episode.
 
+Installed (``pip install torchrl_swb``), the same job is the console script ``swb-record``
+(``swb-record --help`` lists its options); ``python -m torchrl_swb.examples.record`` too.
+
     python examples/record.py                                  # the embedded default
     python examples/record.py env.id=swb/BranchingSprites-Spawn4-v0 record.num_episodes=1000 \
         env.max_steps=100 record.out=data/spawn4

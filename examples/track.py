@@ -1,5 +1,8 @@
 """Track fresh episodes with a pretrained SWB world model: belief pictures, GIFs and quick metrics.
 
+Installed (``pip install torchrl_swb``), the same job is the console script ``swb-track``
+(``swb-track --help`` lists its options); ``python -m torchrl_swb.examples.track`` too.
+
     python examples/track.py                                        # the shipped branching_sprites model
     python examples/track.py model.checkpoint=outputs/pretrain/model.pt filter.num_particles=30
 

@@ -9,6 +9,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import imageio.v3 as iio
 import pytest
 import torch
 from tensordict import TensorDict
@@ -38,7 +39,8 @@ TINY = [
 
 
 def example():
-    """examples/dvrl.py as a module (examples/ is not a package; it imports rl_common)."""
+    """examples/dvrl.py loaded from its file, as ``python examples/dvrl.py`` runs it (it then imports
+    rl_common from examples/ on sys.path; installed, it is also ``torchrl_swb.examples.dvrl``)."""
     if str(EXAMPLES) not in sys.path:
         sys.path.insert(0, str(EXAMPLES))
     spec = importlib.util.spec_from_file_location("dvrl_example", EXAMPLES / "dvrl.py")
@@ -309,6 +311,11 @@ def test_dvrl_example_smoke(tmp_path):
     assert not any(torch.equal(v, initial[k]) for k, v in trained.state_dict().items())  # the world model trained
     assert not list(out.glob(".*.tmp-*"))  # atomic writes leave no temporary file
     assert list((out / "logs").rglob("*.csv"))
+    # the belief picture of an evaluation episode (observations above the AESMC reconstruction) at each evaluation
+    videos = out / "logs" / "dvrl" / "videos" / "eval"
+    for frames in (0, 100, 200):
+        gif, mp4 = videos / f"belief_{frames}.gif", videos / f"belief_{frames}.mp4"
+        assert mp4.exists() or iio.imread(gif, index=None).shape == (10, 2 * 32 * 2 + 2, 32 * 2, 3)
 
 
 @pytest.mark.parametrize("override, message", [

@@ -13,6 +13,16 @@ from torchrl_swb.model import SWBWorldModel
 ROOT = Path(__file__).resolve().parents[1]
 
 
+def logged_frames(videos: Path, name: str, step: int):
+    """The frames ``[T, H, W, 3]`` of a belief animation the csv logger got (torchrl_swb.viz.log_pictures:
+    a GIF, or an mp4 where torchcodec is installed, whose frames are then not read: ``None``)."""
+    import imageio.v3 as iio
+
+    if (videos / f"{name}_{step}.mp4").exists():
+        return None
+    return iio.imread(videos / f"{name}_{step}.gif", index=None)
+
+
 def run(script, *overrides, cwd):
     cmd = [sys.executable, str(ROOT / "examples" / script), *overrides]
     res = subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, timeout=300)
@@ -151,6 +161,12 @@ def test_pretrain_example_smoke(tmp_path):
     assert [("heldout" in row) for row in history] == [False, False, True, True]
     assert set(history[-1]["heldout"]) >= {"visible_position_error", "false_files_per_step"}
     assert (tmp_path / "run" / "model_latest.pt").exists()
+    # ... and at each of those evaluations the belief picture of held-out episode 0 went to the csv logger
+    videos = tmp_path / "run" / "logs" / "pretrain" / "videos" / "heldout"
+    for it in (3, 4):
+        frames = logged_frames(videos, "belief", it)
+        assert frames is None or frames.shape == (4, 2 * 32 * 2 + 2, 32 * 2, 3)  # eval.steps frames, 32 px x 2
+        assert (videos / f"belief_strip_{it}.png").exists() or (videos / f"belief_strip_{it}.mp4").exists()
 
     # the tracking demo on the model just trained
     out = run(

@@ -8,8 +8,9 @@ import torch
 
 import torchrl_swb  # noqa: F401
 from torchrl_swb import keys
-from torchrl_swb.config import SWBConfig
+from torchrl_swb.config import FilterConfig, SWBConfig
 from torchrl_swb.belief import gather_particles
+from torchrl_swb.filter import MatchStage, RenderWeighStage, carried_velocity
 from torchrl_swb.model import NEXT_ID, SWBWorldModel, as_image, vimco_signal
 from torchrl_swb.nn.dynamics import FileStats
 
@@ -390,12 +391,13 @@ def test_null_slot_invisible_ties_visibility_to_a_real_match(slot, monkeypatch):
 
 
 @pytest.mark.parametrize("slot", [0, 1])
-def test_matched_slot_visible_makes_visibility_the_match(slot, monkeypatch):
+def test_visibility_from_match_makes_visibility_the_match(slot, monkeypatch):
     """Matching forced to one slot, the posterior wanting every file invisible: with
-    matched_slot_visible a real slot makes every file visible anyway, with log q(z^vis) = 0; with
-    null_slot_invisible too, the null slot keeps them invisible."""
+    FilterConfig.visibility_from_match a real slot makes every file visible anyway, with
+    log q(z^vis) = 0, and the null slot keeps them invisible (q(z^vis=1|m) = [m > 0], on a model
+    built without null_slot_invisible)."""
     torch.manual_seed(0)
-    m = SWBWorldModel(CFG.replace(null_slot_invisible=True, matched_slot_visible=True))
+    m = SWBWorldModel(CFG, FilterConfig(visibility_from_match=True))
     _force_match(m, monkeypatch, slot)
     with torch.no_grad():
         m.posterior.mlp[-1].bias[-1] = -30.0  # the posterior wants every file invisible
@@ -411,35 +413,17 @@ def test_matched_slot_visible_makes_visibility_the_match(slot, monkeypatch):
     assert not new["files", "visible"].any()
 
 
-def test_sum_compositing_reaches_the_likelihood_and_bad_modes_are_refused():
-    """With every file on one sprite, 'sum' renders it brighter than 'depth' (same samples)."""
-    torch.manual_seed(0)
-    with pytest.raises(ValueError, match="compositing"):
-        CFG.replace(compositing="over")
-    m = SWBWorldModel(CFG.replace(compositing="sum"))
-    base = SWBWorldModel(CFG)
-    base.load_state_dict(m.state_dict())
-    belief = m.init_belief([2], 3)
-    px = sprite_frames(1)[:, 0]
-    _, out = m.filter_step(belief, px, generator=torch.Generator().manual_seed(0))
-    _, ref = base.filter_step(belief, px, generator=torch.Generator().manual_seed(0))
-    assert torch.equal(out.log_ratio_obj, ref.log_ratio_obj)  # the same draws
-    # sum >= depth mix pixel-wise on a black background (the mix is a convex combination)
-    assert bool((out.rendered >= ref.rendered - 1e-6).all())
-    assert not torch.allclose(out.rendered, ref.rendered)
-
-
 def _capture_flip_inputs(monkeypatch, model):
-    """Run one flip-signal step and keep the arguments the model passed to ``_flip_signal``."""
+    """Run one flip-signal step and keep the arguments the filter passed to ``weigh.flip_signal``."""
     seen = {}
-    real = SWBWorldModel._flip_signal
+    real = RenderWeighStage.flip_signal
 
     def spy(self, *args, **kwargs):
         seen["args"], seen["kwargs"] = args, kwargs
         seen["signal"] = real(self, *args, **kwargs)
         return seen["signal"]
 
-    monkeypatch.setattr(SWBWorldModel, "_flip_signal", spy)
+    monkeypatch.setattr(RenderWeighStage, "flip_signal", spy)
     belief = model.init_belief([2], 3)
     belief, _ = model.filter_step(belief, sprite_frames(1)[:, 0], generator=torch.Generator().manual_seed(0))
     _, out = model.filter_step(belief, sprite_frames(2)[:, 1], generator=torch.Generator().manual_seed(1))
@@ -452,12 +436,13 @@ def test_flip_counterfactual_with_nothing_flipped_is_the_step_increment(monkeypa
                                                                         reentry):
     torch.manual_seed(0)
     m = SWBWorldModel(CFG.replace(visibility_signal="flip", background=background, match_collision_penalty=3.0,
-                                  null_slot_invisible=True, new_id_log_prior=new_id_log_prior,
-                                  reentry_velocity_std=reentry))
+                                  null_slot_invisible=True, new_id_log_prior=new_id_log_prior),
+                      FilterConfig(reentry_velocity_std=reentry))
     seen, out = _capture_flip_inputs(monkeypatch, m)
     x, prior, post, position_prev, eps, s, m_idx, log_ratio_match, log_ratio_bg, bg_image, log_w, increment = seen["args"]
-    same = m._counterfactual_increments(x, prior, post, position_prev, eps, s.visible.unsqueeze(-2), m_idx,
-                                        log_ratio_match, log_ratio_bg, bg_image, **seen["kwargs"])[..., 0]
+    same = m.belief_filter().weigh.counterfactual_increments(x, prior, post, position_prev, eps, s.visible.unsqueeze(-2),
+                                                             m_idx, log_ratio_match, log_ratio_bg, bg_image,
+                                                             **seen["kwargs"])[..., 0]
     torch.testing.assert_close(same, out.log_increment.detach(), rtol=1e-5, atol=1e-2)
 
 
@@ -472,8 +457,9 @@ def test_flip_signal_is_half_the_elbo_term_difference_of_each_flip(monkeypatch):
     for n in range(N):
         flipped = s.visible.clone()
         flipped[..., n] = ~flipped[..., n]
-        inc_n = m._counterfactual_increments(x, prior, post, position_prev, eps, flipped.unsqueeze(-2), m_idx,
-                                             log_ratio_match, log_ratio_bg, bg_image)[..., 0]  # [B, K]
+        inc_n = m.belief_filter().weigh.counterfactual_increments(x, prior, post, position_prev, eps,
+                                                                  flipped.unsqueeze(-2), m_idx, log_ratio_match,
+                                                                  log_ratio_bg, bg_image)[..., 0]  # [B, K]
         for k in range(K):
             inc = increment.clone()
             inc[:, k] = inc_n[:, k]
@@ -501,12 +487,13 @@ def test_collision_radius_penalises_visible_files_near_each_other():
     match = torch.tensor([1, 2, 3, 0])  # four different slots (file 3 on the null slot)
     position = torch.tensor([[0.0, 0.0], [0.05, 0.0], [0.5, 0.5], [0.02, 0.02]])
     visible = torch.tensor([True, True, True, True])
-    assert m._collision_term(match, visible, position).tolist() == [-10.0, -10.0, 0.0, -10.0]
+    collision_term = m.belief_filter().weigh.collision_term
+    assert collision_term(match, visible, position).tolist() == [-10.0, -10.0, 0.0, -10.0]
     visible = torch.tensor([True, False, True, True])
-    assert m._collision_term(match, visible, position).tolist() == [-5.0, 0.0, 0.0, -5.0]
+    assert collision_term(match, visible, position).tolist() == [-5.0, 0.0, 0.0, -5.0]
     same_slot = torch.tensor([1, 1, 1, 0])  # without the radius: only the shared non-null slot counts
     plain = SWBWorldModel(CFG.replace(match_collision_penalty=5.0))
-    assert plain._collision_term(same_slot, visible, position).tolist() == [-5.0, 0.0, -5.0, 0.0]
+    assert plain.belief_filter().weigh.collision_term(same_slot, visible, position).tolist() == [-5.0, 0.0, -5.0, 0.0]
 
 
 def test_prior_velocity_std_cap_is_a_soft_bound_and_nms_reaches_the_model():
@@ -518,8 +505,8 @@ def test_prior_velocity_std_cap_is_a_soft_bound_and_nms_reaches_the_model():
     stats = base.prior(torch.randn(2, 3, CFG.num_files, base.prior.in_dim))
     stats = stats._replace(scale=stats.scale * torch.logspace(-3, 2, stats.scale.shape[-1]))
     files = base.init_belief([2], 3)["files"]
-    a = base._residual(stats, files, prior=True, box=None)
-    b = capped._residual(stats, files, prior=True, box=None)
+    a = base.belief_filter().dynamics.residual(stats, files, prior=True, box=None)
+    b = capped.belief_filter().dynamics.residual(stats, files, prior=True, box=None)
     s, v = a.scale[..., 3:5], b.scale[..., 3:5]
     assert (v < 0.05).all()
     torch.testing.assert_close(v, s * 0.05 / (s + 0.05))
@@ -530,7 +517,8 @@ def test_prior_velocity_std_cap_is_a_soft_bound_and_nms_reaches_the_model():
     bounded = SWBWorldModel(CFG.replace(prior_velocity_max=0.2))
     bounded.load_state_dict(base.state_dict())
     stats = stats._replace(loc=torch.randn(stats.loc.shape, generator=torch.Generator().manual_seed(0)))
-    a, b = base._residual(stats, files, prior=True, box=None), bounded._residual(stats, files, prior=True, box=None)
+    a = base.belief_filter().dynamics.residual(stats, files, prior=True, box=None)
+    b = bounded.belief_filter().dynamics.residual(stats, files, prior=True, box=None)
     torch.testing.assert_close(b.loc[..., 3:5], 0.2 * torch.tanh(a.loc[..., 3:5] / 0.2))
     assert b.loc[..., 3:5].abs().max() <= 0.2 < a.loc[..., 3:5].abs().max()
     torch.testing.assert_close(b.loc[..., :3], a.loc[..., :3])
@@ -542,17 +530,19 @@ def test_prior_velocity_std_cap_is_a_soft_bound_and_nms_reaches_the_model():
     with pytest.raises(ValueError, match="slot_nms_radius"):
         CFG.replace(slot_nms_radius=-1.0)
     # NMS reaches filtering: with a radius spanning the image only one slot has presence > 0
+    # (the config is fixed when a model is built: a model with the wide radius and the same weights)
+    wide = SWBWorldModel(capped.config.replace(slot_nms_radius=3.0))
+    wide.load_state_dict(capped.state_dict())
     seen = {}
-    real = capped.matcher.forward
+    real = wide.matcher.forward
 
     def spy(fvec, u):
         seen["presence"] = u[..., -1].clone()
         return real(fvec, u)
 
-    capped.matcher.forward = spy
-    capped.config = capped.config.replace(slot_nms_radius=3.0)
+    wide.matcher.forward = spy
     with torch.no_grad():
-        capped.filter_step(capped.init_belief([2], 3), sprite_frames(1)[:, 0], generator=torch.Generator().manual_seed(0))
+        wide.filter_step(wide.init_belief([2], 3), sprite_frames(1)[:, 0], generator=torch.Generator().manual_seed(0))
     assert ((seen["presence"][..., 1:] > 0).sum(-1) == 1).all()
 
 
@@ -577,7 +567,7 @@ def test_exclusive_matching_gives_a_shared_slot_to_one_file_only(monkeypatch):
 def test_imagination_velocity_keeps_a_hidden_files_velocity_with_a_fixed_std():
     torch.manual_seed(0)
     base = SWBWorldModel(CFG)
-    imag = SWBWorldModel(CFG.replace(imagination_velocity_std=0.02, prior_velocity_max=0.2))
+    imag = SWBWorldModel(CFG.replace(prior_velocity_max=0.2), FilterConfig(imagination_velocity_std=0.02))
     imag.load_state_dict(base.state_dict())
     files = base.init_belief([2], 3)["files"].clone()
     g = torch.Generator().manual_seed(1)
@@ -586,7 +576,8 @@ def test_imagination_velocity_keeps_a_hidden_files_velocity_with_a_fixed_std():
     files["velocity"] = torch.randn(2, 3, 3, 2, generator=g) * 0.5
     stats = base.prior(torch.randn(2, 3, 3, base.prior.in_dim, generator=g))
     stats = stats._replace(loc=torch.randn(stats.loc.shape, generator=g))
-    a, b = base._residual(stats, files, prior=True, box=None), imag._residual(stats, files, prior=True, box=None)
+    a = base.belief_filter().dynamics.residual(stats, files, prior=True, box=None)
+    b = imag.belief_filter().dynamics.residual(stats, files, prior=True, box=None)
     torch.testing.assert_close(b.loc[:, :, 1, 3:5], files["velocity"][:, :, 1])      # hidden: v_{t-1} exactly
     assert (b.scale[:, :, 1, 3:5] == 0.02).all()
     for n in (0, 2):                                                                   # visible / inactive: the learned prior
@@ -594,15 +585,15 @@ def test_imagination_velocity_keeps_a_hidden_files_velocity_with_a_fixed_std():
         torch.testing.assert_close(b.scale[:, :, n], a.scale[:, :, n])
     torch.testing.assert_close(b.loc[..., 5:], a.loc[..., 5:])
     with pytest.raises(ValueError, match="imagination_velocity_std"):
-        CFG.replace(imagination_velocity_std=-0.1)
-    # per axis: imagination_velocity_std_y is the y std of a hidden file; the rest unchanged
-    imag.config = imag.config.replace(imagination_velocity_std_y=0.1)
-    c = imag._residual(stats, files, prior=True, box=None)
+        FilterConfig(imagination_velocity_std=-0.1)
+    # per axis: (s_x, s_y) are the x and y stds of a hidden file; the rest unchanged
+    imag.filter_config = imag.filter_config.replace(imagination_velocity_std=(0.02, 0.1))
+    c = imag.belief_filter().dynamics.residual(stats, files, prior=True, box=None)
     assert (c.scale[:, :, 1, 3] == 0.02).all() and (c.scale[:, :, 1, 4] == 0.1).all()
     torch.testing.assert_close(c.loc, b.loc)
     torch.testing.assert_close(c.scale[:, :, [0, 2]], b.scale[:, :, [0, 2]])
-    with pytest.raises(ValueError, match="imagination_velocity_std_y"):
-        CFG.replace(imagination_velocity_std_y=-0.1)
+    with pytest.raises(ValueError, match="imagination_velocity_std"):
+        FilterConfig(imagination_velocity_std=(0.02, -0.1))
 
 
 def test_velocity_smoothing_is_the_bias_corrected_running_mean_of_visible_steps():
@@ -611,7 +602,7 @@ def test_velocity_smoothing_is_the_bias_corrected_running_mean_of_visible_steps(
     hiding and a jump > 0.5 add nothing; an inactive file is reset; a hidden file's prior mean is
     the smoothed velocity, with the fixed imagination std."""
     beta = 0.7
-    m = SWBWorldModel(CFG.replace(velocity_smoothing=beta, imagination_velocity_std=0.02))
+    m = SWBWorldModel(CFG, FilterConfig(velocity_smoothing=beta, imagination_velocity_std=0.02))
     files = m.init_belief([1], 1, 4)["files"][0, 0].clone()  # [N = 4]
     assert files["velocity_smooth"].shape == (4, 3) and "velocity_smooth" not in SWBWorldModel(CFG).init_belief([1], 1)["files"].keys()
     g = torch.Generator().manual_seed(0)
@@ -623,35 +614,35 @@ def test_velocity_smoothing_is_the_bias_corrected_running_mean_of_visible_steps(
     files["visible"] = torch.tensor([True, False, True, True])
     for t in range(6):
         active = torch.ones(4, dtype=torch.bool)
-        files["velocity_smooth"] = m._smoothed(files, vs[t], vis[t], active)
+        files["velocity_smooth"] = m.belief_filter().sample.smoothed(files, vs[t], vis[t], active)
         files["visible"], files["id"] = vis[t], torch.tensor([1, 2, 3, 4])
 
     def closed(n, steps):  # a skipped step neither adds nor decays: weights β^(later added steps)
         w = torch.tensor([beta ** (len(steps) - 1 - j) for j in range(len(steps))])
         return (w[:, None] * vs[steps, n]).sum(0) / w.sum()
 
-    carried = m._carried_velocity(files)
+    carried = carried_velocity(files)
     torch.testing.assert_close(carried[0], closed(0, [0, 1, 2, 3, 4, 5]))
     torch.testing.assert_close(carried[1], closed(1, [1, 2, 3, 4, 5]))  # its first step measured nothing
     torch.testing.assert_close(carried[2], closed(2, [0, 1, 2, 4, 5]))  # the wrap is skipped
     torch.testing.assert_close(carried[3], closed(3, [0, 1, 5]))  # back from hiding at step 4: skipped
     # an inactive file is reset
-    assert (m._smoothed(files, vs[0], vis[0], torch.tensor([True, False, True, True]))[1] == 0).all()
+    assert (m.belief_filter().sample.smoothed(files, vs[0], vis[0], torch.tensor([True, False, True, True]))[1] == 0).all()
     # the prior of a file hidden at t-1 moves it on at the smoothed velocity
     files["visible"] = torch.tensor([False, True, True, True])
     b = files.expand(1, 1, 4)
     stats = m.prior(torch.randn(1, 1, 4, m.prior.in_dim, generator=g))
-    r = m._residual(stats, b, prior=True, box=None)
+    r = m.belief_filter().dynamics.residual(stats, b, prior=True, box=None)
     torch.testing.assert_close(r.loc[0, 0, 0, 3:5], carried[0])
     assert (r.scale[0, 0, 0, 3:5] == 0.02).all()
     with pytest.raises(ValueError, match="velocity_smoothing"):
-        CFG.replace(velocity_smoothing=1.0)
+        FilterConfig(velocity_smoothing=1.0)
 
 
 def test_velocity_smoothing_rides_through_filtering_and_generation():
     px = sprite_frames(4)
     torch.manual_seed(0)
-    m = SWBWorldModel(CFG.replace(velocity_smoothing=0.8, imagination_velocity_std=0.02)).eval()
+    m = SWBWorldModel(CFG, FilterConfig(velocity_smoothing=0.8, imagination_velocity_std=0.02)).eval()
     b = m.init_belief([2], 3)
     with torch.no_grad():
         for t in range(4):
@@ -693,7 +684,7 @@ def test_reentry_velocity_std_changes_only_files_that_re_emerge():
     px = sprite_frames(2)
     torch.manual_seed(0)
     plain = SWBWorldModel(CFG.replace(null_slot_invisible=False))
-    wide = SWBWorldModel(CFG.replace(null_slot_invisible=False, reentry_velocity_std=5.0))
+    wide = SWBWorldModel(CFG.replace(null_slot_invisible=False), FilterConfig(reentry_velocity_std=5.0))
     wide.load_state_dict(plain.state_dict())
     b0 = plain.init_belief([2], 3)
     with torch.no_grad():
@@ -710,13 +701,13 @@ def test_reentry_velocity_std_changes_only_files_that_re_emerge():
     assert torch.all(diff[~reemerge] == 0)
     assert torch.all(diff[reemerge] != 0)
     with pytest.raises(ValueError, match="reentry_velocity_std"):
-        CFG.replace(reentry_velocity_std=-1.0)
+        FilterConfig(reentry_velocity_std=-1.0)
 
 
 def test_reentry_velocity_floor_per_axis_closed_form():
-    """_prior_visible raises the velocity std of files hidden at t-1 to max(s, c) per axis, c =
-    (reentry_velocity_std, reentry_velocity_std_y or the same); every other std and file unchanged."""
-    m = SWBWorldModel(CFG.replace(reentry_velocity_std=0.3, reentry_velocity_std_y=0.6))
+    """sample.prior_visible raises the velocity std of files hidden at t-1 to max(s, c) per axis, c =
+    reentry_velocity_std = (c_x, c_y) (a number: both axes); every other std and file unchanged."""
+    m = SWBWorldModel(CFG, FilterConfig(reentry_velocity_std=(0.3, 0.6)))
     files = m.init_belief([1], 1)["files"].clone()  # N = 3
     files["id"] = torch.tensor([1, 2, 0]).view(1, 1, 3)
     files["visible"] = torch.tensor([True, False, False]).view(1, 1, 3)
@@ -724,53 +715,34 @@ def test_reentry_velocity_floor_per_axis_closed_form():
     scale = torch.full((1, 1, 3, D), 0.2)
     scale[..., 3] = 0.5  # velocity x std above the x floor 0.3
     prior = FileStats(torch.zeros(1, 1, 3, D), scale, torch.zeros(1, 1, 3))
-    out = m._prior_visible(prior, files).scale[0, 0]
+    out = m.belief_filter().sample.prior_visible(prior, files).scale[0, 0]
     torch.testing.assert_close(out[1, 3:5], torch.tensor([0.5, 0.6]))  # hidden file: max(s, c) per axis
     torch.testing.assert_close(out[[0, 2]], scale[0, 0, [0, 2]])  # visible and inactive: unchanged
     torch.testing.assert_close(out[1, :3], scale[0, 0, 1, :3])
     torch.testing.assert_close(out[1, 5:], scale[0, 0, 1, 5:])
-    m.config = m.config.replace(reentry_velocity_std_y=0.0)
-    torch.testing.assert_close(m._prior_visible(prior, files).scale[0, 0, 1, 3:5], torch.tensor([0.5, 0.3]))
-    with pytest.raises(ValueError, match="reentry_velocity_std_y"):
-        CFG.replace(reentry_velocity_std_y=-1.0)
+    m.filter_config = m.filter_config.replace(reentry_velocity_std=0.3)  # a number: the same floor on both axes
+    torch.testing.assert_close(m.belief_filter().sample.prior_visible(prior, files).scale[0, 0, 1, 3:5],
+                               torch.tensor([0.5, 0.3]))
+    with pytest.raises(ValueError, match="reentry_velocity_std"):
+        FilterConfig(reentry_velocity_std=(0.3, -1.0))
 
 
 @pytest.mark.parametrize("wrap", [False, True])
 def test_wrap_x_posterior_velocity_takes_the_short_way_round(wrap):
     """A file at x = 0.98 whose glimpse box is at x = -0.98: with wrap_x its posterior velocity
     mean is +0.04 (it moved on past the border), without it -1.96 (a jump back)."""
-    m = SWBWorldModel(CFG.replace(wrap_x=wrap))
+    m = SWBWorldModel(CFG, FilterConfig(wrap_x=wrap))
     files = m.init_belief([1], 1)["files"]
     files["position"] = torch.tensor([0.98, 0.1]).expand_as(files["position"]).clone()
     D = 5 + CFG.what_dim + CFG.dynamics_dim
     stats = FileStats(torch.zeros(1, 1, CFG.num_files, D), torch.ones(1, 1, CFG.num_files, D),
                       torch.zeros(1, 1, CFG.num_files))
     box = torch.tensor([-0.98, 0.1, 0.1, 0.1]).expand(1, 1, CFG.num_files, 4)
-    post = m._residual(stats, files, prior=False, box=box, what=torch.zeros(1, 1, CFG.num_files, CFG.what_dim),
-                       position_prev=files["position"])
+    post = m.belief_filter().dynamics.residual(stats, files, prior=False, box=box,
+                                               what=torch.zeros(1, 1, CFG.num_files, CFG.what_dim),
+                                               position_prev=files["position"])
     expected = torch.tensor([0.04 if wrap else -1.96, 0.0]).expand(1, 1, CFG.num_files, 2)
     torch.testing.assert_close(post.loc[..., 3:5], expected)
-
-
-def test_dynamics_blind_to_visibility_imagines_a_hidden_file_as_if_seen():
-    """dynamics_sees_visibility=False: flipping z^vis of active files at t-1 changes nothing of the
-    prior (the file interaction, heads and RNN read z^vis = 1 for every active file); with the
-    paper's default it does change the prior."""
-    px = sprite_frames(1)
-    for sees in (True, False):
-        torch.manual_seed(0)
-        m = SWBWorldModel(CFG.replace(dynamics_sees_visibility=sees))
-        for w in m.prior.parameters():  # the heads start at residual 0: make the prior depend on its input
-            w.data.normal_(0.0, 0.3)
-        b = m.init_belief([2], 3)
-        with torch.no_grad():
-            b, _ = m.filter_step(b, px[:, 0], generator=torch.Generator().manual_seed(0))
-            b["files", "id"] = torch.arange(1, CFG.num_files + 1).expand_as(b["files", "id"]).clone()
-            flipped = b.clone()
-            flipped["files", "visible"] = ~b["files", "visible"]
-            g1, g2 = (m.generate(x, 1, generator=torch.Generator().manual_seed(5))[0] for x in (b, flipped))
-        same = torch.equal(g1["files", "velocity"], g2["files", "velocity"])
-        assert same == (not sees)
 
 
 def _all_null(m, monkeypatch):
@@ -784,7 +756,8 @@ def test_hidden_lineage_own_keeps_k_imagined_trajectories_through_a_degenerate_r
     plain resampling copies particle 0's file to all K (one trajectory left); with hidden_lineage
     'own' each particle keeps its own imagined file, in eval mode only."""
     torch.manual_seed(0)
-    m = SWBWorldModel(CFG.replace(null_slot_invisible=True, hidden_lineage=lineage, imagination_velocity_std=1e-6))
+    m = SWBWorldModel(CFG.replace(null_slot_invisible=True),
+                      FilterConfig(hidden_lineage=lineage, imagination_velocity_std=1e-6))
     _all_null(m, monkeypatch)
     K = 3
     b = m.init_belief([2], K)
@@ -803,7 +776,7 @@ def test_hidden_lineage_own_keeps_k_imagined_trajectories_through_a_degenerate_r
         want = start if (lineage == "own" and mode == "eval") else start[0].expand(K, 2)
         torch.testing.assert_close(pos, want.expand(2, K, 2), atol=1e-4, rtol=0)
     with pytest.raises(ValueError, match="hidden_lineage"):
-        CFG.replace(hidden_lineage="mine")
+        FilterConfig(hidden_lineage="mine")
 
 
 def test_match_unclaimed_term_closed_form():
@@ -812,7 +785,7 @@ def test_match_unclaimed_term_closed_form():
     from torchrl_swb.nn.encoder import Slots
 
     b, r = 5.0, 0.2
-    m = SWBWorldModel(CFG.replace(match_unclaimed_bonus=b, match_unclaimed_radius=r))
+    m = SWBWorldModel(CFG, FilterConfig(match_unclaimed_bonus=b, match_unclaimed_radius=r))
     files = m.init_belief([1], 2)["files"].clone()  # K = 2, N = 3
     files["id"] = torch.tensor([[1, 2, 0], [1, 0, 0]]).view(1, 2, 3)
     files["visible"] = torch.tensor([[True, False, False], [False, False, False]]).view(1, 2, 3)
@@ -825,7 +798,7 @@ def test_match_unclaimed_term_closed_form():
     presence = torch.zeros(1, M + 1)
     presence[0, 1:4] = torch.tensor([1.0, 0.5, 0.8])
     slots = Slots(u=torch.zeros(1, M + 1, 1), box=box, presence=presence, cell_index=torch.zeros(1, M + 1, dtype=torch.long))
-    term = m._match_unclaimed_term(files, slots)[0]  # [K, N, M+1]
+    term = m.belief_filter().match.unclaimed_term(files, slots)[0]  # [K, N, M+1]
     want_k0 = torch.zeros(M + 1)
     want_k0[2], want_k0[3] = b * 0.5, b * 0.8  # slot 1 is claimed by the visible file 0 in particle 0
     want_k1 = torch.zeros(M + 1)
@@ -840,11 +813,11 @@ def test_match_unclaimed_term_closed_form():
 def test_match_distance_term_closed_form_and_the_proposal_it_shapes(monkeypatch):
     """-|c_m - (p + v)|^2 / (2 tau^2) per real slot for a file visible at t-1 (tau_h for a hidden
     one, the short way round with wrap_x), 0 for the null slot and inactive files; filter_step's
-    log q(m) is that of shape_match_logits(learned logits, term, mix)."""
-    from torchrl_swb.model import shape_match_logits
+    log q(m) is that of shape_match_logits(learned logits, term)."""
+    from torchrl_swb.filter import shape_match_logits
 
     tau, tau_h = 0.1, 0.5
-    m = SWBWorldModel(CFG.replace(match_distance_scale=tau, match_distance_scale_hidden=tau_h, wrap_x=True))
+    m = SWBWorldModel(CFG, FilterConfig(match_distance_scale=tau, match_distance_scale_hidden=tau_h, wrap_x=True))
     files = m.init_belief([1], 1)["files"].clone()  # N = 3
     files["id"] = torch.tensor([1, 2, 0]).view(1, 1, 3)
     files["visible"] = torch.tensor([True, False, False]).view(1, 1, 3)
@@ -852,7 +825,7 @@ def test_match_distance_term_closed_form_and_the_proposal_it_shapes(monkeypatch)
     files["velocity"] = torch.tensor([[0.04, 0.0], [0.0, -0.1], [0.0, 0.0]]).view(1, 1, 3, 2)
     box = torch.zeros(1, CFG.num_slots + 1, 4)
     box[0, 1:, :2] = torch.tensor([[-0.99, 0.0], [0.0, 0.4], [0.5, 0.5], [0.2, -0.2]])
-    term = m._match_distance_term(files, box)[0, 0]  # [N, M+1]
+    term = m.belief_filter().match.distance_term(files, box)[0, 0]  # [N, M+1]
     assert (term[:, 0] == 0).all() and (term[2] == 0).all()
     # file 0 is predicted at (0.99, 0): (-0.99, 0) is 0.02 away round the border
     d0 = torch.tensor([0.02**2, 0.99**2 + 0.4**2, 0.49**2 + 0.5**2, 0.79**2 + 0.2**2])
@@ -861,40 +834,42 @@ def test_match_distance_term_closed_form_and_the_proposal_it_shapes(monkeypatch)
     torch.testing.assert_close(term[1, 1:], -d1 / (2 * tau_h**2))
     # anisotropic for a hidden file: tau_h along x, tau_y along y; the visible file's term unchanged
     tau_y = 1.0
-    m.config = m.config.replace(match_distance_scale_hidden_y=tau_y)
-    aniso = m._match_distance_term(files, box)[0, 0]
+    m.filter_config = m.filter_config.replace(match_distance_scale_hidden=(tau_h, tau_y))
+    aniso = m.belief_filter().match.distance_term(files, box)[0, 0]
     dx2 = torch.tensor([0.99**2, 0.0, 0.5**2, 0.2**2])
     dy2 = torch.tensor([0.4**2, 0.0, 0.1**2, 0.6**2])
     torch.testing.assert_close(aniso[1, 1:], -dx2 / (2 * tau_h**2) - dy2 / (2 * tau_y**2))
     torch.testing.assert_close(aniso[0], term[0])
     # the proposal filter_step samples from
-    m = SWBWorldModel(CFG.replace(match_distance_scale=tau, match_distance_mix=0.2))
+    m = SWBWorldModel(CFG, FilterConfig(match_distance_scale=tau))
     fixed = torch.randn(CFG.num_slots + 1, generator=torch.Generator().manual_seed(3))
     monkeypatch.setattr(m.matcher, "forward", lambda fvec, u: fixed.expand(*fvec.shape[:-1], -1).clone())
-    import torchrl_swb.model as model_module
-    real_select, seen = model_module.select_top_m, {}
+    import torchrl_swb.filter as filter_module
+    real_select, seen = filter_module.select_top_m, {}
 
     def select(*a, **k):
         seen["slots"] = real_select(*a, **k)
         return seen["slots"]
 
-    monkeypatch.setattr(model_module, "select_top_m", select)
+    monkeypatch.setattr(filter_module, "select_top_m", select)
     b = m.init_belief([2], 3)
     b["files", "id"][..., 0] = 1
     b["files", "visible"][..., 0] = True
     b["files", "position"][..., 0, :] = torch.tensor([0.2, -0.1])
     with torch.no_grad():
         _, out = m.filter_step(b, sprite_frames(1)[:, 0], generator=torch.Generator().manual_seed(0))
-    term = m._match_distance_term(gather_particles(b["files"], out.ancestors), seen["slots"].box)
-    q = shape_match_logits(fixed.expand_as(term), term, 0.2)
+    term = m.belief_filter().match.distance_term(gather_particles(b["files"], out.ancestors), seen["slots"].box)
+    q = shape_match_logits(fixed.expand_as(term), term)
     assert not torch.allclose(q[..., 0, :], fixed.log_softmax(-1).expand_as(q[..., 0, :]))  # file 0 is shaped
     torch.testing.assert_close(q[..., 1:, :], fixed.log_softmax(-1).expand_as(q[..., 1:, :]))  # inactive: not
     # without match_exclusive the draw is kept: log q(m) is the shaped proposal's at the draw
     assert torch.isfinite(out.log_q_match_files).all()
-    for bad in (dict(match_distance_scale=-1.0), dict(match_distance_scale_hidden=-0.1), dict(match_distance_mix=1.0),
-                dict(match_distance_scale_hidden_y=-0.5)):
+    gap = (out.log_q_match_files.unsqueeze(-1) - q).abs().min(-1).values  # log q(m) is one of q's entries
+    assert (gap < 1e-4).all()
+    for bad in (dict(match_distance_scale=-1.0), dict(match_distance_scale_hidden=-0.1),
+                dict(match_distance_scale_hidden=(0.5, -0.5))):
         with pytest.raises(ValueError, match=next(iter(bad))):
-            CFG.replace(**bad)
+            FilterConfig(**bad)
 
 
 def test_match_carried_first_gives_a_contested_slot_to_the_carried_file():
@@ -912,7 +887,7 @@ def test_match_carried_first_gives_a_contested_slot_to_the_carried_file():
     files = SWBWorldModel(CFG).init_belief([1], 1)["files"].clone()
     files["id"] = torch.tensor([1, 2, 0]).view(1, 1, 3)
     files["visible"] = torch.tensor([False, True, False]).view(1, 1, 3)
-    assert SWBWorldModel._match_priority(files).tolist() == [[[1, 2, 0]]]
+    assert MatchStage.priority(files).tolist() == [[[1, 2, 0]]]
 
 
 def test_imagination_keeps_appearance_holds_a_hidden_files_look_and_scores_reentry_as_before(monkeypatch):
@@ -922,7 +897,7 @@ def test_imagination_keeps_appearance_holds_a_hidden_files_look_and_scores_reent
     px = sprite_frames(2)
     torch.manual_seed(0)
     base = SWBWorldModel(CFG.replace(null_slot_invisible=False))
-    keep = SWBWorldModel(CFG.replace(null_slot_invisible=False, imagination_keeps_appearance=True))
+    keep = SWBWorldModel(CFG.replace(null_slot_invisible=False), FilterConfig(imagination_keeps_appearance=True))
     keep.load_state_dict(base.state_dict())
     for w in base.prior.parameters():  # the prior's residuals must not be 0 for "moves" to show
         w.data.normal_(0.0, 0.3)
@@ -943,22 +918,3 @@ def test_imagination_keeps_appearance_holds_a_hidden_files_look_and_scores_reent
         assert not torch.allclose(na["files", key][imagined], prev[key][imagined], atol=1e-3)
     assert torch.equal(na["files", "visible"], nb["files", "visible"])
     torch.testing.assert_close(a.log_ratio_obj, b.log_ratio_obj)
-
-
-def test_match_what_term_closed_form():
-    """-mean_d (w_m - w_n)^2 / (2 s^2) for a file hidden at t-1 against each real slot's what; 0 for
-    the null slot and for visible or inactive files."""
-    s = 0.5
-    m = SWBWorldModel(CFG.replace(match_what_scale=s))
-    files = m.init_belief([1], 1)["files"].clone()  # N = 3
-    files["id"] = torch.tensor([1, 2, 0]).view(1, 1, 3)
-    files["visible"] = torch.tensor([False, True, False]).view(1, 1, 3)
-    g = torch.Generator().manual_seed(0)
-    files["what"] = torch.randn(1, 1, 3, CFG.what_dim, generator=g)
-    slot_what = torch.randn(1, CFG.num_slots + 1, CFG.what_dim, generator=g)
-    term = m._match_what_term(files, slot_what)[0, 0]  # [N, M+1]
-    assert (term[:, 0] == 0).all() and (term[1:] == 0).all()
-    want = -((slot_what[0, 1:] - files["what"][0, 0, 0]) ** 2).mean(-1) / (2 * s**2)
-    torch.testing.assert_close(term[0, 1:], want)
-    with pytest.raises(ValueError, match="match_what_scale"):
-        CFG.replace(match_what_scale=-1.0)

@@ -2,13 +2,14 @@
 import pytest
 import torch
 
-from torchrl_swb.config import SWBConfig
+from torchrl_swb.config import FilterConfig, SWBConfig
 from torchrl_swb.model import SWBWorldModel
 from torchrl_swb.refit import collect_visible_transitions, refit_prior
 
 from test_model import sprite_frames
 
-CFG = SWBConfig.tiny(matched_slot_visible=True, null_slot_invisible=True)
+CFG = SWBConfig.tiny(null_slot_invisible=True)
+FILTER = FilterConfig(visibility_from_match=True)  # an untrained model's files are visible where matched
 
 
 @pytest.fixture(scope="module")
@@ -18,7 +19,7 @@ def frames():
 
 def test_transitions_are_visible_at_t_minus_1_and_their_z_is_the_files_state(frames):
     torch.manual_seed(0)
-    m = SWBWorldModel(CFG)
+    m = SWBWorldModel(CFG, FILTER)
     data = collect_visible_transitions(m, frames, num_particles=2, progress=False)
     assert data.batch_size[0] > 0
     files, z = data["files"], data["z"]
@@ -33,7 +34,7 @@ def test_transitions_are_visible_at_t_minus_1_and_their_z_is_the_files_state(fra
 
 def test_refit_lowers_the_held_out_nll_and_changes_only_the_prior(frames):
     torch.manual_seed(0)
-    m = SWBWorldModel(CFG)
+    m = SWBWorldModel(CFG, FILTER)
     others = {k: v.clone() for k, v in m.state_dict().items() if not k.startswith("prior.")}
     prior0 = {k: v.clone() for k, v in m.state_dict().items() if k.startswith("prior.")}
     report = refit_prior(m, frames, iterations=150, batch_size=256, lr=3e-3, progress=False)
@@ -47,7 +48,7 @@ def test_refit_lowers_the_held_out_nll_and_changes_only_the_prior(frames):
 @pytest.mark.parametrize("bad, match", [(dict(iterations=-1), "iterations"), (dict(batch_size=0), "batch_size"),
                                         (dict(holdout=1.0), "holdout")])
 def test_bad_arguments_are_refused(frames, bad, match):
-    m = SWBWorldModel(CFG)
+    m = SWBWorldModel(CFG, FILTER)
     with pytest.raises(ValueError, match=match):
         refit_prior(m, frames, progress=False, **bad)
     with pytest.raises(ValueError, match="pixels"):

@@ -35,11 +35,21 @@ PER_SCRIPT = {  # a2c runs the default ParallelEnv (spawned workers), ppo the in
 
 
 def rl_common():
-    """The examples' helper module (examples/ is not a package)."""
+    """The examples' helper module, loaded from its file as the scripts run it (``python examples/a2c.py``)."""
     spec = importlib.util.spec_from_file_location("rl_common", EXAMPLES / "rl_common.py")
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
+
+
+def logged_frames(videos: Path, name: str, step: int):
+    """The frames ``[T, H, W, 3]`` of a belief animation the csv logger got (torchrl_swb.viz.log_pictures:
+    a GIF, or an mp4 where torchcodec is installed, whose frames are then not read: ``None``)."""
+    import imageio.v3 as iio
+
+    if (videos / f"{name}_{step}.mp4").exists():
+        return None
+    return iio.imread(videos / f"{name}_{step}.gif", index=None)
 
 
 def run(script, *overrides, cwd):
@@ -74,6 +84,12 @@ def test_rl_example_smoke(script, tmp_path):
     assert SWBConfig.from_dict(ckpt["world_model_config"]) == SWBConfig.tiny()
     assert not list(out.glob(".*.tmp-*"))  # atomic writes leave no temporary file
     assert list((out / "logs").rglob("*.csv"))  # the TorchRL csv logger wrote its scalars
+    # ... and the belief picture of the first evaluation episode at every evaluation (10 steps, 32 px x 2)
+    videos = out / "logs" / f"{script[:-3]}_swb" / "videos" / "eval"
+    for frames in expected:
+        animation = logged_frames(videos, "belief", frames)
+        assert animation is None or animation.shape == (10, 2 * 32 * 2 + 2, 32 * 2, 3)
+        assert (videos / f"belief_strip_{frames}.png").exists() or (videos / f"belief_strip_{frames}.mp4").exists()
 
 
 def test_missing_world_model_is_a_clear_error(tmp_path):
@@ -197,3 +213,55 @@ def test_checkpoint_clock_by_frames_and_by_time(monkeypatch):
     never = rc.CheckpointClock(0, minutes=0)
     now[0] += 1e6
     assert not never.due(0, 10_000)
+
+
+def test_close_run_closes_everything_even_when_a_step_fails():
+    """The RL scripts' ``finally``: the collector shut down, every env not yet closed closed (None
+    skipped), and the first error raised only after all of them."""
+    rc = rl_common()
+    calls = []
+
+    class Env:
+        def __init__(self, name, closed=False, fails=False):
+            self.name, self.is_closed, self.fails = name, closed, fails
+
+        def close(self):
+            calls.append(self.name)
+            self.is_closed = True
+            if self.fails:
+                raise RuntimeError(f"{self.name} failed")
+
+    class Collector:
+        def shutdown(self):
+            calls.append("collector")
+            raise OSError("pipe closed")
+
+    with pytest.raises(OSError, match="pipe closed"):
+        rc.close_run(Collector(), Env("train", fails=True), None, Env("eval"), Env("done", closed=True))
+    assert calls == ["collector", "train", "eval"]
+    rc.close_run(None, Env("again"))
+    assert calls[-1] == "again"
+
+
+def test_an_evaluation_logs_the_belief_picture_of_its_first_episode(tmp_path):
+    """RunRecord.evaluate: the greedy episodes' rewards, and env 0's episode (5 steps) filtered again
+    with the world model, as eval/belief (every step) and eval/belief_strip into the csv logger."""
+    rc = rl_common()
+    model = SWBWorldModel(SWBConfig.tiny())
+    env = rc.make_env(GAME, model, num_envs=2, batched="serial", num_particles=2, max_steps=5)
+    actor, _ = rc.make_actor_critic(model.config, env.action_spec.n, env.action_spec, embedding_dim=8, hidden_dim=8)
+    try:
+        record = rc.RunRecord(tmp_path, backend="csv", exp_name="run", belief_model=model, num_particles=2)
+        mean = record.evaluate(40, actor, env, max_steps=5)
+        silent = rc.RunRecord(tmp_path / "off", backend="csv", exp_name="run")  # no belief_model: no pictures
+        silent.evaluate(40, actor, env, max_steps=5)
+    finally:
+        rc.close_run(None, env)
+    assert record.eval_rewards == [{"frames": 40, "mean": mean, "episodes": record.eval_rewards[0]["episodes"]}]
+    videos = tmp_path / "logs" / "run" / "videos" / "eval"
+    animation = logged_frames(videos, "belief", 40)
+    assert animation is None or animation.shape == (5, 2 * 32 * 2 + 2, 32 * 2, 3)
+    assert sorted(p.name for p in videos.iterdir()) in (["belief_40.gif", "belief_strip_40.png"],
+                                                        ["belief_40.mp4", "belief_strip_40.mp4"])
+    assert not any((tmp_path / "off" / "logs" / "run" / "videos").iterdir())
+    assert env.is_closed

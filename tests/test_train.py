@@ -2,7 +2,7 @@
 import pytest
 import torch
 
-from torchrl_swb.config import SWBConfig
+from torchrl_swb.config import FilterConfig, SWBConfig
 from torchrl_swb.data import load_dataset, record_dataset
 from torchrl_swb.model import SWBWorldModel
 from torchrl_swb.train import SequenceSampler, TrainConfig, train
@@ -142,38 +142,44 @@ def test_space_curriculum_trains_the_background_transition():
 
 
 def test_visibility_warmup_ties_visibility_to_the_match_for_the_first_elbo_steps(dataset):
-    """visibility_warmup_iterations: the first ELBO steps run with matched_slot_visible and
-    null_slot_invisible on (every file's visibility is its match), the later ones with the model's
-    own config, which is what the model keeps after training (also in what it saves)."""
+    """visibility_warmup_iterations: the first ELBO steps run with FilterConfig.visibility_from_match
+    (every file's visibility is its match), the later ones with the paper's filter, passed to
+    elbo(); the model's own configs are never changed (nor what it saves)."""
+    from torchrl_swb.train import TRAIN_FILTER, WARMUP_FILTER
+
+    assert WARMUP_FILTER == FilterConfig(visibility_from_match=True) and TRAIN_FILTER == FilterConfig()
     torch.manual_seed(0)
-    model = SWBWorldModel(SWBConfig.tiny())
+    own = FilterConfig(wrap_x=True, hidden_lineage="own")  # the model's inference settings: not the trainer's
+    model = SWBWorldModel(SWBConfig.tiny(), own)
     original = model.config
     seen = []
     elbo = model.elbo
 
     def spy(*args, **kwargs):
         out = elbo(*args, **kwargs)
-        seen.append((model.config.matched_slot_visible, model.config.null_slot_invisible))
+        seen.append(kwargs.get("filter_config"))
+        assert model.filter_config is own
         return out
 
     model.elbo = spy
     train(model, dataset, small(iterations=5, space_iterations=2, visibility_warmup_iterations=2), progress=False)
-    assert seen == [(True, True), (True, True), (False, False)]
-    assert model.config is original and not original.matched_slot_visible
+    assert [fc.visibility_from_match for fc in seen] == [True, True, False]
+    assert seen == [WARMUP_FILTER, WARMUP_FILTER, TRAIN_FILTER]
+    assert model.config is original and model.filter_config is own
 
 
-def test_visibility_warmup_restores_the_config_after_an_error(dataset):
+def test_visibility_warmup_leaves_the_configs_alone_after_an_error(dataset):
     model = SWBWorldModel(SWBConfig.tiny())
-    original = model.config
+    original, original_filter = model.config, model.filter_config
 
     def broken(*args, **kwargs):
-        assert model.config.matched_slot_visible
+        assert kwargs["filter_config"].visibility_from_match
         raise RuntimeError("boom")
 
     model.elbo = broken
     with pytest.raises(RuntimeError, match="boom"):
         train(model, dataset, small(iterations=3, space_iterations=1, visibility_warmup_iterations=5), progress=False)
-    assert model.config is original
+    assert model.config is original and model.filter_config is original_filter
 
 
 def test_space_kl_warmup_ramps_the_cells_kl_weight_after_the_background_warmup(dataset):

@@ -11,7 +11,7 @@ from torchrl.envs import Compose, ParallelEnv, RewardSum, SerialEnv, StepCounter
 
 from torchrl_swb import keys
 from torchrl_swb.agent import BeliefEncoder
-from torchrl_swb.config import SWBConfig
+from torchrl_swb.config import FilterConfig, SWBConfig
 from torchrl_swb.envs import make_torchrl_env
 from torchrl_swb.model import SWBWorldModel
 from torchrl_swb.transform import SWBTransform
@@ -39,8 +39,8 @@ def test_optional_file_fields_are_in_the_specs():
     """A config that adds belief entries (the spatial background, velocity_smooth) gets them into
     the specs too: check_env_specs passes and the rollout carries them."""
     torch.manual_seed(0)
-    m = SWBWorldModel(SWBConfig.tiny(velocity_smoothing=0.8, imagination_velocity_std=0.02, background=True,
-                                     background_grid=4, background_dim=32))
+    m = SWBWorldModel(SWBConfig.tiny(background=True, background_grid=4, background_dim=32),
+                      FilterConfig(velocity_smoothing=0.8, imagination_velocity_std=0.02))
     env = TransformedEnv(env_factory()(), SWBTransform(m, num_particles=K, seed=0))
     check_env_specs(env)
     td = env.rollout(4, break_when_any_done=False)
@@ -100,6 +100,61 @@ def test_belief_equals_filter_step_calls_with_the_same_seed(model):
     for t in range(5):
         belief, _ = model.filter_step(belief, td["next", "pixels"][t], generator=g, alpha=1.0)
         assert (belief == td["next", "belief"][t]).all()
+
+
+#: a filter config whose settings change the beliefs of the tiny model on the game's frames
+OTHER_FILTER = FilterConfig(match_distance_scale=0.05, match_distance_scale_hidden=(0.1, 0.3), wrap_x=True,
+                            hidden_lineage="own", imagination_velocity_std=0.02)
+
+
+def _filter_steps(model, td, seed, **kw):
+    """The beliefs of model.filter_step over a rollout's frames, with the transform's seed and alpha."""
+    g = torch.Generator().manual_seed(seed)
+    belief, _ = model.filter_step(model.init_belief((), K, **kw), td["pixels"][0], generator=g, alpha=1.0, **kw)
+    out = [belief]
+    for t in range(td.shape[0]):
+        belief, _ = model.filter_step(belief, td["next", "pixels"][t], generator=g, alpha=1.0, **kw)
+        out.append(belief)
+    return out
+
+
+def test_transform_filter_config_is_the_filter_steps(model):
+    """SWBTransform(filter_config=fc): its beliefs are filter_step's with fc (the same seed), not the
+    model's own filter's; the model's filter_config is left as it was."""
+    before = model.filter_config
+    env = TransformedEnv(env_factory(max_steps=20)(), SWBTransform(model, num_particles=K, seed=7,
+                                                                   filter_config=OTHER_FILTER))
+    td = env.rollout(5, break_when_any_done=False)
+    assert model.filter_config is before
+    want = _filter_steps(model, td, 7, filter_config=OTHER_FILTER)
+    assert (want[0] == td["belief"][0]).all()
+    for t in range(5):
+        assert (want[t + 1] == td["next", "belief"][t]).all()
+    default = _filter_steps(model, td, 7)  # the model's own (default) filter on the same frames differs
+    assert not all(torch.equal(a["files", keys.POSITION], b["files", keys.POSITION]) for a, b in zip(default, want))
+
+
+def test_transform_filter_config_reaches_the_specs():
+    """A filter config that adds a belief entry (velocity_smooth) on a model whose own does not:
+    the transform's init_belief and specs carry it."""
+    torch.manual_seed(0)
+    m = SWBWorldModel(SWBConfig.tiny())
+    fc = FilterConfig(velocity_smoothing=0.8, imagination_velocity_std=0.02)
+    env = TransformedEnv(env_factory()(), SWBTransform(m, num_particles=K, seed=0, filter_config=fc))
+    check_env_specs(env)
+    td = env.rollout(3, break_when_any_done=False)
+    assert td["belief", "files", "velocity_smooth"].shape == (3, K, 3, 3)
+    assert "velocity_smooth" not in TransformedEnv(env_factory()(), SWBTransform(m, num_particles=K)).rollout(2)[
+        "belief", "files"].keys()
+
+
+def test_transform_refuses_a_bad_filter_config_at_construction(model):
+    with pytest.raises(ValueError, match="match_carried_first"):  # needs a model trained with match_exclusive
+        SWBTransform(model, filter_config=FilterConfig(match_carried_first=True))
+    with pytest.raises(TypeError, match="FilterConfig"):
+        SWBTransform(model, filter_config={"wrap_x": True})
+    exclusive = SWBWorldModel(SWBConfig.tiny(match_exclusive=True))
+    SWBTransform(exclusive, filter_config=FilterConfig(match_carried_first=True))  # that model can run it
 
 
 def test_partial_reset_clears_only_that_env(model):
@@ -222,3 +277,5 @@ def test_aesmc_belief_through_the_transform_equals_filter_steps():
             torch.testing.assert_close(belief["latent"], td2["belief", "latent"][t])
     with pytest.raises(ValueError, match="num_files"):
         SWBTransform(aesmc, num_files=4)
+    with pytest.raises(ValueError, match="filter_config"):
+        SWBTransform(aesmc, filter_config=FilterConfig())

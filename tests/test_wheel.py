@@ -7,8 +7,9 @@ its own; a ``.pth`` file makes this environment's site-packages importable in it
 a ``.pth`` file only extends ``sys.path``: the ``.pth`` files of the directory it names are not
 processed, so this environment's editable install of torchrl_swb (a meta-path finder installed by
 ``__editable__.torchrl_swb-*.pth``) is absent there, and ``torchrl_swb`` can come only from the wheel.
-About 30 s on 2 CPU cores.
+About 20-35 s on 2 shared CPU cores (the build, the install and loading the eight files).
 """
+import configparser
 import json
 import os
 import shutil
@@ -23,8 +24,17 @@ import pytest
 from torchrl_swb.pretrained import PRETRAINED, list_pretrained
 
 ROOT = Path(__file__).resolve().parents[1]
-#: what the build reads: the packages' folders and the top-level files (setup.cfg, pyproject.toml, README.md, LICENSE)
-BUILD_INPUTS = ["torchrl_swb", "envs", "checkpoints", *sorted(p.name for p in ROOT.iterdir() if p.is_file())]
+
+
+def _build_inputs() -> list[str]:
+    """What the build reads: the package folders (torchrl_swb and setup.cfg's package_dir targets,
+    e.g. envs, checkpoints) and the top-level files (setup.cfg, pyproject.toml, README.md, LICENSE)."""
+    cfg = configparser.ConfigParser()
+    cfg.read(ROOT / "setup.cfg")
+    mapped = [ln.split("=", 1)[1].strip() for ln in cfg["options"].get("package_dir", "").splitlines() if "=" in ln]
+    return ["torchrl_swb", *mapped, *sorted(p.name for p in ROOT.iterdir() if p.is_file())]
+
+
 ENV = {**{k: v for k, v in os.environ.items() if k != "PYTHONPATH"},
        "PIP_NO_INDEX": "1", "PIP_DISABLE_PIP_VERSION_CHECK": "1", "PYTHONNOUSERSITE": "1"}
 
@@ -66,7 +76,7 @@ def installed(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("wheel")
     src = tmp / "src"  # a copy of the build inputs: the build writes build/ and *.egg-info beside them
     src.mkdir()
-    for name in BUILD_INPUTS:
+    for name in _build_inputs():
         if (ROOT / name).is_dir():
             shutil.copytree(ROOT / name, src / name, ignore=shutil.ignore_patterns("__pycache__", "*.pyc"))
         else:

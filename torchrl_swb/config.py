@@ -18,6 +18,7 @@ Example:
 from __future__ import annotations
 
 import dataclasses
+import numbers
 from dataclasses import dataclass
 
 
@@ -176,12 +177,13 @@ class SWBConfig:
 
 def _pair(name: str, value) -> tuple[float, float]:
     """``value`` as an (x, y) pair of floats >= 0: a number means both axes; both 0 = off."""
-    if isinstance(value, (int, float)) and not isinstance(value, bool):
+    number = lambda v: isinstance(v, numbers.Real) and not isinstance(v, bool)  # noqa: E731
+    if number(value):
         value = (value, value)
-    try:
-        x, y = (float(v) for v in value)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a number or an (x, y) pair of numbers, got {value!r}") from None
+    if isinstance(value, (str, bytes)) or not hasattr(value, "__len__") or len(value) != 2 \
+            or not all(number(v) for v in value):
+        raise ValueError(f"{name} must be a number or an (x, y) pair of numbers, got {value!r}")
+    x, y = (float(v) for v in value)
     if not (x >= 0 and y >= 0) or ((x > 0) != (y > 0)):
         raise ValueError(f"{name} must be (0, 0) (off) or two numbers > 0, got {value!r}")
     return (x, y)
@@ -234,11 +236,12 @@ class FilterConfig:
             object.__setattr__(self, name, _pair(name, getattr(self, name)))
         if self.hidden_lineage not in ("joint", "own"):
             raise ValueError(f"hidden_lineage must be 'joint' or 'own', got {self.hidden_lineage!r}")
-        if not (isinstance(self.velocity_smoothing, (int, float)) and 0.0 <= self.velocity_smoothing < 1.0):
+        if isinstance(self.velocity_smoothing, bool) or not isinstance(self.velocity_smoothing, numbers.Real) \
+                or not 0.0 <= self.velocity_smoothing < 1.0:
             raise ValueError(f"velocity_smoothing must be in [0, 1), got {self.velocity_smoothing!r}")
         for name in ("match_distance_scale", "match_unclaimed_bonus", "match_unclaimed_radius"):
             value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not value >= 0:
+            if isinstance(value, bool) or not isinstance(value, numbers.Real) or not value >= 0:
                 raise ValueError(f"{name} must be a number >= 0, got {value!r}")
         for f in dataclasses.fields(self):
             if f.type == "bool" and not isinstance(getattr(self, f.name), bool):

@@ -1,4 +1,4 @@
-"""TensorDict keys of the belief, spelled once (DESIGN.md "Shapes and names").
+"""TensorDict keys of the belief, spelled once.
 
 The belief of Structured World Belief (paper §3, §4.2) is a TensorDict of batch ``[*B, K]``::
 
@@ -82,7 +82,7 @@ HIDDEN = "hidden"
 #: Number of consecutive steps the file has been invisible, long.
 INVISIBLE_STEPS = "invisible_steps"
 
-#: Optional (``SWBConfig.velocity_smoothing`` > 0): the bias-corrected running mean of the file's
+#: Optional (``FilterConfig.velocity_smoothing`` > 0): the bias-corrected running mean of the file's
 #: velocity over consecutive visible steps, 3 values (β-weighted sum x, y and its weight; not in the paper).
 VELOCITY_SMOOTH = "velocity_smooth"
 

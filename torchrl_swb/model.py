@@ -207,6 +207,11 @@ class SWBWorldModel(nn.Module):
                                  sigma=c.sigma, decoder=self.decoder)
         self.filter_config = FilterConfig() if filter_config is None else filter_config
 
+    def __setattr__(self, name, value):
+        if isinstance(value, nn.Module) and "_filters" in self.__dict__:
+            self.__dict__["_filters"].clear()  # the filters hold the modules: rebuilt on next use
+        super().__setattr__(name, value)
+
     def __getstate__(self):  # copies and pickles rebuild the filters (they hold the model's modules)
         state = dict(super().__getstate__())
         state["_filters"] = {}
@@ -559,6 +564,8 @@ class SWBWorldModel(nn.Module):
         if version == 1:
             saved, saved_filter = migrate_v1_config(ckpt["config"])
         elif version == CHECKPOINT_VERSION:
+            if not isinstance(ckpt.get("config"), dict) or not isinstance(ckpt.get("filter_config"), dict):
+                raise ValueError(f"checkpoint {str(path)!r} lacks its 'config' or 'filter_config' entry")
             saved, saved_filter = SWBConfig.from_dict(ckpt["config"]), FilterConfig.from_dict(ckpt["filter_config"])
         else:
             raise ValueError(f"checkpoint {str(path)!r} has version {version}, this code reads 1 and {CHECKPOINT_VERSION}")

@@ -17,10 +17,10 @@ This is the M-step of the ELBO for the prior on those steps; it is not in the pa
 
 Example:
     >>> import torch
-    >>> from torchrl_swb import SWBConfig, SWBWorldModel
+    >>> from torchrl_swb import FilterConfig, SWBConfig, SWBWorldModel
     >>> from torchrl_swb.refit import refit_prior
     >>> _ = torch.manual_seed(0)
-    >>> model = SWBWorldModel(SWBConfig.tiny(matched_slot_visible=True))
+    >>> model = SWBWorldModel(SWBConfig.tiny(), FilterConfig(visibility_from_match=True))  # files visible untrained
     >>> pixels = torch.randint(0, 256, (4, 6, 32, 32, 3), dtype=torch.uint8)
     >>> report = refit_prior(model, pixels, iterations=5, progress=False)
     >>> sorted(report)

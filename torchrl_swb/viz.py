@@ -5,6 +5,10 @@ dot while it is visible, a hollow ring while it is hidden (its true position is 
 Absent objects are not drawn. Everything is numpy, so a GIF of 100 frames takes well under a
 second.
 
+Belief pictures (observations above the belief trails of every particle) are drawn by
+:func:`belief_panels` / :func:`belief_figure_from_model`, and logged through a TorchRL logger
+(TensorBoard, W&B, CSV) at a training run's evaluations by :func:`log_belief`.
+
 Command line::
 
     swb-viz DATASET --episode 0 --out outputs/episode0      # writes episode0.png and .gif

@@ -1,46 +1,70 @@
-"""Births in the heaviest particle (30 held-out episodes, K = 10): how many ids it ends with for the 2
-sprites, and on what each new id was born; then a few births on a sprite that was already visible.
+"""Births in the heaviest particle (held-out No-Spawn-2 episodes, K = 10): how many ids it ends with for
+the 2 sprites, and on what each new id was born; then a few births on a sprite that was already visible.
 
-    CKPT=checkpoints/branching_sprites.pt python benchmarks/diag/births.py ["field=value,..."]
+    python benchmarks/diag/births.py                                   # checkpoints/branching_sprites.pt, 30 episodes
+    python benchmarks/diag/births.py prev.pt --set imagination_velocity_std=0.05
+    python benchmarks/diag/births.py --episodes 2 --steps 10 --particles 2   # a smoke run
 """
-import sys, os, torch, numpy as np, collections
-from torchrl_swb import SWBWorldModel
-from torchrl_swb.evaluate import heldout_episodes, filter_episodes
-torch.set_num_threads(1)
-m = SWBWorldModel.load(os.environ.get("CKPT", "checkpoints/branching_sprites.pt"))
-if len(sys.argv) > 1: m.config = m.config.replace(**eval("dict(" + sys.argv[1] + ")"))
-E = 30
-eps = heldout_episodes("swb/BranchingSprites-NoSpawn2-v0", num_episodes=E, steps=50, image_size=64)
-tr = filter_episodes(m, eps["pixels"], num_particles=10)
-ids = tr["ids"].numpy(); lw = tr["log_weights"].numpy(); gv = eps["gt_visible"].numpy(); gp = eps["gt_position"].numpy(); pos = tr["position"].numpy(); vis = tr["visible"].numpy()
-c = collections.Counter()
-for e in range(E):
-    k = lw[e, -1].argmax()
-    c[len(set(ids[e, -1, k][ids[e, -1, k] > 0].tolist()))] += 1
-print("distinct ids in the heaviest particle at t=49:", dict(c))
-# births in the heaviest particle at each t: ids new relative to the max id of its ancestor
-anc = tr["ancestors"].numpy(); bc = collections.Counter()
-for e in range(E):
-    for t in range(1, 50):
-        k = lw[e, t].argmax(); a = anc[e, t, k]
-        prev_max = ids[e, t - 1, a].max()
-        new = ids[e, t, k] > prev_max
-        for n in np.where(new)[0]:
-            d = np.linalg.norm(gp[e, t] - pos[e, t, k, n], axis=-1); j = d.argmin()
-            hid_ex = ((ids[e, t - 1, a] > 0) & ~vis[e, t - 1, a]).any()
-            kind = ("t<3 " if t < 3 else "") + ("reappear" if gv[e, t, j] and not gv[e, t - 1, j] else "visible sprite (already seen)" if gv[e, t, j] else "on hidden sprite?") + (", hidden file existed" if hid_ex else "")
-            bc[kind] += 1
-print("births in the heaviest particle:", dict(bc))
-np.set_printoptions(precision=2, suppress=True)
-shown = 0
-for e in range(E):
-    for t in range(3, 50):
-        k = lw[e, t].argmax(); a = anc[e, t, k]
-        new = ids[e, t, k] > ids[e, t - 1, a].max()
-        for n in np.where(new)[0]:
-            d = np.linalg.norm(gp[e, t] - pos[e, t, k, n], axis=-1); j = d.argmin()
-            if not (gv[e, t, j] and gv[e, t - 1, j]) or shown > 8: continue
-            shown += 1
-            print(f"ep {e} t {t} sprite {j} at {gp[e, t, j]} (t-1 {gp[e, t-1, j]}), other {gp[e, t, 1-j]} vis {gv[e, t, 1-j]}")
-            print("   t-1 ids", ids[e, t-1, a], "vis", vis[e, t-1, a], "pos", pos[e, t-1, a].reshape(-1))
-            print("   t   ids", ids[e, t, k], "vis", vis[e, t, k], "pos", pos[e, t, k].reshape(-1))
+import collections
+
+import numpy as np
+import torch
+
+from torchrl_swb.evaluate import filter_episodes
+
+from common import add_episode_args, add_filter_args, add_model_arg, apply_filter_args, heldout, load_model, make_parser
+
+
+def main() -> None:
+    p = make_parser(__doc__)
+    add_model_arg(p)
+    add_filter_args(p)
+    add_episode_args(p, episodes=30)
+    p.add_argument("--particles", type=int, default=10, help="K (default 10)")
+    args = p.parse_args()
+    torch.set_num_threads(1)
+    m = load_model(args.model)
+    apply_filter_args(m, args)
+    E, T = args.episodes, args.steps
+    eps = heldout(args)
+    tr = filter_episodes(m, eps["pixels"], num_particles=args.particles)
+    ids = tr["ids"].numpy(); lw = tr["log_weights"].numpy(); gv = eps["gt_visible"].numpy(); gp = eps["gt_position"].numpy()
+    pos = tr["position"].numpy(); vis = tr["visible"].numpy()
+    c = collections.Counter()
+    for e in range(E):
+        k = lw[e, -1].argmax()
+        c[len(set(ids[e, -1, k][ids[e, -1, k] > 0].tolist()))] += 1
+    print(f"distinct ids in the heaviest particle at t={T - 1}:", dict(c))
+    # births in the heaviest particle at each t: ids new relative to the max id of its ancestor
+    anc = tr["ancestors"].numpy(); bc = collections.Counter()
+    for e in range(E):
+        for t in range(1, T):
+            k = lw[e, t].argmax(); a = anc[e, t, k]
+            prev_max = ids[e, t - 1, a].max()
+            new = ids[e, t, k] > prev_max
+            for n in np.where(new)[0]:
+                d = np.linalg.norm(gp[e, t] - pos[e, t, k, n], axis=-1); j = d.argmin()
+                hid_ex = ((ids[e, t - 1, a] > 0) & ~vis[e, t - 1, a]).any()
+                kind = (("t<3 " if t < 3 else "") + ("reappear" if gv[e, t, j] and not gv[e, t - 1, j] else
+                        "visible sprite (already seen)" if gv[e, t, j] else "on hidden sprite?")
+                        + (", hidden file existed" if hid_ex else ""))
+                bc[kind] += 1
+    print("births in the heaviest particle:", dict(bc))
+    np.set_printoptions(precision=2, suppress=True)
+    shown = 0
+    for e in range(E):
+        for t in range(3, T):
+            k = lw[e, t].argmax(); a = anc[e, t, k]
+            new = ids[e, t, k] > ids[e, t - 1, a].max()
+            for n in np.where(new)[0]:
+                d = np.linalg.norm(gp[e, t] - pos[e, t, k, n], axis=-1); j = d.argmin()
+                if not (gv[e, t, j] and gv[e, t - 1, j]) or shown > 8:
+                    continue
+                shown += 1
+                print(f"ep {e} t {t} sprite {j} at {gp[e, t, j]} (t-1 {gp[e, t-1, j]}), other {gp[e, t, 1-j]} vis {gv[e, t, 1-j]}")
+                print("   t-1 ids", ids[e, t-1, a], "vis", vis[e, t-1, a], "pos", pos[e, t-1, a].reshape(-1))
+                print("   t   ids", ids[e, t, k], "vis", vis[e, t, k], "pos", pos[e, t, k].reshape(-1))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,27 +1,48 @@
-"""Particle diversity under resampling (20 held-out episodes, K = 10): how many distinct ancestors
+"""Particle diversity under resampling (held-out No-Spawn-2 episodes, K = 10): how many distinct ancestors
 the K particles of a step have 1-15 steps back, and the ESS of the weights.
 
-    CKPT=checkpoints/branching_sprites.pt python benchmarks/diag/lineage_diversity.py ["field=value,..."]
+    python benchmarks/diag/lineage_diversity.py                      # checkpoints/branching_sprites.pt, 20 episodes
+    python benchmarks/diag/lineage_diversity.py --set hidden_lineage=own
+    python benchmarks/diag/lineage_diversity.py --episodes 2 --steps 10 --particles 2   # a smoke run
 """
-import sys, torch, numpy as np
-from torchrl_swb import SWBWorldModel
-from torchrl_swb.evaluate import heldout_episodes, filter_episodes
-torch.set_num_threads(1)
-import os; m = SWBWorldModel.load(os.environ.get("CKPT", "checkpoints/branching_sprites.pt"))
-if len(sys.argv) > 1: m.config = m.config.replace(**eval("dict(" + sys.argv[1] + ")"))
-eps = heldout_episodes("swb/BranchingSprites-NoSpawn2-v0", num_episodes=20, steps=50, image_size=64)
-tr = filter_episodes(m, eps["pixels"], num_particles=10)
-anc = tr["ancestors"].numpy(); lw = tr["log_weights"].numpy()
-# distinct lineages over the last h steps
-E, T, K = anc.shape
-for h in (1, 3, 5, 10, 15):
-    d = []
-    for e in range(E):
-        for t in range(h, T):
-            idx = np.arange(K)
-            for s in range(t, t - h, -1):
-                idx = anc[e, s][idx]
-            d.append(len(set(idx.tolist())))
-    print("distinct ancestors", h, "steps back: median", np.median(d), "mean", np.mean(d))
-w = np.exp(lw); ess = 1 / (w ** 2).sum(-1)
-print("ESS median", np.median(ess), "p10/p90", np.percentile(ess, [10, 90]))
+import numpy as np
+import torch
+
+from torchrl_swb.evaluate import filter_episodes
+
+from common import add_episode_args, add_filter_args, add_model_arg, apply_filter_args, heldout, load_model, make_parser
+
+
+def main() -> None:
+    p = make_parser(__doc__)
+    add_model_arg(p)
+    add_filter_args(p)
+    add_episode_args(p, episodes=20)
+    p.add_argument("--particles", type=int, default=10, help="K (default 10)")
+    args = p.parse_args()
+    torch.set_num_threads(1)
+    m = load_model(args.model)
+    apply_filter_args(m, args)
+    eps = heldout(args)
+    tr = filter_episodes(m, eps["pixels"], num_particles=args.particles)
+    anc = tr["ancestors"].numpy(); lw = tr["log_weights"].numpy()
+    # distinct lineages over the last h steps
+    E, T, K = anc.shape
+    for h in (1, 3, 5, 10, 15):
+        d = []
+        for e in range(E):
+            for t in range(h, T):
+                idx = np.arange(K)
+                for s in range(t, t - h, -1):
+                    idx = anc[e, s][idx]
+                d.append(len(set(idx.tolist())))
+        if d:
+            print("distinct ancestors", h, "steps back: median", np.median(d), "mean", np.mean(d))
+        else:
+            print("distinct ancestors", h, "steps back: none (episodes too short)")
+    w = np.exp(lw); ess = 1 / (w ** 2).sum(-1)
+    print("ESS median", np.median(ess), "p10/p90", np.percentile(ess, [10, 90]))
+
+
+if __name__ == "__main__":
+    main()

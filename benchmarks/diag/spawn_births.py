@@ -1,6 +1,7 @@
 """Where do the surplus ids of the Spawn-4 over-count come from? (issue 4, ordering 5)
 
-    python benchmarks/diag/spawn_births.py [--episodes 15] [--ks 10 30] [--num-files 8]
+    python benchmarks/diag/spawn_births.py [MODEL] [--episodes 15] [--ks 10 30] [--num-files 8] [--set KEY=VALUE ...]
+    python benchmarks/diag/spawn_births.py --episodes 2 --steps 10 --ks 2      # a smoke run
 
 Filters held-out Spawn-4 episodes with the shipped model at N files (8) and each K, and classifies every
 id birth (an id in particle k at step t that its parent particle did not hold at t − 1), weighted
@@ -16,13 +17,12 @@ Prints births per episode by class for each K; writes nothing.
 """
 from __future__ import annotations
 
-import argparse
-
 import numpy as np
 import torch
 
-from torchrl_swb.evaluate import HELDOUT_SEED, filter_episodes, heldout_episodes
-from torchrl_swb.model import SWBWorldModel
+from torchrl_swb.evaluate import filter_episodes, heldout_episodes
+
+from common import add_episode_args, add_filter_args, add_model_arg, apply_filter_args, load_model, make_parser
 
 
 T_BIG = 10**6
@@ -69,15 +69,17 @@ def births(traj, ep, e: int) -> dict:
 
 
 def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--episodes", type=int, default=15)
-    p.add_argument("--steps", type=int, default=50)
-    p.add_argument("--ks", type=int, nargs="+", default=[10, 30])
-    p.add_argument("--num-files", type=int, default=8)
+    p = make_parser(__doc__)
+    add_model_arg(p)
+    add_filter_args(p)
+    add_episode_args(p, episodes=15)
+    p.add_argument("--ks", type=int, nargs="+", default=[10, 30], help="the K filtered with (default 10 30)")
+    p.add_argument("--num-files", type=int, default=8, help="N at test time (default 8)")
     args = p.parse_args()
     torch.set_num_threads(1)
-    model = SWBWorldModel.from_pretrained("branching_sprites")
-    ep = heldout_episodes("swb/BranchingSprites-Spawn4-v0", num_episodes=args.episodes, steps=args.steps, seed=HELDOUT_SEED)
+    model = load_model(args.model)
+    apply_filter_args(model, args)
+    ep = heldout_episodes("swb/BranchingSprites-Spawn4-v0", num_episodes=args.episodes, steps=args.steps, seed=args.seed)
     true_objects = ep["gt_present"].any(1).sum(-1).float().mean().item()
     print(f"{args.episodes} episodes x {args.steps} steps, N = {args.num_files}; true objects per episode {true_objects:.2f}")
     for K in args.ks:
