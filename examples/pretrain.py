@@ -14,8 +14,10 @@ matched to the preset's SWB (``AESMCConfig.matched_to``; SWB's overrides set onl
 it is matched to), the same ELBO loop without the SPACE curriculum, then fits its position probe
 on ``probe.episodes`` training episodes (frozen model) and writes OUT/model_probe.pt.
 
-After training, ``test_overrides`` (SWBConfig fields that shape inference only: the proposal, the
-imagination, resampling) are set on the model, then ``refit.iterations`` > 0 refits the prior head on the visible transitions of
+``test_overrides`` is the trained model's :class:`~torchrl_swb.config.FilterConfig` (the filter's
+inference settings: the proposal, the imagination, lineage, geometry; checked when the job starts):
+the progress evaluations filter with it and model.pt ships with it; training itself runs the
+paper's filter. After training, ``refit.iterations`` > 0 refits the prior head on the visible transitions of
 ``refit.episodes`` training episodes (:func:`torchrl_swb.refit.refit_prior`; the rest frozen) and
 writes OUT/refit.json; ``refit.checkpoint`` does that to a trained model without training.
 
@@ -36,7 +38,7 @@ import hydra
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from torchrl_swb.config import SWBConfig
+from torchrl_swb.config import FilterConfig, SWBConfig
 from torchrl_swb.data import load_dataset, record_dataset
 from torchrl_swb.evaluate import heldout_episodes, tracking_figures
 from torchrl_swb.model import SWBWorldModel
@@ -60,9 +62,9 @@ def make_logger(kind: str, out: Path, resume: bool = False):
 FIGURES = ("visible_position_error", "reattachment_rate", "false_files_per_step", "imagination_hit_rate")
 
 
-def heldout_progress(model, cfg: DictConfig, out: Path, logger, space_iterations: int, test_overrides: dict):
+def heldout_progress(model, cfg: DictConfig, out: Path, logger, space_iterations: int):
     """An ``on_log`` callback: every ``eval.every_minutes`` of training wall clock (after the
-    curriculum), the quick tracking figures (with ``test_overrides`` set; before the refit) on
+    curriculum), the quick tracking figures (with the model's filter_config, ``test_overrides``; before the refit) on
     ``eval.progress_episodes`` held-out episodes (K = 10)
     go into the log row (``row["heldout"]``, so history.json carries the time-to-quality curve),
     the logger (``heldout/NAME``) and a snapshot ``OUT/model_latest.pt``; with ``eval.pictures``
@@ -84,14 +86,9 @@ def heldout_progress(model, cfg: DictConfig, out: Path, logger, space_iterations
             return
         last["wall"] = row["wall_s"]
         t0 = time.time()
-        trained = model.config
-        model.config = trained.replace(**test_overrides)  # filter as the finished model will
-        try:
-            figures = tracking_figures(model, episodes, num_particles=10)
-            if pictures:
-                log_belief(logger, model, episodes[0], step=row["iteration"], num_particles=10, name="heldout/belief")
-        finally:
-            model.config = trained
+        figures = tracking_figures(model, episodes, num_particles=10)  # with model.filter_config = test_overrides
+        if pictures:
+            log_belief(logger, model, episodes[0], step=row["iteration"], num_particles=10, name="heldout/belief")
         row["heldout"] = {k: figures[k] for k in FIGURES}
         row["heldout"]["eval_s"] = time.time() - t0
         if logger is not None:
@@ -127,6 +124,15 @@ def fit_aesmc_probe(model, dataset, cfg: DictConfig, out: Path) -> None:
         print("held-out: " + ", ".join(f"{k} {v:.3f}" for k, v in figures.items()))
 
 
+def with_test_overrides(filter_config: FilterConfig, test_overrides: dict) -> FilterConfig:
+    """``filter_config`` with the yaml's ``test_overrides`` (FilterConfig fields); a field that is
+    not one (an architecture field, a typo, a removed switch) is refused naming ``test_overrides``."""
+    try:
+        return FilterConfig.from_dict({**filter_config.to_dict(), **test_overrides})
+    except ValueError as err:
+        raise ValueError(f"test_overrides: {err} (architecture fields go in model.overrides)") from None
+
+
 @hydra.main(config_path=".", config_name="pretrain", version_base="1.3")
 def main(cfg: DictConfig) -> None:
     torch.set_num_threads(cfg.threads)
@@ -155,6 +161,9 @@ def main(cfg: DictConfig) -> None:
             raise ValueError(f"model.init={cfg.model.init!r} does not fit model.preset={cfg.model.preset!r} with "
                              f"these overrides (another architecture): {err}") from None
         print(f"model.init: started from the weights of {cfg.model.init}")
+    test_overrides = OmegaConf.to_container(cfg.test_overrides) if cfg.get("test_overrides") else {}
+    if kind == "swb":
+        with_test_overrides(model.filter_config, test_overrides)  # refused now, not after training
     # --- data ---------------------------------------------------------------------------------
     path = Path(cfg.data.path)
     if not path.exists():
@@ -172,8 +181,9 @@ def main(cfg: DictConfig) -> None:
         tcfg = TrainConfig(**{**OmegaConf.to_container(cfg.train), "space_iterations": 0})
     logger = make_logger(cfg.logger, out, resume=bool(cfg.resume))
     t0 = time.time()
-    test_overrides = OmegaConf.to_container(cfg.get("test_overrides") or {})
-    on_log = heldout_progress(model, cfg, out, logger, tcfg.space_iterations, test_overrides) if kind == "swb" else None
+    if kind == "swb":  # the filter the trained model ships with (training itself runs the paper's)
+        model.filter_config = with_test_overrides(model.filter_config, test_overrides)
+    on_log = heldout_progress(model, cfg, out, logger, tcfg.space_iterations) if kind == "swb" else None
     refit = cfg.get("refit", {})
     if refit.get("checkpoint"):  # refit a trained model's prior alone: no training
         if kind != "swb":
@@ -187,8 +197,8 @@ def main(cfg: DictConfig) -> None:
         (out / "history.json").write_text(json.dumps(history))
         print(f"trained {history[-1]['iteration'] if history else 0} iterations in {time.time() - t0:.0f} s; "
               f"wrote {out / 'model.pt'}")
-    if kind == "swb" and test_overrides:  # inference-only switches, set on the trained model (kept in model.pt)
-        model.config = model.config.replace(**test_overrides)
+    if kind == "swb" and test_overrides:  # the filter settings of the trained model (kept in model.pt)
+        model.filter_config = with_test_overrides(model.filter_config, test_overrides)
         model.save(out / "model.pt")
         print("test_overrides: " + ", ".join(f"{k}={v}" for k, v in test_overrides.items()))
     if kind == "swb" and refit.get("iterations", 0) > 0:

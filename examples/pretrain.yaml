@@ -11,7 +11,7 @@ model:
   preset: sprites                # sprites | maze | foodchase | tiny
   init: null                     # a model file: start from its weights (fine-tuning; same architecture), this run's config
   overrides:                     # any SWBConfig field; a new one on the command line: +model.overrides.num_files=4
-    # departures from the paper that measured better here (README "Pretraining"; docs/ARCHITECTURE.md)
+    # departures from the paper that measured better here (docs/experiments/pretraining_sprites.md; docs/ARCHITECTURE.md)
     visibility_signal: flip      # z^vis learning signal from re-rendering with it flipped
     null_slot_invisible: true    # matched to the null slot => invisible
     match_collision_penalty: 30  # nats per pair of visible files on one slot or closer than the radius
@@ -22,15 +22,13 @@ model:
     prior_velocity_max: 0.2      # the prior's velocity mean stays within (-0.2, 0.2) per axis
     prior_velocity_max_std: 0.1  # ... and its std below 0.1
     new_id_log_prior: -20        # the id prior p(i): a new id (a birth) costs 20 nats, a carried id nothing
-test_overrides:                  # set on the trained model after training (inference only; README "Pretraining")
+test_overrides:                  # the trained model's FilterConfig (inference settings; docs/experiments/pretraining_sprites.md)
   hidden_lineage: own            # hidden files keep their own particle's lineage at test (K imagined trajectories)
   match_distance_scale: 0.5      # match proposal of a visible file: -d^2 / (2 0.5^2) from where it is predicted
-  match_distance_scale_hidden: 0.15  # ... and of a hidden one, from its imagined place: 0.15 along x (sure: constant speed)
-  match_distance_scale_hidden_y: 1.0 #     and 1.0 along y (unsure: unseen branches)
+  match_distance_scale_hidden: [0.15, 1.0]  # ... and of a hidden one, from its imagined place: (x, y): x sure (constant speed), y not (unseen branches)
   match_carried_first: true      # a contested slot goes to a carried file before a birth
   imagination_keeps_appearance: true # an imagined file keeps its depth, scale and what
-  imagination_velocity_std: 0.02 # ... and moves on at its smoothed velocity, std 0.02 per step along x
-  imagination_velocity_std_y: 0.15 #   and 0.15 along y (it may have taken a branch)
+  imagination_velocity_std: [0.02, 0.15]  # ... and moves on at its smoothed velocity, std (x, y) per step (y: it may have taken a branch)
   velocity_smoothing: 0.8
   wrap_x: true                   # x on a circle, as the world
   reentry_velocity_std: 0.3      # a re-emerging file's velocity scored under std >= 0.3
@@ -38,8 +36,8 @@ train:
   iterations: 5000
   space_iterations: 600          # SPACE curriculum (the paper: 3000 on a GPU)
   space_background_iterations: 0 # of those, first the background alone against episode medians (background module only)
-  space_kl_warmup_iterations: 0  # of the foreground curriculum steps, the first ramp the cells' KL weight 0 -> 1 (README "Pretraining")
-  visibility_warmup_iterations: 0 # the first ELBO steps: a file is visible iff matched to a real slot (README "Pretraining")
+  space_kl_warmup_iterations: 0  # of the foreground curriculum steps, the first ramp the cells' KL weight 0 -> 1 (docs/experiments/pretraining_sprites.md)
+  visibility_warmup_iterations: 0 # the first ELBO steps: a file is visible iff matched to a real slot (docs/experiments/pretraining_sprites.md)
   batch_size: 4
   seq_len: 30                    # >= a visible -> hidden (15-20 steps) -> visible cycle, to learn re-attachment
   space_batch: 16

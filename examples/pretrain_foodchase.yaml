@@ -13,7 +13,7 @@ data:
 model:
   preset: foodchase
   overrides:                     # movers advance 0.05 m a step: pretrain.yaml's velocity bound 0.2 holds
-    sigma: 0.05                  # the paper's 0.1 halved: the objects here cover ~25-50 pixels (README "Pretraining")
+    sigma: 0.05                  # the paper's 0.1 halved: the objects here cover ~25-50 pixels (docs/experiments/pretraining_foodchase.md)
     prior_velocity_init_std: 0.1 # 0.01 made a file hopping between objects cost ~1e5 nats under the untrained matcher
     background_posterior_reads_state: false  # the fixed room, inferred from each frame (with z^bg_{t-1} it drifted)
 train:
@@ -25,7 +25,6 @@ train:
   visibility_warmup_iterations: 100  # the first ELBO steps: visible iff matched (without it every file turned off)
 test_overrides:                  # pretrain.yaml's sprite switches that do not hold here
   wrap_x: false                  # no wrap-around: the room has walls (clamp_position, the maze's, is not measured here)
-  match_distance_scale_hidden_y: 0.0  # isotropic: the movers turn along both axes
+  match_distance_scale_hidden: 0.15  # isotropic (one number: both axes): the movers turn along both axes
   imagination_velocity_std: 0.0  # the learned prior imagines a hidden mover (no constant-velocity walk)
-  imagination_velocity_std_y: 0.0
 out: outputs/pretrain_foodchase

@@ -23,13 +23,11 @@ train:
   space_iterations: 850
   space_background_iterations: 250   # the walls to the background first, else the cells draw them
 test_overrides:                  # pretrain.yaml's sprite switches that do not hold here, and the maze's own
-                                 # (chosen on validation seeds 30000+, README "Pretraining")
+                                 # (chosen on validation seeds 30000+, docs/experiments/pretraining_maze.md)
   wrap_x: false                  # no wrap-around: a maze has walls
   clamp_position: true           # ... so an imagined enemy stays in the frame (the learned prior took hidden files to x, y ~ 25)
-  match_distance_scale_hidden: 1.0   # isotropic and wide: after 25-40 steps of random walk an enemy may be anywhere
-  match_distance_scale_hidden_y: 0.0
+  match_distance_scale_hidden: 1.0   # isotropic (one number: both axes) and wide: after 25-40 steps of random walk an enemy may be anywhere
   reentry_velocity_std: 1.0      # ... and its return is scored under std >= 1 from where it was imagined
   match_unclaimed_bonus: 5.0     # hidden and free files propose the slots no visible file explains
   imagination_velocity_std: 0.0  # the learned prior imagines a hidden enemy (no constant-velocity walk)
-  imagination_velocity_std_y: 0.0
 out: outputs/pretrain_maze

@@ -117,7 +117,11 @@ def make_belief_env(env_id: str, transform, *, image_size: int, num_envs: int = 
     factory = functools.partial(make_torchrl_env, env_id, ground_truth=False, image_size=image_size,
                                 max_steps=max_steps, observable=observable)  # picklable for spawn
     env = TransformedEnv(BATCHED_ENVS[batched](num_envs, factory), Compose(transform, RewardSum(), StepCounter()))
-    env.set_seed(seed)
+    try:
+        env.set_seed(seed)
+    except BaseException:  # a batched env left open keeps its workers (and the interpreter) alive
+        env.close()
+        raise
     return env
 
 

@@ -29,10 +29,10 @@ def check_plain_help(name: str, text: str) -> None:
     assert "Options (KEY=VALUE" in text and "Examples:" in text and f"  {name}" in text
 
 
-def test_every_console_script_prints_plain_help():
-    """All six at once (each imports torch and torchrl: seconds apiece)."""
+def test_every_console_script_prints_plain_help(tmp_path):
+    """All six at once (each imports torch and torchrl: seconds apiece), outside the repository."""
     procs = {name: subprocess.Popen([script(name), "--help"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                                    text=True, cwd=ROOT) for name in JOBS}
+                                    text=True, cwd=tmp_path) for name in JOBS}
     deadline = time.time() + 240
     for name, proc in procs.items():
         try:

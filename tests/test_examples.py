@@ -90,9 +90,10 @@ def test_pretrain_maze_config_trains_an_action_conditioned_model(tmp_path):
     assert (c.num_files, c.grid_size, c.background, c.num_actions) == (8, 16, True, 5)
     assert c.prior_velocity_max == 0.5 and c.match_exclusive  # the maze yaml's value and pretrain.yaml's switch
     # the maze yaml's test switches replace pretrain.yaml's sprite ones (no wrap, isotropic, learned imagination)
-    assert not c.wrap_x and c.match_distance_scale_hidden_y == 0.0 and c.imagination_velocity_std == 0.0
-    assert c.clamp_position and c.match_unclaimed_bonus == 5.0
-    assert c.hidden_lineage == "own"  # pretrain.yaml's world-agnostic switches still apply
+    f = model.filter_config  # the maze yaml's test_overrides, merged over pretrain.yaml's
+    assert not f.wrap_x and f.match_distance_scale_hidden == (1.0, 1.0) and f.imagination_velocity_std == (0.0, 0.0)
+    assert f.clamp_position and f.match_unclaimed_bonus == 5.0
+    assert f.hidden_lineage == "own"  # pretrain.yaml's world-agnostic switches still apply
     assert json.loads((tmp_path / "ds" / "dataset.json").read_text())["env_id"] == "swb/Maze-v0"
 
 
@@ -144,7 +145,7 @@ def test_pretrain_example_smoke(tmp_path):
         cwd=tmp_path,
     )
     assert "trained 4 iterations" in out
-    assert SWBWorldModel.load(tmp_path / "run" / "model.pt").config.hidden_lineage == "own"  # the yaml's test_overrides
+    assert SWBWorldModel.load(tmp_path / "run" / "model.pt").filter_config.hidden_lineage == "own"  # the yaml's test_overrides
     refit = json.loads((tmp_path / "run" / "refit.json").read_text())
     assert refit["iterations"] == 3 and f"refit the prior on {refit['transitions']} visible transitions" in out
     # refit alone, of the model just trained: no training, the model's other weights unchanged
@@ -184,3 +185,15 @@ def test_pretrain_example_smoke(tmp_path):
     assert "wrote" in out and (tmp_path / "track" / "episode0.gif").exists()
     metrics = json.loads((tmp_path / "track" / "metrics.json").read_text())
     assert metrics["num_particles"] == 3 and metrics["figures"]["num_steps"] == 2 * 5  # 2 episodes x 5 steps
+
+
+def test_pretrain_refuses_a_test_override_that_is_not_a_filter_setting_before_any_work(tmp_path):
+    """test_overrides holds FilterConfig fields only: an architecture field (fixed by the weights) or
+    a removed switch is refused when the job starts, naming test_overrides, before data is recorded."""
+    for bad in ("+test_overrides.num_files=3", "+test_overrides.match_what_scale=0.5"):
+        cmd = [sys.executable, str(ROOT / "examples" / "pretrain.py"), bad, f"data.path={tmp_path}/ds",
+               f"out={tmp_path}/run", "logger=none", "progress=false", f"hydra.run.dir={tmp_path}/hydra"]
+        res = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=300)
+        assert res.returncode != 0
+        assert "test_overrides" in res.stderr and bad.split(".")[1].split("=")[0] in res.stderr, res.stderr[-2000:]
+        assert not (tmp_path / "ds").exists()  # refused before recording

@@ -1,6 +1,6 @@
 """The shipped checkpoints load and track what they see on fresh held-out episodes.
 
-Figures measured on 50 episodes (README "Pretraining"): visible position error 0.038 (sprites) and
+Figures measured on 50 episodes (docs/experiments/pretraining_sprites.md): visible position error 0.038 (sprites) and
 0.027 (maze) at K = 10. Here 3 episodes of 20 steps at K = 4 must stay under 0.1, the error of a
 file one sprite-width off; a model that lost its objects scores 0.3 (the cap). The Food Chase model
 (0.104 on 4 episodes of ``examples/track.py``) finds three of its four objects, never the food, so it

@@ -132,13 +132,17 @@ def record_dataset(
 
     torch.manual_seed(seed)
     env = _make_env(env_id, num_envs, seed, {"max_steps": T, **env_kwargs})
-    collector = Collector(
-        env,
-        policy=None,
-        frames_per_batch=num_envs * T,
-        total_frames=-1,
-        auto_register_policy_transforms=False,
-    )
+    try:
+        collector = Collector(
+            env,
+            policy=None,
+            frames_per_batch=num_envs * T,
+            total_frames=-1,
+            auto_register_policy_transforms=False,
+        )
+    except BaseException:  # the collector never took the env: close it here, or its workers outlive us
+        env.close()
+        raise
     storage = None
     open_trajs: dict[int, list] = {}
     done_count = 0

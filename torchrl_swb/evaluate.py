@@ -36,22 +36,27 @@ def heldout_episodes(env_id: str, *, num_episodes: int, steps: int, seed: int = 
     env kwarg ``segments=True``, ``gt_segments`` uint8 ``[E, T, J, S, S, 3]``.
     """
     env = gym.make(env_id, max_steps=steps + 1, **env_kwargs)
-    rng = np.random.default_rng(seed)
-    rows = []
-    for e in range(num_episodes):
-        obs, info = env.reset(seed=seed + e)
-        frames, infos, actions = [obs], [info], []
-        for _ in range(steps - 1):
-            a = int(rng.integers(env.action_space.n))
-            obs, _, term, trunc, info = env.step(a)
-            frames.append(obs), infos.append(info), actions.append(a)
-            if term:
-                break
-        if len(frames) < steps:
-            continue  # an episode that ended early is skipped (none does in Branching Sprites)
-        gt_keys = ("gt_position", "gt_visible", "gt_present") + (("gt_segments",) if "gt_segments" in info else ())
-        rows.append({"pixels": np.stack(frames), "action": np.array([0] + actions),
-                     **{k: np.stack([i[k] for i in infos]) for k in gt_keys}})
+    try:  # the env holds a renderer (MuJoCo for Food Chase): closed whatever happens
+        rng = np.random.default_rng(seed)
+        rows = []
+        for e in range(num_episodes):
+            obs, info = env.reset(seed=seed + e)
+            frames, infos, actions = [obs], [info], []
+            for _ in range(steps - 1):
+                a = int(rng.integers(env.action_space.n))
+                obs, _, term, trunc, info = env.step(a)
+                frames.append(obs), infos.append(info), actions.append(a)
+                if term:
+                    break
+            if len(frames) < steps:
+                continue  # an episode that ended early is skipped (none does in Branching Sprites)
+            gt_keys = ("gt_position", "gt_visible", "gt_present") + (("gt_segments",) if "gt_segments" in info else ())
+            rows.append({"pixels": np.stack(frames), "action": np.array([0] + actions),
+                         **{k: np.stack([i[k] for i in infos]) for k in gt_keys}})
+    finally:
+        env.close()
+    if not rows:
+        raise ValueError(f"no episode of {env_id!r} lasted {steps} steps")
     data = {k: torch.as_tensor(np.stack([r[k] for r in rows])) for k in rows[0]}
     return TensorDict(data, batch_size=data["pixels"].shape[:2])
 

@@ -12,8 +12,8 @@ fits only the prior head's parameters by maximum likelihood of the posterior's s
 z^obj dimensions; jumps of more than 0.5 per velocity axis are dropped) and of z^vis_t for files
 visible at t − 1. The encoder, matcher, posterior, interaction and RNN are frozen, so the
 posterior's samples stay what they were; the prior becomes the visible dynamics the data show.
-This is the M-step of the ELBO for the prior on those steps; it is not in the paper (see README
-"Pretraining" for what it changes).
+This is the M-step of the ELBO for the prior on those steps; it is not in the paper (see docs/experiments/pretraining_sprites.md
+for what it changes).
 
 Example:
     >>> import torch

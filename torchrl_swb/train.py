@@ -38,8 +38,8 @@ class TrainConfig:
     lr: float = 3e-4  #: Adam learning rate of the ELBO phase (the paper: 1e-4, with far more steps)
     space_lr: float = 1e-3  #: Adam learning rate of the SPACE curriculum
     space_background_iterations: int = 0  #: with the background module: the first curriculum steps train the background alone, to reconstruct each frame's episode median (not in the paper, see SWBWorldModel.space_loss)
-    space_kl_warmup_iterations: int = 0  #: the first foreground curriculum steps weight the cells' where / depth / what KL by a β rising linearly from 0 to 1, so cells on objects learn to draw them before the KL of every cell can switch all presences off (not in the paper; measured on Food Chase, README "Pretraining")
-    visibility_warmup_iterations: int = 0  #: the first ELBO steps tie visibility to the match (FilterConfig.visibility_from_match), so renderer and prior learn the objects before the visibility posterior may turn files off (not in the paper; measured on Food Chase, README "Pretraining")
+    space_kl_warmup_iterations: int = 0  #: the first foreground curriculum steps weight the cells' where / depth / what KL by a β rising linearly from 0 to 1, so cells on objects learn to draw them before the KL of every cell can switch all presences off (not in the paper; measured on Food Chase, docs/experiments/pretraining_foodchase.md)
+    visibility_warmup_iterations: int = 0  #: the first ELBO steps tie visibility to the match (FilterConfig.visibility_from_match), so renderer and prior learn the objects before the visibility posterior may turn files off (not in the paper; measured on Food Chase, docs/experiments/pretraining_foodchase.md)
     grad_clip: float = 10.0  #: max gradient norm
     seed: int = 0  #: seeds the sampler and the model's noise
     log_every: int = 10  #: iterations between log lines

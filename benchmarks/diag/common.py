@@ -8,8 +8,8 @@
   the weights exist);
 - :func:`add_episode_args` / :func:`heldout`: ``--episodes``, ``--steps``, ``--seed`` and fresh
   held-out episodes;
-- :func:`load_model` (a model file or a shipped checkpoint's name), :func:`load_training_state`
-  (a run's ``train_state.pt``);
+- :func:`add_model_arg` / :func:`load_model` (a model file or a shipped checkpoint's name),
+  :func:`read_training_state` / :func:`load_training_state` (a run's ``train_state.pt``);
 - :func:`episodes`: each filtered episode as the tracking metrics see it (:class:`TrackedEpisode`).
 
 A value of ``KEY=VALUE`` is read as JSON, else kept as a string, never evaluated::
@@ -34,7 +34,8 @@ from torchrl_swb.tracking import match_files, normalized_weights
 
 __all__ = ["make_parser", "parse_assignment", "add_filter_args", "filter_changes", "apply_filter_args",
            "add_arch_args", "arch_changes", "add_episode_args", "heldout", "add_model_arg", "load_model",
-           "read_training_state", "load_training_state", "TrackedEpisode", "episodes", "previous_actions", "BELIEF_KEYS", "GT_KEYS"]
+           "read_training_state", "load_training_state", "TrackedEpisode", "episodes", "previous_actions",
+           "BELIEF_KEYS", "GT_KEYS"]
 
 FILTER_FIELDS = tuple(f.name for f in dataclasses.fields(FilterConfig))
 ARCH_FIELDS = tuple(f.name for f in dataclasses.fields(SWBConfig))

@@ -4,7 +4,7 @@ Loads RUN/train_state.pt (e.g. a SPACE-only run, ``train.iterations=850``), appl
 changes of ``--arch`` (``prior_velocity_init_std`` re-initialises the untrained prior heads) and the
 FilterConfig changes of ``--set``, trains with Adam (lr 3e-4, batches of 4 x 30 steps, K = 4) and
 prints every 5 iterations the ELBO and the visible / active files per particle at the batch's last
-step. Measured on Food Chase: every file off within 15-30 iterations (README "Pretraining").
+step. Measured on Food Chase: every file off within 15-30 iterations (docs/experiments/pretraining_foodchase.md).
 
     python benchmarks/diag/elbo_watch.py outputs/fc_space data/foodchase_train --arch prior_velocity_init_std=0.5
     python benchmarks/diag/elbo_watch.py outputs/fc_space data/foodchase_train --iterations 100 --set visibility_from_match=true
