@@ -25,7 +25,7 @@ record: $(STAMP)
 	$(PY) examples/record.py
 
 test: $(STAMP)
-	$(PY) -m pytest -n 2
+	$(PY) -m pytest -n 2 --durations=15
 
 bench: $(STAMP)
 	$(PY) benchmarks/envs.py

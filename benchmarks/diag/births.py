@@ -12,19 +12,11 @@ import torch
 
 from torchrl_swb.evaluate import filter_episodes
 
-from common import add_episode_args, add_filter_args, add_model_arg, apply_filter_args, heldout, load_model, make_parser
+from common import heldout, tracking_setup
 
 
 def main() -> None:
-    p = make_parser(__doc__)
-    add_model_arg(p)
-    add_filter_args(p)
-    add_episode_args(p, episodes=30)
-    p.add_argument("--particles", type=int, default=10, help="K (default 10)")
-    args = p.parse_args()
-    torch.set_num_threads(1)
-    m = load_model(args.model)
-    apply_filter_args(m, args)
+    args, m = tracking_setup(__doc__, episodes=30)
     E, T = args.episodes, args.steps
     eps = heldout(args)
     tr = filter_episodes(m, eps["pixels"], num_particles=args.particles)

@@ -157,6 +157,25 @@ def add_model_arg(parser: argparse.ArgumentParser, default: str = "branching_spr
                              f"(default {default}: checkpoints/{default}.pt)")
 
 
+def tracking_setup(doc: str, *, episodes: int, extra=None) -> tuple[argparse.Namespace, SWBWorldModel]:
+    """The options every tracking diagnostic takes, parsed, and its model: ``model``, ``--set``,
+    ``--episodes`` / ``--steps`` / ``--seed``, ``--particles`` (K, default 10) and whatever
+    ``extra(parser)`` adds. Sets torch to ``--threads`` (1 unless ``extra`` adds it) and returns
+    ``(args, model)`` with the filter changes applied (``args.filter_changes``)."""
+    p = make_parser(doc)
+    add_model_arg(p)
+    add_filter_args(p)
+    add_episode_args(p, episodes=episodes)
+    p.add_argument("--particles", type=int, default=10, help="K (default 10)")
+    if extra is not None:
+        extra(p)
+    args = p.parse_args()
+    torch.set_num_threads(getattr(args, "threads", 1))
+    model = load_model(args.model)
+    args.filter_changes = apply_filter_args(model, args)
+    return args, model
+
+
 def read_training_state(path: str) -> tuple[SWBConfig, FilterConfig, dict, dict]:
     """``(config, filter_config, weights, state)`` of a run's training state: ``RUN`` (its
     ``RUN/train_state.pt``), a ``train_state.pt``, or a model file or shipped checkpoint's name
