@@ -22,10 +22,11 @@ FIRST_THREE = ("visible_position_error", "reattachment_rate", "false_files_per_s
 
 
 def load_history(run: Path) -> tuple[list[dict], dict]:
-    """Rows of the run's log and its training config (from the resumable state)."""
-    import torch
+    """Rows of the run's log and its training config (from the resumable state, read with
+    ``weights_only=True``: a state that needs pickled code is refused with a ValueError, never run)."""
+    from torchrl_swb.train import load_training_state
 
-    state = torch.load(run / "train_state.pt", weights_only=False) if (run / "train_state.pt").exists() else {}
+    state = load_training_state(run / "train_state.pt") if (run / "train_state.pt").exists() else {}
     if (run / "history.json").exists():
         history = json.loads((run / "history.json").read_text())
     elif state:

@@ -21,6 +21,13 @@ paper's filter. After training, ``refit.iterations`` > 0 refits the prior head o
 ``refit.episodes`` training episodes (:func:`torchrl_swb.refit.refit_prior`; the rest frozen) and
 writes OUT/refit.json; ``refit.checkpoint`` does that to a trained model without training.
 
+Two runs with the same settings give the same model: ``train.seed`` seeds torch before the model
+is built (and the training loop again, with the sampler). ``resume=true`` continues OUT/train_state.pt
+with the same settings only: a changed model or ``train.*`` field is refused when the job starts,
+naming each (only ``train.iterations``, ``train.max_minutes``, ``train.checkpoint_every_s`` and
+``train.log_every`` may change; :data:`torchrl_swb.train.RESUMABLE_FIELDS`), and the rows the
+killed run logged after its last checkpoint are dropped from the CSV logs before they come again.
+
 Writes OUT/model.pt (the world model, `SWBWorldModel.load`), OUT/train_state.pt (resumable),
 OUT/history.json (the training curve), OUT/eval.json (held-out tracking figures) and the
 logger's files under OUT/logs (a fresh run into a used OUT renames the old OUT/logs/pretrain to
@@ -43,7 +50,7 @@ from torchrl_swb.data import load_dataset, record_dataset
 from torchrl_swb.evaluate import heldout_episodes, tracking_figures
 from torchrl_swb.model import SWBWorldModel
 from torchrl_swb.refit import refit_prior
-from torchrl_swb.train import TrainConfig, set_aside_logs, train
+from torchrl_swb.train import TrainConfig, check_resume, load_training_state, set_aside_logs, train
 from torchrl_swb.viz import log_belief
 
 
@@ -89,7 +96,7 @@ def heldout_progress(model, cfg: DictConfig, out: Path, logger, space_iterations
         figures = tracking_figures(model, episodes, num_particles=10)  # with model.filter_config = test_overrides
         if pictures:
             log_belief(logger, model, episodes[0], step=row["iteration"], num_particles=10, name="heldout/belief")
-        row["heldout"] = {k: figures[k] for k in FIGURES}
+        row["heldout"] = {k: float(figures[k]) for k in FIGURES}  # plain floats: train_state.pt holds the rows
         row["heldout"]["eval_s"] = time.time() - t0
         if logger is not None:
             for k in FIGURES:
@@ -140,6 +147,7 @@ def main(cfg: DictConfig) -> None:
     torch.set_flush_denormal(True)
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(cfg.train.seed)  # the model's initial weights: the same settings, the same model
     # --- model --------------------------------------------------------------------------------
     config = getattr(SWBConfig, cfg.model.preset)(**OmegaConf.to_container(cfg.model.overrides))
     kind = cfg.model.get("kind", "swb")
@@ -164,6 +172,16 @@ def main(cfg: DictConfig) -> None:
     test_overrides = OmegaConf.to_container(cfg.test_overrides) if cfg.get("test_overrides") else {}
     if kind == "swb":
         with_test_overrides(model.filter_config, test_overrides)  # refused now, not after training
+    tcfg = TrainConfig(**OmegaConf.to_container(cfg.train))
+    if kind == "aesmc" and tcfg.space_iterations:
+        print(f"model.kind=aesmc: no SPACE curriculum (train.space_iterations {tcfg.space_iterations} -> 0)")
+        tcfg = TrainConfig(**{**OmegaConf.to_container(cfg.train), "space_iterations": 0})
+    refit = cfg.get("refit", {})
+    if cfg.resume and not refit.get("checkpoint"):  # other settings than the run's: refused now, before any work
+        state_path = out / "train_state.pt"
+        if not state_path.exists():
+            raise FileNotFoundError(f"resume=true but there is no training state at {str(state_path)!r}")
+        check_resume(load_training_state(state_path), tcfg, model, state_path)
     # --- data ---------------------------------------------------------------------------------
     path = Path(cfg.data.path)
     if not path.exists():
@@ -175,16 +193,11 @@ def main(cfg: DictConfig) -> None:
         raise ValueError(f"data.path holds {dataset['pixels'].shape[-2]}-pixel frames but the model expects "
                          f"{config.image_size}: record a dataset at that size or choose another preset")
     # --- train --------------------------------------------------------------------------------
-    tcfg = TrainConfig(**OmegaConf.to_container(cfg.train))
-    if kind == "aesmc" and tcfg.space_iterations:
-        print(f"model.kind=aesmc: no SPACE curriculum (train.space_iterations {tcfg.space_iterations} -> 0)")
-        tcfg = TrainConfig(**{**OmegaConf.to_container(cfg.train), "space_iterations": 0})
     logger = make_logger(cfg.logger, out, resume=bool(cfg.resume))
     t0 = time.time()
     if kind == "swb":  # the filter the trained model ships with (training itself runs the paper's)
         model.filter_config = with_test_overrides(model.filter_config, test_overrides)
     on_log = heldout_progress(model, cfg, out, logger, tcfg.space_iterations) if kind == "swb" else None
-    refit = cfg.get("refit", {})
     if refit.get("checkpoint"):  # refit a trained model's prior alone: no training
         if kind != "swb":
             raise ValueError("refit.checkpoint needs model.kind=swb (the refit fits SWB's prior head)")

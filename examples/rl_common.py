@@ -268,7 +268,10 @@ def close_run(collector=None, *envs) -> None:
 
 # ------------------------------------------------------------------------------------ run files
 def _atomic(path: Path, write) -> Path:
+    from torchrl_swb.data import remove_stale_temporaries
+
     path.parent.mkdir(parents=True, exist_ok=True)
+    remove_stale_temporaries(path.parent, names=[path.name])  # what killed writers of this file left
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
     write(tmp)
     os.replace(tmp, path)
@@ -312,18 +315,27 @@ def resume_run(path, *, actor, critic, optimizer, record: "RunRecord", settings:
     returns the frames already done.
 
     The envs restart from a reset (episodes under way when the checkpoint was written are not
-    continued). Only :data:`RESUMABLE_CHANGES` may differ from the run's settings.
+    continued). Only :data:`RESUMABLE_CHANGES` may differ from the run's settings. The file is read
+    with ``weights_only=True`` (no pickled code runs); the rows a CSV logger got after the
+    checkpoint's frames (logged by the killed run after its last checkpoint) are dropped, as they
+    come again.
 
     Raises:
         FileNotFoundError: no checkpoint at ``path``. ValueError: not a resumable agent checkpoint
-            (one written before the curves were saved in it), or other settings than the run's
-            (the message lists them).
+            (one written before the curves were saved in it, or one that needs pickled code: refused,
+            not run), or other settings than the run's (the message lists them).
     """
+    from torchrl_swb.train import truncate_csv_logs
+
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"resume=true but there is no checkpoint at {str(path)!r}; start with resume=false")
-    state = torch.load(path, weights_only=True)
-    if state.get("format") != "torchrl_swb.rl_agent" or "record" not in state:
+    try:
+        state = torch.load(path, weights_only=True)
+    except Exception as err:  # not a torch file, or one that needs pickled code (never run)
+        raise ValueError(f"{str(path)!r} is not an agent checkpoint this code reads (weights only, no pickled "
+                         f"code): {err}") from None
+    if not isinstance(state, dict) or state.get("format") != "torchrl_swb.rl_agent" or "record" not in state:
         raise ValueError(f"{str(path)!r} is not a resumable agent checkpoint (no curves or RNG state in it)")
     free = lambda key: any(key == c or key.startswith(c + ".") for c in RESUMABLE_CHANGES)  # noqa: E731
     old, new = _flat(state["settings"]), _flat(settings)
@@ -338,6 +350,8 @@ def resume_run(path, *, actor, critic, optimizer, record: "RunRecord", settings:
         world_model.load_state_dict(state["world_model"])
     record.load_state(state["record"])
     torch.set_rng_state(state["rng"])
+    if record.logger is not None:
+        truncate_csv_logs(record.logger, int(state["frames"]))
     return int(state["frames"])
 
 

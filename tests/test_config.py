@@ -15,7 +15,7 @@ ALL_ON = FilterConfig(hidden_lineage="own", invisibility_counter=True, match_dis
                       match_distance_scale_hidden=(0.15, 1.0), match_unclaimed_bonus=5.0, match_unclaimed_radius=0.3,
                       match_carried_first=True, imagination_velocity_std=(0.02, 0.15), velocity_smoothing=0.8,
                       imagination_keeps_appearance=True, reentry_velocity_std=(0.3, 0.6), wrap_x=True,
-                      clamp_position=True, visibility_from_match=True)
+                      clamp_position=True, visibility_from_match=True, max_hidden_steps=100)
 
 
 # ------------------------------------------------------------------------------ FilterConfig

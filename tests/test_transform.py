@@ -279,3 +279,52 @@ def test_aesmc_belief_through_the_transform_equals_filter_steps():
         SWBTransform(aesmc, num_files=4)
     with pytest.raises(ValueError, match="filter_config"):
         SWBTransform(aesmc, filter_config=FilterConfig())
+
+
+# ------------------------------------------------------------------ attaching: a missing pixel key
+def test_a_missing_pixel_key_is_refused_when_attached(model):
+    """Not 'NoneType' object has no attribute 'to' at reset: the specs are computed lazily (reset
+    reads none), so the transform checks the env when it is attached, directly, in a Compose, or
+    appended later; the message names the key and lists the env's observation keys."""
+    match = r"the env has no pixel key 'rgb' \(observation keys: \['pixels', .*\]\); set in_keys"
+    with pytest.raises(ValueError, match=match):
+        TransformedEnv(env_factory()(), SWBTransform(model, in_keys=["rgb"]))
+    with pytest.raises(ValueError, match=match):
+        TransformedEnv(env_factory()(), Compose(StepCounter(), SWBTransform(model, in_keys=["rgb"])))
+    env = TransformedEnv(env_factory()(), StepCounter())
+    with pytest.raises(ValueError, match=match):
+        env.append_transform(SWBTransform(model, in_keys=[("rgb",)]))
+
+
+# ---------------------------------------------------------------------------- seeding
+def _seeded_rollout(env, seed, steps=5):
+    env.set_seed(seed)
+    return env.rollout(steps, break_when_any_done=False)
+
+
+def test_set_seed_reseeds_the_transform(model):
+    """env.set_seed(s) re-seeds the transform's generator with seed + s: the same seed twice gives
+    the same beliefs (and pixels); another env seed, or another transform seed, other beliefs."""
+    env = TransformedEnv(env_factory(max_steps=20)(), SWBTransform(model, num_particles=K, seed=7))
+    a, b, c = _seeded_rollout(env, 0), _seeded_rollout(env, 0), _seeded_rollout(env, 1)
+    assert (a["pixels"] == b["pixels"]).all()
+    assert (a["belief"] == b["belief"]).all() and (a["next", "belief"] == b["next", "belief"]).all()
+    assert not (a["belief", "log_weights"] == c["belief", "log_weights"]).all()
+    # the rule: the generator restarts at seed + s (here 7 + 3), as filter_step calls with that seed show
+    d = _seeded_rollout(env, 3)
+    want = _filter_steps(model, d, 7 + 3)
+    assert (want[0] == d["belief"][0]).all() and all((want[t + 1] == d["next", "belief"][t]).all() for t in range(5))
+    other = TransformedEnv(env_factory(max_steps=20)(), SWBTransform(model, num_particles=K, seed=8))
+    e = _seeded_rollout(other, 0)
+    assert (e["pixels"] == a["pixels"]).all() and not (e["belief", "log_weights"] == a["belief", "log_weights"]).all()
+
+
+def test_set_seed_of_a_batched_env_reseeds_the_transform(model):
+    """Also without a transform seed (then seed 0 + s), and inside a Compose (as the RL examples)."""
+    env = TransformedEnv(SerialEnv(2, [env_factory(3), env_factory(20)]),
+                         Compose(SWBTransform(model, num_particles=K), RewardSum(), StepCounter()))
+    try:
+        a, b = _seeded_rollout(env, 4), _seeded_rollout(env, 4)
+    finally:
+        env.close()
+    assert (a["pixels"] == b["pixels"]).all() and (a["next", "belief"] == b["next", "belief"]).all()

@@ -214,6 +214,7 @@ class FilterConfig:
     # --- resampling and the files' lineage ------------------------------------------------------
     hidden_lineage: str = "joint"  #: "joint" (paper): resampling copies whole particles; "own": in eval mode a file hidden in a particle and in its ancestor, with the same id, keeps its own particle's state, so hidden objects keep K imagined trajectories (``belief.keep_hidden_lineage``)
     invisibility_counter: bool = False  #: free the longest-invisible file when every file is taken
+    max_hidden_steps: int = 0  #: H > 0: a file hidden (active, not visible) for more than H consecutive steps is retired, its id freed and its state reset as by the deletion rules (a returning object then takes a new id); bounds imagination over long episodes. 0: never (the paper: a file stays until its object returns)
     # --- the match proposal q(m) ----------------------------------------------------------------
     match_distance_scale: float = 0.0  #: τ > 0: q(m) of a file visible at t-1 gets −d² / (2τ²) on each real slot's logit, d from the file's predicted position (position + velocity) to the slot's centre
     match_distance_scale_hidden: tuple[float, float] = (0.0, 0.0)  #: (τ_x, τ_y) > 0: the same term for a file hidden at t-1, from its imagined position (wider: imagination drifts)
@@ -239,6 +240,10 @@ class FilterConfig:
         if isinstance(self.velocity_smoothing, bool) or not isinstance(self.velocity_smoothing, numbers.Real) \
                 or not 0.0 <= self.velocity_smoothing < 1.0:
             raise ValueError(f"velocity_smoothing must be in [0, 1), got {self.velocity_smoothing!r}")
+        if isinstance(self.max_hidden_steps, bool) or not isinstance(self.max_hidden_steps, numbers.Integral) \
+                or self.max_hidden_steps < 0:
+            raise ValueError(f"max_hidden_steps must be an int >= 0 (0 = never retire), got {self.max_hidden_steps!r}")
+        object.__setattr__(self, "max_hidden_steps", int(self.max_hidden_steps))
         for name in ("match_distance_scale", "match_unclaimed_bonus", "match_unclaimed_radius"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, numbers.Real) or not value >= 0:

@@ -10,6 +10,11 @@ The frame after the last action is not stored.
 Nothing half-written ever looks complete: a recording writes into a hidden ``.NAME.partial-PID``
 folder beside the target, writes ``dataset.json`` with ``"complete": true`` last, and renames the
 folder at the end; :func:`load_dataset` refuses a folder without a complete ``dataset.json``.
+A recording removes the ``.NAME.partial-PID`` folders that killed recordings of the same NAME
+left (:func:`remove_stale_temporaries`: only those of processes that no longer exist).
+
+A dataset holds tensors only: :func:`load_dataset` refuses a folder with pickled entries
+(tensordict's ``other.pickle``), whose loading could run code.
 
 Example:
     >>> import tempfile, os
@@ -26,6 +31,7 @@ from __future__ import annotations
 import functools
 import json
 import os
+import re
 import shutil
 from pathlib import Path
 
@@ -36,6 +42,62 @@ DATASET_VERSION = 1
 META_FILE = "dataset.json"  # tensordict keeps its own meta.json beside it
 STEP_KEYS = ("pixels", "action")
 NEXT_KEYS = ("reward", "done", "terminated", "truncated")
+
+
+# ------------------------------------------------------------------------------ temporary files
+#: the temporary names of this package's atomic writes: ``.NAME.tmp-PID`` (a file being written,
+#: then renamed to NAME) and ``.NAME.partial-PID`` (a dataset folder being recorded)
+_TEMPORARY = re.compile(r"\.(?P<name>.+)\.(?P<kind>tmp|partial)-(?P<pid>[0-9]+)")
+
+
+def pid_alive(pid: int) -> bool:
+    """Whether a process with id ``pid`` exists on this machine (``os.kill(pid, 0)``; one of
+    another user counts as existing). Ids <= 0 name process groups, not a process: ``True``
+    (never treated as dead)."""
+    if pid <= 0:
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except OSError:  # PermissionError: it exists, another user's; anything else: assume it exists
+        return True
+    return True
+
+
+def remove_stale_temporaries(folder, names=None) -> list[Path]:
+    """Remove the temporary files and folders (``.NAME.tmp-PID``, ``.NAME.partial-PID``) that
+    processes which no longer exist left in ``folder`` (killed while writing NAME); returns them.
+
+    Only NAMEs in ``names`` (``None``: any), and never one of a live process (a run still
+    writing): a PID is checked with ``os.kill(pid, 0)``, so the folder must not be shared with
+    processes of another machine or PID namespace (their PIDs mean nothing here).
+
+    Example:
+        >>> import tempfile
+        >>> d = Path(tempfile.mkdtemp())
+        >>> _ = (d / f".model.pt.tmp-{os.getpid()}").write_bytes(b"")  # this process: alive, kept
+        >>> remove_stale_temporaries(d), [p.name.startswith(".model.pt.tmp-") for p in d.iterdir()]
+        ([], [True])
+    """
+    folder = Path(folder)
+    if not folder.is_dir():
+        return []
+    names = None if names is None else {str(n) for n in names}
+    removed = []
+    for entry in sorted(folder.iterdir()):
+        m = _TEMPORARY.fullmatch(entry.name)
+        if m is None or (names is not None and m["name"] not in names) or pid_alive(int(m["pid"])):
+            continue
+        try:
+            if entry.is_dir() and not entry.is_symlink():
+                shutil.rmtree(entry)
+            else:
+                entry.unlink()
+        except FileNotFoundError:  # another process removed it first
+            continue
+        removed.append(entry)
+    return removed
 
 
 def _make_env(env_id: str, num_envs: int, seed: int, env_kwargs: dict):
@@ -126,6 +188,7 @@ def record_dataset(
     env_kwargs = dict(env_kwargs or {})
     T = max_steps
     partial_dir = path.parent / f".{path.name}.partial-{os.getpid()}"
+    remove_stale_temporaries(path.parent, names=[path.name])  # killed recordings of this dataset
     if partial_dir.exists():
         shutil.rmtree(partial_dir)
     partial_dir.parent.mkdir(parents=True, exist_ok=True)
@@ -220,10 +283,18 @@ def load_dataset(path: str | os.PathLike) -> TensorDict:
     """Load a dataset as a memory-mapped TensorDict ``[E, T]`` (read lazily from disk).
 
     Raises:
-        FileNotFoundError, ValueError: as :func:`dataset_meta`.
+        FileNotFoundError, ValueError: as :func:`dataset_meta`. ValueError: a folder holding
+            pickled entries (refused, never unpickled), or a batch other than ``dataset.json``'s.
     """
     meta = dataset_meta(path)
-    td = TensorDict.load_memmap(path)
+    pickled = sorted(Path(path).rglob("other.pickle"))
+    if pickled:  # tensordict would unpickle it (code could run): a dataset of this package has none
+        raise ValueError(f"dataset {str(path)!r} holds pickled entries ({str(pickled[0])!r}), which this code "
+                         "does not load (a recorded dataset holds tensors only)")
+    try:
+        td = TensorDict.load_memmap(path, allow_pickle=False)
+    except RuntimeError as err:  # a pickled entry under another name
+        raise ValueError(f"dataset {str(path)!r} cannot be loaded without unpickling: {err}") from None
     expected = torch.Size([meta["num_episodes"], meta["max_steps"]])
     if td.batch_size != expected:
         raise ValueError(f"dataset {str(path)!r} has batch {tuple(td.batch_size)}, meta says {tuple(expected)}")

@@ -423,6 +423,7 @@ class SampleStage:
         self.wrap_x, self.clamp_position = fc.wrap_x, fc.clamp_position
         self.smoothing = fc.velocity_smoothing
         self.object_permanence, self.invisibility_counter = c.object_permanence, fc.invisibility_counter
+        self.max_hidden_steps = fc.max_hidden_steps
 
     def priors(self, prior: FileStats, files: TensorDict) -> tuple[FileStats, FileStats | None]:
         """``(prior, prior_visible)``: the prior imagined files are drawn from (the appearance held
@@ -466,13 +467,21 @@ class SampleStage:
 
     def commit(self, files: TensorDict, s, next_id: torch.Tensor, dynamics_state=None) -> tuple[TensorDict, torch.Tensor]:
         """Ids, the deletion rules and the RNN update after a sample. Inactive files (id 0 after the
-        rules) are reset to the initial state."""
+        rules) are reset to the initial state.
+
+        ``max_hidden_steps`` H > 0 (not in the paper): a file invisible now whose counter of
+        invisible steps before this step is >= H (so it would be hidden for H + 1 steps) is
+        retired: id 0, state reset, counter 0; ``next_id`` is not rewound, so its id is never
+        handed out again in the particle. A file hidden for H steps is kept; a visible one never
+        retires."""
         ids, visible, counter = files[keys.ID], s.visible, files[keys.INVISIBLE_STEPS]
         new_ids, next_id = assign_ids(ids, visible, next_id)
         if not self.object_permanence:  # GSWM-like: a file is deleted when its object is invisible
             new_ids, _ = delete_invisible(new_ids, visible)
         elif self.invisibility_counter:  # keep one file free: release the longest-invisible one
             new_ids, _ = free_longest_invisible(new_ids, counter, capacity_full(new_ids))
+        if self.max_hidden_steps > 0:  # retire a file that would be hidden for more than H steps
+            new_ids = new_ids.masked_fill((new_ids > 0) & ~visible & (counter >= self.max_hidden_steps), 0)
         active = new_ids > 0
         visible = visible & active
         state = file_features(s.position, s.scale, s.depth, s.velocity, s.what, s.dynamics, visible)

@@ -301,19 +301,70 @@ class SWBWorldModel(nn.Module):
         return state, torch.cat((state, active, files[keys.HIDDEN]), -1)  # [*B, K, N, Df]
 
     def _action(self, action, batch: tuple[int, ...]) -> torch.Tensor | None:
+        """a_{t-1} as a one-hot ``[*B, 1, A]`` (broadcast over K) of the model's dtype, ``None`` when A = 0
+        (the action is then ignored). Checked by :meth:`onehot_action` (a ValueError before anything is
+        computed)."""
         A = self.config.num_actions
         if A == 0:
             return None
+        p = next(self.parameters())
+        return self.onehot_action(action, batch, A, dtype=p.dtype, device=p.device).unsqueeze(-2)
+
+    @staticmethod
+    def onehot_action(action, batch: tuple[int, ...], num_actions: int, *, dtype=torch.float32,
+                      device=None) -> torch.Tensor:
+        """The one-hot ``[*B, A]`` of an action, checked (shared by the world models and SWBTransform).
+
+        Accepted: integer indices ``[*B]`` or ``[*B, 1]`` in [0, A) (any integer dtype), or one-hot
+        ``[*B, A]`` of any integer, bool or float dtype whose rows are exactly one 1 and zeros
+        (TorchRL's ``OneHot`` specs are int64). With A = 1 a ``[*B, 1]`` of 0 (index) or 1 (one-hot)
+        both mean the one action.
+
+        Raises:
+            ValueError: anything else (None, another shape, a float or bool index, an index out of
+                range, a one-hot row that is not one 1 and zeros, a complex dtype); the message names
+                ``action``, says what was expected and what came (shape, dtype, the offending value).
+        """
+        A, batch = num_actions, tuple(batch)
+        want = (f"an int index {batch} or {batch + (1,)} in [0, {A}), or a one-hot {batch + (A,)} "
+                f"(int, bool or float) with exactly one 1 per row")
         if action is None:
-            raise ValueError(f"action is required: the model conditions its dynamics on {A} actions")
-        action = torch.as_tensor(action)
-        if action.is_floating_point() and tuple(action.shape) == batch + (A,):
-            onehot = action
-        elif not action.is_floating_point() and tuple(action.shape) in (batch, batch + (1,)):
-            onehot = F.one_hot(action.reshape(batch).long(), A).float()
-        else:
-            raise ValueError(f"action must be int {batch} or one-hot {batch + (A,)}, got {action.dtype} {tuple(action.shape)}")
-        return onehot.unsqueeze(-2)  # [*B, 1, A], broadcast over K
+            raise ValueError(f"action is required: the model conditions its dynamics on {A} actions ({want})")
+        try:
+            action = torch.as_tensor(action)
+        except (TypeError, ValueError, RuntimeError) as err:
+            raise ValueError(f"action must be {want}, got {type(action).__name__} {action!r} ({err})") from None
+        shape, dtype_in = tuple(action.shape), action.dtype
+        got = f"got {dtype_in} {shape}"
+        if action.is_complex():
+            raise ValueError(f"action must be {want}, {got}")
+        integer = not action.is_floating_point() and dtype_in != torch.bool
+        index_shape, onehot_shape = shape in (batch, batch + (1,)), shape == batch + (A,)
+        if index_shape and onehot_shape:  # A = 1: [*B, 1] is an index (0) or a one-hot (1) of the only action
+            ok = (action == 0) | (action == 1)
+            if not bool(ok.all()):
+                where = tuple(int(i) for i in (~ok).nonzero()[0])
+                raise ValueError(f"action must be {want}, {got} with {action[where].item()} at {where}")
+            return torch.ones(batch + (1,), dtype=dtype, device=device)
+        if index_shape:
+            if not integer:
+                raise ValueError(f"action must be {want}, {got}: a {dtype_in} index (use an integer dtype)")
+            a = action.reshape(batch).long()
+            bad = (a < 0) | (a >= A)
+            if bool(bad.any()):
+                where = tuple(int(i) for i in bad.nonzero()[0])
+                raise ValueError(f"action must be in [0, {A}) ({want}), {got} with index {a[where].item()} "
+                                 f"at batch index {where}")
+            return F.one_hot(a, A).to(device=device, dtype=dtype)
+        if onehot_shape:
+            ones, zeros = action == 1, action == 0
+            row_ok = (ones | zeros).all(-1) & (ones.sum(-1) == 1)  # NaN is neither 1 nor 0
+            if not bool(row_ok.all()):
+                where = tuple(int(i) for i in (~row_ok).nonzero()[0])
+                raise ValueError(f"action must be {want}, {got} whose row at batch index {where} is "
+                                 f"{action[where].tolist()}")
+            return (action if action.is_floating_point() else ones).to(device=device, dtype=dtype)  # keeps a gradient
+        raise ValueError(f"action must be {want}, {got}")
 
     # --------------------------------------------------------------------------- filtering
     def _encode(self, x: torch.Tensor) -> tuple[GridCells, Slots]:
@@ -523,11 +574,15 @@ class SWBWorldModel(nn.Module):
 
     # ------------------------------------------------------------------------- checkpoints
     def save(self, path) -> Path:
-        """Write both configs and the weights to ``path`` atomically (a temporary file, then a rename)."""
+        """Write both configs and the weights to ``path`` atomically (a temporary file, then a rename;
+        the temporary files that killed writers of ``path`` left are removed first)."""
         import os
+
+        from .data import remove_stale_temporaries
 
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
+        remove_stale_temporaries(path.parent, names=[path.name])
         tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
         torch.save({"format": "torchrl_swb.SWBWorldModel", "version": CHECKPOINT_VERSION,
                     "config": self.config.to_dict(), "filter_config": self.filter_config.to_dict(),
@@ -549,7 +604,10 @@ class SWBWorldModel(nn.Module):
 
         Raises:
             FileNotFoundError: no file at ``path``.
-            ValueError: a file of another format or version, or a config other than ``config``.
+            ValueError: a file of another format or version (one that needs pickled code
+                included), without its config or weights, a config other than ``config``, weights
+                with missing, unexpected or reshaped entries, or a non-finite weight; the message
+                names the file and what is wrong.
         """
         path = Path(path)
         if not path.exists():
@@ -562,6 +620,8 @@ class SWBWorldModel(nn.Module):
             raise ValueError(f"{str(path)!r} is not a torchrl_swb SWBWorldModel checkpoint")
         version = ckpt.get("version")
         if version == 1:
+            if not isinstance(ckpt.get("config"), dict):
+                raise ValueError(f"checkpoint {str(path)!r} lacks its 'config' entry")
             saved, saved_filter = migrate_v1_config(ckpt["config"])
         elif version == CHECKPOINT_VERSION:
             if not isinstance(ckpt.get("config"), dict) or not isinstance(ckpt.get("filter_config"), dict):
@@ -573,7 +633,7 @@ class SWBWorldModel(nn.Module):
             diff = {k: (v, getattr(config, k)) for k, v in saved.to_dict().items() if getattr(config, k) != v}
             raise ValueError(f"checkpoint {str(path)!r} has another config (saved, asked): {diff}")
         model = cls(saved, saved_filter if filter_config is None else filter_config)
-        model.load_state_dict(ckpt["state_dict"])
+        load_weights(model, ckpt.get("state_dict"), path)
         return model
 
     @classmethod
@@ -602,6 +662,29 @@ def _is_swb_checkpoint(name: str) -> bool:
     except Exception:  # an unknown name, a missing file, not a torch file
         return False
     return isinstance(ckpt, dict) and ckpt.get("format") == "torchrl_swb.SWBWorldModel"
+
+
+def load_weights(module: nn.Module, state_dict, path) -> None:
+    """``module.load_state_dict(state_dict)`` for a file's weights, refusing with a ValueError that
+    names ``path`` what the strict load would refuse with a RuntimeError (missing, unexpected or
+    reshaped entries) and what it would take silently: a NaN or infinite entry (the first named)."""
+    where = f"checkpoint {str(path)!r}"
+    if not isinstance(state_dict, dict):
+        raise ValueError(f"{where} lacks its weights (a state_dict entry)")
+    expected = module.state_dict()
+    missing = sorted(set(expected) - set(state_dict))
+    unexpected = sorted(set(state_dict) - set(expected))
+    if missing or unexpected:
+        raise ValueError(f"{where} does not fit this model: missing keys {missing}, unexpected keys {unexpected}")
+    shape = lambda v: tuple(v.shape) if isinstance(v, torch.Tensor) else type(v).__name__  # noqa: E731
+    reshaped = {k: (shape(state_dict[k]), shape(v)) for k, v in expected.items()
+                if isinstance(v, torch.Tensor) and shape(state_dict[k]) != shape(v)}
+    if reshaped:
+        raise ValueError(f"{where} does not fit this model: entries of other shapes (saved, model) {reshaped}")
+    for name, value in state_dict.items():
+        if isinstance(value, torch.Tensor) and value.is_floating_point() and not bool(torch.isfinite(value).all()):
+            raise ValueError(f"{where} holds non-finite weights: {name!r} has NaN or inf entries")
+    module.load_state_dict(state_dict)
 
 
 class ElboOutput(NamedTuple):

@@ -8,11 +8,22 @@ The loop is written so that torch's DDP could wrap it later: no module-level sta
 draw from generators seeded per rank, checkpoints written by the caller's rank 0 only.
 
 Checkpoints (``save_training_state``) hold the model, the optimiser, the iteration, the sampler's
-and torch's RNG states and the log so far; ``resume=True`` continues from one exactly. They are
-written atomically (temporary file, then rename), so a killed run never leaves a broken file.
+and torch's RNG states, the log so far and both configs; ``resume=True`` continues from one
+exactly. They are written atomically (temporary file, then rename), so a killed run never leaves a
+broken file; a run starting removes the temporary files that killed runs left
+(:func:`~torchrl_swb.data.remove_stale_temporaries`). A checkpoint holds tensors and plain
+containers only and is read back with ``torch.load(weights_only=True)``
+(:func:`load_training_state`): a file that needs pickled code is refused, never run.
+
+A resumed run must have the settings of the run it continues: the model config and every
+:class:`TrainConfig` field but :data:`RESUMABLE_FIELDS` (how long it runs, how often it logs and
+checkpoints); another value is refused naming each field (:func:`resume_changes`). It drops the
+rows that the killed run logged after its last checkpoint, from the log and from a CSV logger's
+files (:func:`truncate_csv_logs`), so that no step is logged twice.
 """
 from __future__ import annotations
 
+import numbers
 import os
 import time
 from dataclasses import asdict, dataclass
@@ -22,7 +33,8 @@ import torch
 from tensordict import TensorDict
 
 from .config import FilterConfig
-from .model import SWBWorldModel
+from .data import remove_stale_temporaries
+from .model import SWBWorldModel, load_weights
 
 
 @dataclass
@@ -158,18 +170,147 @@ def set_aside_logs(log_dir, exp_name: str) -> Path | None:
     return target
 
 
+def plain(value):
+    """``value`` with numpy (and other number-like) scalars and arrays made Python numbers and lists,
+    recursively through dicts, lists and tuples: what ``torch.load(weights_only=True)`` reads back.
+
+    >>> import numpy as np
+    >>> plain({"a": np.float64(0.5), "b": [np.int64(2), (np.bool_(True),)], "c": np.zeros(2)})
+    {'a': 0.5, 'b': [2, (True,)], 'c': [0.0, 0.0]}
+    """
+    if isinstance(value, dict):
+        return {k: plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return type(value)(plain(v) for v in value)
+    if value is None or type(value) in (bool, int, float, str, bytes) or isinstance(value, torch.Tensor):
+        return value
+    if hasattr(value, "tolist"):  # numpy scalars and arrays
+        return value.tolist()
+    if isinstance(value, numbers.Integral):
+        return int(value)
+    if isinstance(value, numbers.Real):
+        return float(value)
+    return value
+
+
+#: the entries of a training state (:func:`save_training_state`)
+STATE_KEYS = ("model", "config", "optimizer", "iteration", "sampler_rng", "torch_rng", "history", "train_config")
+
+
 def save_training_state(path, model, optimizer, iteration: int, sampler_gen, history: list, cfg: TrainConfig) -> None:
-    """Atomically write everything :func:`train` needs to resume."""
+    """Atomically write everything :func:`train` needs to resume (tensors and plain containers
+    only: :func:`load_training_state` reads it with ``weights_only=True``)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
     torch.save(
-        {"model": model.state_dict(), "config": model.config.to_dict(), "optimizer": optimizer.state_dict(),
-         "iteration": iteration, "sampler_rng": sampler_gen.get_state(), "torch_rng": torch.get_rng_state(),
-         "history": history, "train_config": asdict(cfg)},
+        {"model": model.state_dict(), "config": plain(model.config.to_dict()), "optimizer": optimizer.state_dict(),
+         "iteration": int(iteration), "sampler_rng": sampler_gen.get_state(), "torch_rng": torch.get_rng_state(),
+         "history": plain(history), "train_config": plain(asdict(cfg))},
         tmp,
     )
     os.replace(tmp, path)
+
+
+def load_training_state(path, *, map_location="cpu") -> dict:
+    """The dict :func:`save_training_state` wrote to ``path``, read with ``weights_only=True``: no
+    pickled code runs (the optimiser state and the RNG states are tensors and plain containers).
+
+    Raises:
+        FileNotFoundError: no file at ``path``.
+        ValueError: a file that needs pickled code (refused, not run), is not a torch file, or
+            lacks an entry of a training state; the message names the file.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no training state at {str(path)!r}")
+    try:
+        state = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as err:  # not a torch file, or one that needs pickled code (never run)
+        raise ValueError(f"{str(path)!r} is not a training state this code reads (weights only, no pickled "
+                         f"code): {err}") from None
+    missing = [k for k in STATE_KEYS if k not in state] if isinstance(state, dict) else list(STATE_KEYS)
+    if missing:
+        raise ValueError(f"{str(path)!r} is not a training state written by save_training_state: it lacks {missing}")
+    return state
+
+
+#: TrainConfig fields a resumed run may change: how long it runs (``iterations``,
+#: ``max_minutes``) and how often it checkpoints and logs (``checkpoint_every_s``, ``log_every``).
+#: Every other field shapes the optimisation (the schedule, the batches, the seed of the sampler):
+#: a resumed run with another value would not be the run it continues.
+RESUMABLE_FIELDS = ("iterations", "max_minutes", "checkpoint_every_s", "log_every")
+
+
+def _same(a, b) -> bool:
+    norm = lambda v: [norm(x) for x in v] if isinstance(v, (list, tuple)) else v  # noqa: E731
+    return norm(a) == norm(b)
+
+
+def resume_changes(state: dict, cfg: TrainConfig, model) -> list[str]:
+    """The settings in which a resumed run differs from the training state it continues, as
+    ``"train.FIELD: OLD -> NEW"`` and ``"model.FIELD: OLD -> NEW"`` (the model config), except the
+    :data:`RESUMABLE_FIELDS`; ``[]`` when it may continue.
+
+    >>> from torchrl_swb.config import SWBConfig
+    >>> m = SWBWorldModel(SWBConfig.tiny())
+    >>> state = {"train_config": asdict(TrainConfig()), "config": m.config.to_dict()}
+    >>> resume_changes(state, TrainConfig(iterations=10, lr=0.1, seed=7), m)
+    ['train.lr: 0.0003 -> 0.1', 'train.seed: 0 -> 7']
+    """
+    missing = "<absent>"
+    changes = []
+    for prefix, old, new, free in (("train", state.get("train_config") or {}, asdict(cfg), RESUMABLE_FIELDS),
+                                   ("model", state.get("config") or {}, model.config.to_dict(), ())):
+        for k in [*new, *(k for k in old if k not in new)]:
+            if k not in free and not _same(old.get(k, missing), new.get(k, missing)):
+                changes.append(f"{prefix}.{k}: {old.get(k, missing)!r} -> {new.get(k, missing)!r}")
+    return changes
+
+
+def check_resume(state: dict, cfg: TrainConfig, model, path) -> None:
+    """Refuse (ValueError) to resume the training state of ``path`` with other settings
+    (:func:`resume_changes`), naming each changed field."""
+    changes = resume_changes(state, cfg, model)
+    if changes:
+        raise ValueError(f"resume: the settings differ from those of the training state {str(path)!r}: "
+                         + "; ".join(changes) + f" (only {list(RESUMABLE_FIELDS)} may change on resume; "
+                         "start a fresh run, or another out folder, to change the others)")
+
+
+def truncate_csv_logs(logger, step) -> list[Path]:
+    """Drop the rows after ``step`` from the scalar files of a TorchRL ``CSVLogger`` (and from its
+    in-memory copy): a run resumed at ``step`` logs them again. Other loggers are left alone
+    (TensorBoard and W&B show the later values). Returns the files it shortened.
+
+    The files are rewritten in place, so a file the logger holds open (appending) stays the file.
+    """
+    from torchrl.record.loggers.csv import CSVExperiment
+
+    experiment = getattr(logger, "experiment", None)
+    if not isinstance(experiment, CSVExperiment):
+        return []
+    for name, rows in experiment.scalars.items():
+        experiment.scalars[name] = [r for r in rows if r[0] <= step]
+    shortened = []
+    for path in sorted((Path(experiment.log_dir) / "scalars").rglob("*.csv")):
+        with open(path, "r+") as f:
+            lines = f.read().splitlines(keepends=True)
+            keep = [line for line in lines if not _csv_step_after(line, step)]
+            if len(keep) == len(lines):
+                continue
+            f.seek(0)
+            f.writelines(keep)
+            f.truncate()
+        shortened.append(path)
+    return shortened
+
+
+def _csv_step_after(line: str, step) -> bool:
+    try:
+        return float(line.split(",", 1)[0]) > step
+    except ValueError:  # not a row of ours (a header): kept
+        return False
 
 
 def train(model: SWBWorldModel, dataset: TensorDict, cfg: TrainConfig, *, state_path=None, resume: bool = False,
@@ -184,10 +325,18 @@ def train(model: SWBWorldModel, dataset: TensorDict, cfg: TrainConfig, *, state_
     Keyword Args:
         state_path: where training-state checkpoints go (every ``checkpoint_every_s`` and at
             the end); ``None`` = none.
-        resume: continue from ``state_path`` (model, optimiser, iteration, RNG, log).
+        resume: continue from ``state_path`` (model, optimiser, iteration, RNG, log), with the
+            same settings (:func:`check_resume`); the log rows and a CSV logger's rows after the
+            state's iteration (a killed run logged them after its last checkpoint) are dropped.
         logger: a TorchRL logger (``log_scalar(name, value, step)``); ``None`` = none.
         progress: tqdm bar with the ELBO, it/s and ETA.
-        on_log: called with each log dict (e.g. to evaluate on the side).
+        on_log: called with each log dict (e.g. to evaluate on the side); torch's RNG is restored
+            after it, so what it draws does not change the training run.
+
+    Raises:
+        FileNotFoundError: ``resume`` without a state at ``state_path``. ValueError: a state that
+            cannot be read safely (:func:`load_training_state`), of other settings
+            (:func:`check_resume`), or with weights that do not fit the model.
     """
     from tqdm.auto import tqdm
 
@@ -196,15 +345,21 @@ def train(model: SWBWorldModel, dataset: TensorDict, cfg: TrainConfig, *, state_
     sampler = SequenceSampler(dataset, cfg.seq_len, cfg.batch_size, gen)
     optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     start, history = 0, []
+    if state_path is not None:  # what killed runs were writing when they died
+        remove_stale_temporaries(Path(state_path).parent, names=[Path(state_path).name])
     if resume:
         if state_path is None or not Path(state_path).exists():
             raise FileNotFoundError(f"resume=True but there is no training state at {state_path!r}")
-        st = torch.load(state_path, weights_only=False)  # our own file: optimiser state and RNG
-        model.load_state_dict(st["model"])
+        st = load_training_state(state_path)
+        check_resume(st, cfg, model, state_path)
+        load_weights(model, st["model"], state_path)
         optimizer.load_state_dict(st["optimizer"])
-        start, history = st["iteration"], st["history"]
+        start = int(st["iteration"])
+        history = [row for row in st["history"] if row["iteration"] <= start]
         gen.set_state(st["sampler_rng"])
         torch.set_rng_state(st["torch_rng"])
+        if logger is not None:  # rows a killed run logged after its last checkpoint come again
+            truncate_csv_logs(logger, start)
     use_actions = model.config.num_actions > 0
     is_swb = isinstance(model, SWBWorldModel)
     model.train()
@@ -246,7 +401,8 @@ def train(model: SWBWorldModel, dataset: TensorDict, cfg: TrainConfig, *, state_
                     for k in ("objective", "grad_norm", "step_s"):
                         logger.log_scalar(f"{phase}/{k}", row[k], step=it + 1)
                 if on_log is not None:
-                    on_log(row)
+                    with torch.random.fork_rng(devices=[]):  # its draws leave the training run alone
+                        on_log(row)
             timeout = cfg.max_minutes is not None and wall > 60 * cfg.max_minutes
             if state_path is not None and (time.time() - last_ckpt > cfg.checkpoint_every_s or timeout):
                 save_training_state(state_path, model, optimizer, it + 1, gen, history, cfg)

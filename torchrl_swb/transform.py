@@ -5,8 +5,12 @@ the first frame on reset and updated in ``_step`` from (belief_t, action_t, pixe
 world model's :meth:`~torchrl_swb.model.SWBWorldModel.filter_step`. The belief is declared in the
 observation spec and in the full state spec (the pattern of TorchRL's ``RewardSum``), so
 ``check_env_specs`` passes and batched envs carry it. Put it **outside** a batched env:
-``TransformedEnv(ParallelEnv(n, make_env), SWBTransform(model))`` runs the model once per step for
-all envs in the trainer's process.
+``TransformedEnv(ParallelEnv(n, make_env), SWBTransform(model))`` runs the model in the trainer's
+process.
+
+Seeding and isolation (see :class:`SWBTransform`): ``env.set_seed(s)`` re-seeds the transform too,
+and each env of a batch draws from its own generator, so an env's beliefs are those of a single-env
+run of that env with its seed, whatever the other envs of the batch do.
 
 Example:
     >>> import functools, torch
@@ -23,11 +27,15 @@ Example:
 """
 from __future__ import annotations
 
+import math
+import numbers
 from typing import Sequence
 
 import torch
 from tensordict import TensorDictBase
-from torchrl.data import Composite, Unbounded
+from torchrl._utils import seed_generator
+from torchrl.data import Binary, Categorical, Composite, MultiCategorical, MultiOneHot, OneHot, Unbounded
+from torchrl.envs import EnvBase
 from torchrl.envs.transforms import Transform
 
 from . import keys
@@ -46,6 +54,35 @@ def _spec_like(td: TensorDictBase, device) -> Composite:
     return spec
 
 
+def env_seeds(seed: int, num_envs: int, static_seed: bool = False) -> list[int]:
+    """The seeds TorchRL's ``SerialEnv`` / ``ParallelEnv`` give their ``num_envs`` (single) envs on
+    ``set_seed(seed)``: env 0 gets ``seed``, env i + 1 what env i's ``set_seed`` returned
+    (``torchrl._utils.seed_generator``; the same seed for all with ``static_seed``)."""
+    seeds = [int(seed)]
+    for _ in range(num_envs - 1):
+        seeds.append(seeds[-1] if static_seed else seed_generator(seeds[-1]))
+    return seeds
+
+
+class _SeedHook:
+    """``env.set_seed`` of the TransformedEnv that holds an :class:`SWBTransform`: the env's own
+    ``set_seed`` (TorchRL 0.15's ``TransformedEnv.set_seed`` seeds the base env only), then the
+    transform's :meth:`SWBTransform._set_seed` with the same arguments. Installed on the env's
+    instance when the transform is attached; a plain object, so the env still pickles."""
+
+    def __init__(self, env: EnvBase, transform: "SWBTransform", inner=None):
+        self.env, self.transform, self.inner = env, transform, inner  # inner: an instance hook before this one
+
+    def __call__(self, seed: int | None = None, static_seed: bool = False):
+        if self.inner is not None:
+            out = self.inner(seed, static_seed=static_seed)
+        else:
+            out = type(self.env).set_seed(self.env, seed, static_seed=static_seed)
+        if self.transform._attached_env() is self.env:  # not if the transform has moved to another env
+            self.transform._set_seed(seed, static_seed=static_seed)
+        return out
+
+
 class SWBTransform(Transform):
     """Maintain a Structured World Belief per env (paper §5: the belief is the agent's state).
 
@@ -59,23 +96,60 @@ class SWBTransform(Transform):
         num_files: N at test time (default: the model's).
         in_keys: the pixel key (one; default ``["pixels"]``), uint8 ``[*B, H, W, 3]``.
         out_key: where the belief goes (default ``"belief"``).
-        action_key: the action read in ``_step`` when the model conditions on actions.
+        action_key: the action read in ``_step`` when the model conditions on actions
+            (``num_actions > 0``; a model without actions ignores it).
         alpha: resampling α of the filter (default 1: plain resampling).
-        seed: seeds the transform's own generator (determinism); ``None`` = torch's global RNG.
+        seed: seeds the transform's generators (determinism); ``None`` = torch's global RNG until
+            the env is seeded. See "Seeding" below.
         frozen: put the model in eval mode without gradients (default True).
         filter_config: the filter's inference settings, a :class:`~torchrl_swb.config.FilterConfig`
             (default: the model's own, ``model.filter_config``: a shipped model's are the ones
             chosen for its world). SWB models only.
+        isolated: each env of a batch draws from its own generator (default; see "Isolation").
+            ``False``: one batched ``filter_step`` per step with one shared generator, about 2-3x
+            less filter time on CPU, but env i's draws then depend on the batch around it (its
+            beliefs equal a single-env run's in distribution only).
+
+    Seeding:
+        ``env.set_seed(s)`` on the TransformedEnv that holds the transform (or on any env that
+        seeds it) re-seeds the transform as well: env i of the batch then draws from its own
+        generator, seeded ``seed + s_i`` (``seed`` the transform's, 0 if ``None``; taken modulo
+        2**64), where ``s_i`` is the seed TorchRL gives env i: ``s`` for a single env, and for a
+        ``SerialEnv`` / ``ParallelEnv`` of single envs the chain of :func:`env_seeds`. Before any
+        ``set_seed``, the transform draws as if ``set_seed(0)`` had been called (with a ``seed``;
+        with ``seed=None``, from torch's global RNG, one draw for the whole batch). With
+        ``isolated=False`` one generator, ``self.generator``, seeded ``seed + s``, draws for all.
+        ``set_seed(None)`` leaves the generators alone. Hence ``set_seed(s)`` then a rollout gives
+        the same beliefs each time, and a new ``seed + s`` gives others.
+
+    Isolation:
+        Each env is filtered with its own generator (one ``filter_step`` per env), and a reset
+        filters only the envs that reset; an env skipped by a partial step keeps its belief. So the
+        beliefs of env i of a batched env are bit for bit those of a single-env run of the same env
+        with the transform's ``seed`` and ``s_i``, through the resets of the other envs. (A single
+        batched ``filter_step`` with one shared generator cannot promise this: env i's draws would
+        depend on the batch size and on the other envs' resets.) The price: n ``filter_step`` calls
+        of one env instead of one of n (measured 2.1x the filter time for 8 envs, K = 10, SWB
+        sprites, one CPU thread; 3.2x for 4 envs of the tiny test model). ``isolated=False``, and
+        subclasses that override ``_filter`` (:class:`~torchrl_swb.baselines.dvrl.DVRLTransform`,
+        whose update replays one generator's states), keep one shared generator and a batched
+        ``filter_step`` per step and per reset (a reset re-filters the whole batch; TorchRL keeps
+        the beliefs of the envs that did not reset).
 
     Raises:
         TypeError: if ``model`` is neither an SWBWorldModel nor an AESMCWorldModel.
-        ValueError: for more than one in_key, a missing pixel key, or pixels whose shape or dtype
-            the model cannot read (raised when the transform is attached to an env).
+        ValueError: for more than one in_key; when the transform is attached to an env (the
+            ``TransformedEnv`` is built, and again whenever its specs are computed): a missing
+            pixel key, pixels whose shape or dtype the model cannot read, or an action space that
+            does not fit the model (not a ``Categorical`` / ``OneHot`` of ``num_actions``
+            actions); at a step, before the base env steps: an action the model cannot read
+            (:meth:`~torchrl_swb.model.SWBWorldModel.onehot_action`).
     """
 
     def __init__(self, model: SWBWorldModel, *, num_particles: int = 10, num_files: int | None = None,
                  in_keys: Sequence = ("pixels",), out_key=keys.BELIEF, action_key="action", alpha: float = 1.0,
-                 seed: int | None = None, frozen: bool = True, filter_config: FilterConfig | None = None):
+                 seed: int | None = None, frozen: bool = True, filter_config: FilterConfig | None = None,
+                 isolated: bool = True):
         from .baselines.aesmc import AESMCWorldModel
 
         if not isinstance(model, (SWBWorldModel, AESMCWorldModel)):
@@ -89,16 +163,126 @@ class SWBTransform(Transform):
             raise ValueError(f"in_keys must name one pixel key, got {in_keys}")
         if not isinstance(num_particles, int) or num_particles < 1:
             raise ValueError(f"num_particles must be a positive int, got {num_particles!r}")
+        if seed is not None and (isinstance(seed, bool) or not isinstance(seed, numbers.Integral)):
+            raise ValueError(f"seed must be an int or None, got {seed!r}")
+        if not isinstance(isolated, bool):
+            raise ValueError(f"isolated must be True or False, got {isolated!r}")
         super().__init__(in_keys=in_keys, out_keys=[out_key])
         self.model = model
         self.num_particles, self.num_files = num_particles, num_files
         self.action_key, self.alpha, self.frozen = action_key, alpha, frozen
         self.filter_config = filter_config
         self._filter_kwargs = {} if filter_config is None else {"filter_config": filter_config}
-        self.generator = None if seed is None else torch.Generator().manual_seed(seed)
+        self.seed, self.isolated = None if seed is None else int(seed), isolated
+        #: the shared generator (``seed + s``; a single env's; see "Seeding"), None = torch's global RNG
+        self.generator = None if seed is None else torch.Generator().manual_seed(self._derived_seed(0))
+        self._env_seed = None if seed is None else (0, False)  # (s, static_seed) the generators derive from
+        self._env_generators: list[torch.Generator] | None = None  # one per env, built at the first use
         if frozen:
             model.eval()
             model.requires_grad_(False)
+
+    # ---------------------------------------------------------------------------- seeding
+    def _derived_seed(self, env_seed: int) -> int:
+        return ((self.seed or 0) + int(env_seed)) % 2**64
+
+    def _set_seed(self, seed: int | None, static_seed: bool = False) -> None:
+        """Re-seed the transform from the env's seed (see "Seeding" in the class docstring).
+
+        Called by ``env.set_seed(seed, static_seed)`` of the env that holds the transform; ``None``
+        leaves the generators as they are."""
+        if seed is None:
+            return
+        seed = int(seed)
+        self._env_seed = (seed, bool(static_seed))
+        self._env_generators = None  # rebuilt from the new seed at the next reset or step
+        if self.generator is None:
+            self.generator = torch.Generator()
+        self.generator.manual_seed(self._derived_seed(seed))  # in place: holders of self.generator follow
+
+    def _draws_per_env(self) -> bool:
+        """Per-env generators (``isolated``), unless torch's global RNG is in use (no seed yet) or a
+        subclass draws its own way (it overrides ``_filter``)."""
+        return self.isolated and self._env_seed is not None and type(self)._filter is SWBTransform._filter
+
+    def _generators(self, batch: tuple[int, ...]) -> list[torch.Generator]:
+        n = math.prod(batch)
+        if self._env_generators is None or len(self._env_generators) != n:
+            seed, static = self._env_seed
+            if batch == ():  # a single env: the shared generator is its own
+                self._env_generators = [self.generator]
+            else:
+                self._env_generators = [torch.Generator().manual_seed(self._derived_seed(s))
+                                        for s in env_seeds(seed, n, static)]
+        return self._env_generators
+
+    # ------------------------------------------------------------------------- attaching
+    def _attached_env(self) -> EnvBase | None:
+        """The env that holds this transform (through Composes), None when it is not attached."""
+        ref = self.__dict__.get("_container")
+        node = ref() if ref is not None else None
+        while node is not None and not isinstance(node, EnvBase):
+            ref = node.__dict__.get("_container")
+            node = ref() if ref is not None else None
+        return node
+
+    def set_container(self, container) -> None:
+        super().set_container(container)
+        env = self._attached_env()
+        if env is None:
+            return
+        hook = env.__dict__.get("set_seed")
+        h = hook
+        while isinstance(h, _SeedHook) and h.transform is not self:
+            h = h.inner
+        if not (isinstance(h, _SeedHook) and h.transform is self):
+            env.__dict__["set_seed"] = _SeedHook(env, self, hook)
+        # TorchRL computes an env's specs lazily, at the first spec access (a reset reads none): check
+        # the env the transform sees (its parent: the base env and the transforms before this one) now
+        parent = self.parent
+        if parent is not None:
+            self._check_pixel_spec(parent.full_observation_spec)
+            self._check_action_spec(parent.full_action_spec)
+
+    def _check_pixel_spec(self, observation_spec: Composite) -> None:
+        """Refuse an env whose pixels the model cannot read (ValueError)."""
+        (pixel_key,) = self.in_keys
+        obs_keys = list(observation_spec.keys(True, True))
+        if pixel_key not in observation_spec.keys(True):
+            raise ValueError(f"SWBTransform: the env has no pixel key {pixel_key!r} (observation keys: "
+                             f"{obs_keys}); set in_keys")
+        pix = observation_spec[pixel_key]
+        S = self.model.config.image_size
+        batch = tuple(observation_spec.shape)
+        if pix.dtype != torch.uint8 or tuple(pix.shape[len(batch):]) != (S, S, 3):
+            raise ValueError(f"SWBTransform: {pixel_key!r} is {pix.dtype} {tuple(pix.shape[len(batch):])} but the "
+                             f"model reads uint8 ({S}, {S}, 3) frames (its image_size is {S})")
+
+    def _check_action_spec(self, action_spec: Composite) -> None:
+        """Refuse an env whose action space does not fit the model (ValueError); a model without
+        actions takes any."""
+        A = self.model.config.num_actions
+        if A == 0:  # the model ignores actions
+            return
+        key = self.action_key
+        if key not in action_spec.keys(True):
+            raise ValueError(f"SWBTransform: the model conditions on {A} actions but the env has no action "
+                             f"{key!r} (action keys: {list(action_spec.keys(True, True))}); set action_key")
+        spec = action_spec[key]
+        batch = tuple(action_spec.shape)
+        shape = tuple(spec.shape[len(batch):])
+        discrete = isinstance(spec, (Categorical, OneHot)) and not isinstance(spec, (MultiCategorical, MultiOneHot,
+                                                                                      Binary))
+        n = spec.space.n if discrete else None
+        fits = discrete and ((isinstance(spec, Categorical) and shape in ((), (1,))) or
+                             (isinstance(spec, OneHot) and shape == (n,)))
+        if not fits:
+            raise ValueError(f"SWBTransform: the model conditions on {A} actions but the env's action {key!r} is "
+                             f"{type(spec).__name__} of shape {shape}; it needs a Categorical or a OneHot of "
+                             f"{A} actions")
+        if n != A:
+            raise ValueError(f"SWBTransform: the env has {n} actions ({key!r}: {type(spec).__name__} with n={n}) "
+                             f"but the model conditions on num_actions={A}; use a model of this env")
 
     # ------------------------------------------------------------------------------ specs
     def _belief_spec(self, batch_size, device) -> Composite:
@@ -107,20 +291,12 @@ class SWBTransform(Transform):
         return _spec_like(template, device)
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
-        (pixel_key,) = self.in_keys
-        if pixel_key not in observation_spec.keys(True):
-            raise ValueError(f"SWBTransform: the env has no pixel key {pixel_key!r} (observation keys: "
-                             f"{list(observation_spec.keys(True))}); set in_keys")
-        pix = observation_spec[pixel_key]
-        S = self.model.config.image_size
-        batch = tuple(observation_spec.shape)
-        if pix.dtype != torch.uint8 or tuple(pix.shape[len(batch):]) != (S, S, 3):
-            raise ValueError(f"SWBTransform: {pixel_key!r} is {pix.dtype} {tuple(pix.shape[len(batch):])} but the "
-                             f"model reads uint8 ({S}, {S}, 3) frames (its image_size is {S})")
+        self._check_pixel_spec(observation_spec)
         observation_spec[self.out_keys[0]] = self._belief_spec(observation_spec.shape, observation_spec.device)
         return observation_spec
 
     def transform_input_spec(self, input_spec: Composite) -> Composite:
+        self._check_action_spec(input_spec["full_action_spec"])
         state_spec = input_spec["full_state_spec"]
         if state_spec is None:
             state_spec = Composite(shape=input_spec.shape, device=input_spec.device)
@@ -128,34 +304,100 @@ class SWBTransform(Transform):
         input_spec["full_state_spec"] = state_spec
         return input_spec
 
+    # ------------------------------------------------------------------------- the action
+    def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Check the action before the base env steps (``TransformedEnv._step`` runs the inverse pass
+        first): a refused step leaves the env, and the belief, as they were."""
+        A = self.model.config.num_actions
+        if A > 0:
+            action = tensordict.get(self.action_key, None)
+            if action is None:
+                if not self.missing_tolerance:
+                    raise ValueError(f"SWBTransform refused the step (the env did not step): no action "
+                                     f"{self.action_key!r} in the input, and the model conditions on {A} actions")
+            else:
+                try:
+                    SWBWorldModel.onehot_action(action, tuple(tensordict.batch_size), A)
+                except ValueError as err:
+                    raise ValueError(f"SWBTransform refused the step (the env did not step): {err}") from None
+        return tensordict
+
     # ---------------------------------------------------------------------------- filtering
-    def _filter(self, belief, pixels, action):
+    def _filter_with(self, belief, pixels, action, generator):
         model = self.model
         model_device = next(model.parameters()).device
         a = action if model.config.num_actions > 0 else None
         with torch.set_grad_enabled(not self.frozen):
             new, _ = model.filter_step(belief.to(model_device), pixels.to(model_device),
                                        None if a is None else a.to(model_device), alpha=self.alpha,
-                                       generator=self.generator, **self._filter_kwargs)
+                                       generator=generator, **self._filter_kwargs)
         return new.to(pixels.device)
 
+    def _filter(self, belief, pixels, action):
+        """One batched ``filter_step`` with the shared generator (torch's global RNG before any seed)."""
+        return self._filter_with(belief, pixels, action, self.generator)
+
+    def _filter_envs(self, belief, pixels, action, which: torch.Tensor | None, keep=None):
+        """``filter_step`` per env, each with its own generator, of the envs in ``which`` (``[n]``
+        bool over the flattened batch, None = all); the others get ``keep`` (default ``belief``)."""
+        batch = tuple(belief.batch_size[:-1])
+        gens = self._generators(batch)
+        keep = belief if keep is None else keep
+        if batch == ():
+            return self._filter_with(belief, pixels, action, gens[0]) if which is None or bool(which.all()) \
+                else keep.to(pixels.device)
+        n, K = math.prod(batch), belief.batch_size[-1]
+        flat_belief, flat_keep = belief.reshape(n, K), keep.reshape(n, K)
+        flat_pixels = pixels.reshape(n, *pixels.shape[len(batch):])
+        flat_action = None if action is None else action.reshape(n, *action.shape[len(batch):])
+        out = [self._filter_with(flat_belief[i], flat_pixels[i], None if flat_action is None else flat_action[i],
+                                 gens[i]) if which is None or bool(which[i]) else flat_keep[i].to(pixels.device)
+               for i in range(n)]
+        return torch.stack(out, 0).reshape(*batch, K)
+
+    @staticmethod
+    def _mask(data: TensorDictBase, key: str, batch: tuple[int, ...]) -> torch.Tensor | None:
+        """``data[key]`` (``_reset`` / ``_step``, ``[*B]`` or ``[*B, 1]``) as ``[n]`` bool, None if absent."""
+        mask = data.get(key, None) if data is not None else None
+        if mask is None:
+            return None
+        return mask.reshape(max(math.prod(batch), 1), -1).any(-1)
+
+    def _pixels(self, tensordict: TensorDictBase):
+        pixels = tensordict.get(self.in_keys[0], None)
+        if pixels is None:
+            raise ValueError(f"SWBTransform: the env has no pixel key {self.in_keys[0]!r} (its keys: "
+                             f"{list(tensordict.keys(True, True))}); set in_keys")
+        return pixels
+
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
-        # a fresh belief for the whole batch: TorchRL restores the envs that did not reset
-        pixels = tensordict_reset.get(self.in_keys[0])
+        pixels = self._pixels(tensordict_reset)
         batch = tuple(tensordict_reset.batch_size)
         device = next(self.model.parameters()).device
         belief = self.model.init_belief(batch, self.num_particles, self.num_files, **self._filter_kwargs).to(device)
         action = None
         if self.model.config.num_actions > 0:  # no action before the first frame: action 0
             action = torch.zeros(batch, dtype=torch.long, device=device)
-        tensordict_reset.set(self.out_keys[0], self._filter(belief, pixels, action))
+        if self._draws_per_env():  # only the envs that reset draw; the others keep theirs (TorchRL restores them)
+            which = self._mask(tensordict, "_reset", batch)
+            keep = None if which is None else tensordict.get(self.out_keys[0], None)
+            new = self._filter_envs(belief, pixels, action, which,
+                                    None if keep is None or keep.batch_size != belief.batch_size else keep)
+        else:  # a fresh belief for the whole batch: TorchRL restores the envs that did not reset
+            new = self._filter(belief, pixels, action)
+        tensordict_reset.set(self.out_keys[0], new)
         return tensordict_reset
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
         belief = tensordict.get(self.out_keys[0])
-        pixels = next_tensordict.get(self.in_keys[0])
+        pixels = self._pixels(next_tensordict)
         action = tensordict.get(self.action_key, None) if self.model.config.num_actions > 0 else None
-        next_tensordict.set(self.out_keys[0], self._filter(belief, pixels, action))
+        if self._draws_per_env():
+            batch = tuple(belief.batch_size[:-1])
+            new = self._filter_envs(belief, pixels, action, self._mask(tensordict, "_step", batch))
+        else:
+            new = self._filter(belief, pixels, action)
+        next_tensordict.set(self.out_keys[0], new)
         return next_tensordict
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:

@@ -190,10 +190,19 @@ def read_training_state(path: str) -> tuple[SWBConfig, FilterConfig, dict, dict]
         p = p / "train_state.pt"
     elif not p.exists() and path in PRETRAINED:
         p = checkpoint_path(path)
-    state = torch.load(p, map_location="cpu", weights_only=False)
-    if state.get("format") == "torchrl_swb.SWBWorldModel":  # a model file
+    try:  # weights only: a file that needs pickled code is refused, never run
+        state = torch.load(p, map_location="cpu", weights_only=True)
+    except FileNotFoundError:
+        raise
+    except Exception as err:  # not a torch file, or one that needs pickled code
+        raise ValueError(f"{str(p)!r} is not a training state or model file this code reads (weights only, "
+                         f"no pickled code): {err}") from None
+    if isinstance(state, dict) and state.get("format") == "torchrl_swb.SWBWorldModel":  # a model file
         model = SWBWorldModel.load(p)
         return model.config, model.filter_config, model.state_dict(), state
+    if not isinstance(state, dict) or not {"config", "model"} <= set(state):
+        raise ValueError(f"{str(p)!r} is neither a training state (torchrl_swb.train.save_training_state) "
+                         "nor a model file")
     d = state["config"]
     if set(d) - set(ARCH_FIELDS):  # a version-1 config: the filter's switches were in it
         cfg, fc = migrate_v1_config(d)

@@ -64,7 +64,7 @@ from torch import nn
 from .. import keys
 from ..belief import gather_particles, normalize_log_weights, soft_resample
 from ..config import SWBConfig
-from ..model import ElboOutput, as_image
+from ..model import ElboOutput, as_image, load_weights
 from ..nn.renderer import gaussian_log_likelihood
 
 __all__ = [
@@ -422,21 +422,15 @@ class AESMCWorldModel(nn.Module):
         return tuple(belief.batch_size[:-1]), belief.batch_size[-1]
 
     def _action(self, action, batch: tuple[int, ...]) -> torch.Tensor | None:
-        """One-hot ``[*B, A]`` of an int ``[*B]`` / one-hot ``[*B, A]`` action, ``None`` when A = 0."""
+        """One-hot ``[*B, A]`` of an int ``[*B]`` / one-hot ``[*B, A]`` action, ``None`` when A = 0
+        (checked as SWB's: :meth:`~torchrl_swb.model.SWBWorldModel.onehot_action`)."""
+        from ..model import SWBWorldModel
+
         A = self.config.num_actions
         if A == 0:
             return None
-        if action is None:
-            raise ValueError(f"action is required: the model conditions its dynamics on {A} actions")
-        action = torch.as_tensor(action, device=next(self.parameters()).device)
-        if action.is_floating_point() and tuple(action.shape) == batch + (A,):
-            return action
-        if not action.is_floating_point() and tuple(action.shape) in (batch, batch + (1,)):
-            a = action.reshape(batch).long()
-            if a.numel() and (a.min() < 0 or a.max() >= A):
-                raise ValueError(f"action must be in [0, {A}), got values in [{a.min().item()}, {a.max().item()}]")
-            return F.one_hot(a, A).float()
-        raise ValueError(f"action must be int {batch} or one-hot {batch + (A,)}, got {action.dtype} {tuple(action.shape)}")
+        p = next(self.parameters())
+        return SWBWorldModel.onehot_action(action, batch, A, dtype=p.dtype, device=p.device)
 
     @staticmethod
     def _with_action(v: torch.Tensor, a: torch.Tensor | None) -> torch.Tensor:
@@ -528,6 +522,8 @@ class AESMCWorldModel(nn.Module):
             if tuple(actions.shape[: time_dim + 1]) != batch + (T,):
                 raise ValueError(f"actions must be [*B, T] = {batch + (T,)} (or one-hot [*B, T, A]), "
                                  f"got shape {tuple(actions.shape)}")
+            for t in range(T):  # every step's action is checked before the first step is computed
+                self._action(actions.select(time_dim, t), batch)
         belief = self.init_belief(batch, num_particles)
         terms = []
         for t in range(T):  # a loop over time only
@@ -559,12 +555,18 @@ class AESMCWorldModel(nn.Module):
         if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
             raise ValueError(f"steps must be a positive int, got {steps!r}")
         batch, K = self._check_belief(belief)
-        if actions is not None:
+        if actions is not None and self.config.num_actions > 0:  # a model without actions ignores them
             actions = torch.as_tensor(actions)
+            if actions.dim() <= len(batch) or tuple(actions.shape[: len(batch) + 1]) != batch + (steps,):
+                raise ValueError(f"actions must be [*B, steps] = {batch + (steps,)} (or one-hot [*B, steps, A]), "
+                                 f"got shape {tuple(actions.shape)}")
+        # every step's action is checked before the first step is computed
+        uses = actions is not None and self.config.num_actions > 0
+        onehots = [self._action(actions.select(len(batch), t) if uses else None, batch) for t in range(steps)]
         h = belief[HIDDEN]
         out_beliefs, frames = [], []
         for t in range(steps):  # a loop over time only
-            a = self._action(None if actions is None else actions.select(len(batch), t), batch)
+            a = onehots[t]
             loc, std = self.prior(self._with_action(h, a))
             z = loc + std * torch.randn(loc.shape, generator=generator, dtype=loc.dtype, device=loc.device)
             frames.append(self.decoder(torch.cat((z, h), -1)))
@@ -577,9 +579,13 @@ class AESMCWorldModel(nn.Module):
 
     # ------------------------------------------------------------------------- checkpoints
     def save(self, path) -> Path:
-        """Write config and weights to ``path`` atomically (a temporary file, then a rename)."""
+        """Write config and weights to ``path`` atomically (a temporary file, then a rename; the
+        temporary files that killed writers of ``path`` left are removed first)."""
+        from ..data import remove_stale_temporaries
+
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
+        remove_stale_temporaries(path.parent, names=[path.name])
         tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
         torch.save({"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, "config": self.config.to_dict(),
                     "state_dict": self.state_dict()}, tmp)
@@ -592,8 +598,10 @@ class AESMCWorldModel(nn.Module):
 
         Raises:
             FileNotFoundError: no file at ``path``.
-            ValueError: a file that is not an AESMC checkpoint (an SWB one included), another
-                version, or a config other than ``config``.
+            ValueError: a file that is not an AESMC checkpoint (an SWB one included, or one that
+                needs pickled code), another version, one without its config or weights, a
+                config other than ``config``, weights with missing, unexpected or reshaped
+                entries, or a non-finite weight; the message names the file and what is wrong.
         """
         path = Path(path)
         if not path.exists():
@@ -610,12 +618,14 @@ class AESMCWorldModel(nn.Module):
             raise ValueError(f"{str(path)!r} is not a torchrl_swb AESMCWorldModel checkpoint (format {kind!r})")
         if ckpt.get("version") != CHECKPOINT_VERSION:
             raise ValueError(f"checkpoint {str(path)!r} has version {ckpt.get('version')}, this code reads {CHECKPOINT_VERSION}")
+        if not isinstance(ckpt.get("config"), dict):
+            raise ValueError(f"checkpoint {str(path)!r} lacks its 'config' entry")
         saved = AESMCConfig.from_dict(ckpt["config"])
         if config is not None and config != saved:
             diff = {k: (v, getattr(config, k)) for k, v in saved.to_dict().items() if getattr(config, k) != v}
             raise ValueError(f"checkpoint {str(path)!r} has another config (saved, asked): {diff}")
         model = cls(saved)
-        model.load_state_dict(ckpt["state_dict"])
+        load_weights(model, ckpt.get("state_dict"), path)
         return model
 
 
@@ -890,8 +900,11 @@ def save_probe(probe: PositionProbe, path) -> Path:
         >>> all(torch.equal(a, b) for a, b in zip(probe.state_dict().values(), again.state_dict().values()))
         True
     """
+    from ..data import remove_stale_temporaries
+
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    remove_stale_temporaries(path.parent, names=[path.name])
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
     sizes = {"latent_dim": probe.latent_dim, "hidden_dim": probe.hidden_dim, "num_objects": probe.num_objects,
              "width": probe.mlp[0].out_features}
@@ -905,16 +918,22 @@ def load_probe(path, *, map_location="cpu") -> PositionProbe:
 
     Raises:
         FileNotFoundError: if ``path`` does not exist.
-        ValueError: if the file is not a probe written by :func:`save_probe`.
+        ValueError: if the file is not a probe written by :func:`save_probe` (one that needs
+            pickled code included), or its weights do not fit its sizes or are not finite.
     """
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"no probe at {path} (fit one with fit_probe and save_probe)")
-    blob = torch.load(path, map_location=map_location, weights_only=True)
+    try:
+        blob = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as err:  # not a torch file, or one that needs pickled code
+        raise ValueError(f"{str(path)!r} is not a PositionProbe file written by save_probe: {err}") from None
     if not isinstance(blob, dict) or blob.get("format") != PROBE_FORMAT:
         raise ValueError(f"{path} is not a PositionProbe file written by save_probe")
-    sizes = dict(blob["sizes"])
+    sizes = dict(blob["sizes"]) if isinstance(blob.get("sizes"), dict) else {}
+    if set(sizes) != {"latent_dim", "hidden_dim", "num_objects", "width"}:
+        raise ValueError(f"probe file {str(path)!r} lacks its sizes (latent_dim, hidden_dim, num_objects, width)")
     width = sizes.pop("width")
     probe = PositionProbe(sizes["latent_dim"], sizes["hidden_dim"], sizes["num_objects"], width=width)
-    probe.load_state_dict(blob["state_dict"])
+    load_weights(probe, blob.get("state_dict"), path)
     return probe
