@@ -1,7 +1,8 @@
 """Soak test of SWBTransform: long episodes and batched envs with partial resets stay bounded.
 
 Two stages, both with the shipped branching_sprites model under its bounding filter settings
-(:data:`BOUNDED`, passed as ``model.filter_config.replace(...)``) on swb/BranchingSprites-NoSpawn2-v0:
+(:data:`BOUNDED`, passed as ``model.filter_config.replace(...)``) on swb/BranchingSprites-NoSpawn2-v0
+(``--model`` / ``--env`` for another world):
 
 1. one episode of ``--steps`` steps (default 10,000) through ``TransformedEnv(env, SWBTransform(...))``;
 2. a ``ParallelEnv`` of ``--envs`` envs (default 8) for ``--env-steps`` steps (default 2,000), each
@@ -22,6 +23,7 @@ settings and the figures; the exit status is 1 when a bound fails.
     python benchmarks/soak.py --quick              # 200 steps + 4 envs x 100 steps (smoke run)
     python benchmarks/soak.py --steps 3000 --env-steps 1000     # a smaller soak (say so when you report it)
     python benchmarks/soak.py --set max_hidden_steps=0 --set clamp_position=false   # the paper's filter: drifts
+    python benchmarks/soak.py --model foodchase --env swb/FoodChase3D-v0 --steps 1000 --envs 0
 """
 from __future__ import annotations
 
@@ -156,6 +158,7 @@ class Recorder:
             "rss_mib_after_warmup": {"min": float(rss.min()), "max": float(rss.max()), "first": float(rss[0]),
                                      "last": float(rss[-1])},
             "rss_growth_mib": float(rss.max() - rss.min()),
+            "rss_mib_by_tenth": [float(v[-1]) for v in np.array_split(rss, 10) if v.size],  # at the end of each tenth
             "step_ms_median_first_tenth": 1e3 * first, "step_ms_median_last_tenth": 1e3 * last,
             "step_time_ratio_wall": last / first if first > 0 else float("nan"),
             "step_cpu_ms_median_first_tenth": 1e3 * cpu_first, "step_cpu_ms_median_last_tenth": 1e3 * cpu_last,
@@ -181,13 +184,13 @@ class Recorder:
         return fig
 
 
-def single_episode(model, fc, *, steps: int, K: int, seed: int, rec: Recorder, progress) -> dict:
+def single_episode(model, fc, *, steps: int, K: int, seed: int, rec: Recorder, progress, env_id: str = ENV) -> dict:
     from torchrl.envs import TransformedEnv
 
     from torchrl_swb.envs import make_torchrl_env
     from torchrl_swb.transform import SWBTransform
 
-    env = TransformedEnv(make_torchrl_env(ENV, ground_truth=False, max_steps=steps + 1),
+    env = TransformedEnv(make_torchrl_env(env_id, ground_truth=False, max_steps=steps + 1),
                          SWBTransform(model, num_particles=K, seed=seed, filter_config=fc))
     try:
         env.set_seed(seed)
@@ -210,13 +213,13 @@ def single_episode(model, fc, *, steps: int, K: int, seed: int, rec: Recorder, p
 
 
 def parallel_envs(model, fc, *, num_envs: int, steps: int, K: int, seed: int, lengths: list[int], rec: Recorder,
-                  progress) -> dict:
+                  progress, env_id: str = ENV) -> dict:
     from torchrl.envs import ParallelEnv, TransformedEnv
 
     from torchrl_swb.envs import make_torchrl_env
     from torchrl_swb.transform import SWBTransform
 
-    factories = [functools.partial(make_torchrl_env, ENV, ground_truth=False, max_steps=n) for n in lengths]
+    factories = [functools.partial(make_torchrl_env, env_id, ground_truth=False, max_steps=n) for n in lengths]
     base = ParallelEnv(num_envs, factories)
     env = None
     resets = np.zeros(num_envs, dtype=int)
@@ -255,6 +258,7 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0], epilog="\n".join(__doc__.splitlines()[2:]),
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--model", default="branching_sprites", help="a shipped model's name or a model file")
+    p.add_argument("--env", default=ENV, help=f"the env (default {ENV}; e.g. swb/FoodChase3D-v0 with --model foodchase)")
     p.add_argument("--steps", type=int, default=10_000, help="steps of the single episode (default 10,000; 0 skips it)")
     p.add_argument("--envs", type=int, default=8, help="envs of the ParallelEnv stage (default 8; 0 skips it)")
     p.add_argument("--env-steps", type=int, default=2_000, help="steps of the ParallelEnv stage (default 2,000)")
@@ -290,7 +294,7 @@ def main(argv=None) -> int:
     rng = np.random.default_rng(args.seed)
     lengths = [int(n) for n in rng.integers(args.lengths[0], args.lengths[1] + 1, size=args.envs)]
     results = {
-        "settings": {"model": args.model, "env": ENV, "filter_changes": changes, "filter_config": fc.to_dict(),
+        "settings": {"model": args.model, "env": args.env, "filter_changes": changes, "filter_config": fc.to_dict(),
                      "num_particles": args.particles, "steps": args.steps, "envs": args.envs,
                      "env_steps": args.env_steps, "env_lengths": lengths, "seed": args.seed, "threads": args.threads,
                      "warmup_fraction": args.warmup, "position_bound": bound, "quick": args.quick,
@@ -302,13 +306,14 @@ def main(argv=None) -> int:
     if args.steps > 0:
         rec = Recorder(args.particles, fc.max_hidden_steps, bound)
         with tqdm(total=args.steps, desc=f"single episode ({args.steps} steps)", mininterval=5) as bar:
-            extra = single_episode(model, fc, steps=args.steps, K=args.particles, seed=args.seed, rec=rec, progress=bar)
+            extra = single_episode(model, fc, steps=args.steps, K=args.particles, seed=args.seed, rec=rec, progress=bar,
+                                   env_id=args.env)
         results["stages"]["single_episode"] = {**rec.summary(int(args.warmup * args.steps)), **extra}
     if args.envs > 0 and args.env_steps > 0:
         rec = Recorder(args.particles, fc.max_hidden_steps, bound)
         with tqdm(total=args.env_steps, desc=f"ParallelEnv {args.envs} x {args.env_steps}", mininterval=5) as bar:
             extra = parallel_envs(model, fc, num_envs=args.envs, steps=args.env_steps, K=args.particles,
-                                  seed=args.seed + 1, lengths=lengths, rec=rec, progress=bar)
+                                  seed=args.seed + 1, lengths=lengths, rec=rec, progress=bar, env_id=args.env)
         results["stages"]["parallel_envs"] = {**rec.summary(int(args.warmup * args.env_steps)), **extra}
     results["seconds"] = round(time.time() - t_start, 1)
     results["pass"] = all(all(s["pass"].values()) for s in results["stages"].values())
