@@ -113,44 +113,54 @@ def rss_mib() -> float:
 
 
 # ------------------------------------------------------------------------------ the two stages
-class Recorder:
-    """Per-step figures of one stage and their summary against :data:`BOUNDS`."""
+#: per-step figures a Recorder keeps (booleans as 0 / 1)
+FIELDS = ("finite", "log_weights_normalised", "positions_bounded", "invisible_steps_bounded",
+          "log_weight_lse_abs_max", "position_abs_max", "hidden_position_abs_max", "hidden_velocity_abs_max",
+          "invisible_steps_max", "active_files", "seconds", "cpu_seconds", "rss_mib", "ess_min", "ess_max")
 
-    def __init__(self, K: int, max_hidden_steps: int, position_bound: float | None):
+
+class Recorder:
+    """Per-step figures of one stage and their summary against :data:`BOUNDS`.
+
+    The figures go into arrays allocated (and written, so resident) when the recorder is built:
+    recording adds nothing to the resident memory the soak measures (a list of per-step dicts grows
+    by ~1 KiB a step, which is what a leak of the filter would look like)."""
+
+    def __init__(self, K: int, max_hidden_steps: int, position_bound: float | None, steps: int, width: int):
         self.K, self.H, self.bound = K, max_hidden_steps, position_bound
-        self.rows, self.ess, self.first_failure = [], [], None
+        self.data = np.full((steps, len(FIELDS)), np.nan)
+        self.ess = np.full((steps, width), np.nan)  # ESS of every env at every step
+        self.n, self.first_failure = 0, None
+        self.col = {name: i for i, name in enumerate(FIELDS)}
 
     def add(self, t: int, belief, seconds: float, cpu_seconds: float) -> dict:
         row = check_belief(belief, max_hidden_steps=self.H, position_bound=self.bound)
-        row.update(t=t, seconds=seconds, cpu_seconds=cpu_seconds, rss_mib=rss_mib())
+        row.update(seconds=seconds, cpu_seconds=cpu_seconds, rss_mib=rss_mib())
         e = ess(belief["log_weights"]).reshape(-1)
-        self.ess.append(e.tolist())
         row["ess_min"], row["ess_max"] = float(e.min()), float(e.max())
+        self.ess[self.n] = e.numpy()
+        self.data[self.n] = [float(row[name]) for name in FIELDS]
+        self.n += 1
         ok = row["finite"] and row["log_weights_normalised"] and row["positions_bounded"] and row["invisible_steps_bounded"]
         if not ok and self.first_failure is None:
-            self.first_failure = {k: v for k, v in row.items()}
-        self.rows.append(row)
+            self.first_failure = dict(row, t=t)
         return row
 
     def summary(self, warmup: int) -> dict:
-        rows, T = self.rows, len(self.rows)
+        T = self.n
+        d = {name: self.data[:T, i] for name, i in self.col.items()}
         w = min(warmup, max(T - 2, 0))
-        after = rows[w:]
-        tenth = max(1, len(after) // 10)
-        times = np.array([r["seconds"] for r in after])
+        tenth = max(1, (T - w) // 10)
+        times, cpu, rss = d["seconds"][w:], d["cpu_seconds"][w:], d["rss_mib"][w:]
         first, last = float(np.median(times[:tenth])), float(np.median(times[-tenth:]))
-        cpu = np.array([r["cpu_seconds"] for r in after])
         cpu_first, cpu_last = float(np.median(cpu[:tenth])), float(np.median(cpu[-tenth:]))
-        rss = np.array([r["rss_mib"] for r in after])
-        ess_all = np.array([v for step in self.ess for v in step])
-        chunk = max(1, T // 10)
-        tenths = [np.concatenate([np.array(s) for s in self.ess[i:i + chunk]]) for i in range(0, chunk * 10, chunk)
-                  if i < T]
+        ess_all = self.ess[:T]
+        tenths = [v.reshape(-1) for v in np.array_split(ess_all, 10) if v.size]
         tol = BOUNDS["ess_range_tolerance"]
         fig = {
             "steps": T, "warmup_steps": w,
-            "finite_every_step": all(r["finite"] for r in rows),
-            "log_weight_lse_abs_max": max(r["log_weight_lse_abs_max"] for r in rows),
+            "finite_every_step": bool(d["finite"].all()),
+            "log_weight_lse_abs_max": float(d["log_weight_lse_abs_max"].max()),
             "ess_percentiles": {p: float(np.percentile(ess_all, p)) for p in (0, 5, 25, 50, 75, 95, 100)},
             "ess_by_tenth": {"mean": [float(v.mean()) for v in tenths],
                              "p50": [float(np.percentile(v, 50)) for v in tenths],
@@ -163,13 +173,13 @@ class Recorder:
             "step_time_ratio_wall": last / first if first > 0 else float("nan"),
             "step_cpu_ms_median_first_tenth": 1e3 * cpu_first, "step_cpu_ms_median_last_tenth": 1e3 * cpu_last,
             "step_time_ratio": cpu_last / cpu_first if cpu_first > 0 else float("nan"),
-            "position_abs_max": max(r["position_abs_max"] for r in rows),
-            "hidden_position_abs_max": max(r["hidden_position_abs_max"] for r in rows),
-            "hidden_velocity_abs_max": max(r["hidden_velocity_abs_max"] for r in rows),
-            "invisible_steps_max": max(r["invisible_steps_max"] for r in rows),
-            "active_files_mean": float(np.mean([r["active_files"] for r in rows])),
-            "seconds": float(sum(r["seconds"] for r in rows)),
-            "cpu_seconds": float(sum(r["cpu_seconds"] for r in rows)),
+            "position_abs_max": float(d["position_abs_max"].max()),
+            "hidden_position_abs_max": float(d["hidden_position_abs_max"].max()),
+            "hidden_velocity_abs_max": float(d["hidden_velocity_abs_max"].max()),
+            "invisible_steps_max": int(d["invisible_steps_max"].max()),
+            "active_files_mean": float(d["active_files"].mean()),
+            "seconds": float(d["seconds"].sum()),
+            "cpu_seconds": float(d["cpu_seconds"].sum()),
         }
         fig["pass"] = {
             "finite": fig["finite_every_step"],
@@ -177,8 +187,8 @@ class Recorder:
             "ess_in_1_K": bool(ess_all.min() >= 1 - tol and ess_all.max() <= self.K + tol),
             "rss_growth": fig["rss_growth_mib"] <= BOUNDS["rss_growth_mib"],
             "step_time_flat": fig["step_time_ratio"] <= BOUNDS["step_time_ratio"],
-            "positions_bounded": all(r["positions_bounded"] for r in rows),
-            "invisible_steps_bounded": all(r["invisible_steps_bounded"] for r in rows),
+            "positions_bounded": bool(d["positions_bounded"].all()),
+            "invisible_steps_bounded": bool(d["invisible_steps_bounded"].all()),
         }
         fig["first_failure"] = self.first_failure
         return fig
@@ -304,13 +314,13 @@ def main(argv=None) -> int:
     }
     t_start = time.time()
     if args.steps > 0:
-        rec = Recorder(args.particles, fc.max_hidden_steps, bound)
+        rec = Recorder(args.particles, fc.max_hidden_steps, bound, args.steps, 1)
         with tqdm(total=args.steps, desc=f"single episode ({args.steps} steps)", mininterval=5) as bar:
             extra = single_episode(model, fc, steps=args.steps, K=args.particles, seed=args.seed, rec=rec, progress=bar,
                                    env_id=args.env)
         results["stages"]["single_episode"] = {**rec.summary(int(args.warmup * args.steps)), **extra}
     if args.envs > 0 and args.env_steps > 0:
-        rec = Recorder(args.particles, fc.max_hidden_steps, bound)
+        rec = Recorder(args.particles, fc.max_hidden_steps, bound, args.env_steps, args.envs)
         with tqdm(total=args.env_steps, desc=f"ParallelEnv {args.envs} x {args.env_steps}", mininterval=5) as bar:
             extra = parallel_envs(model, fc, num_envs=args.envs, steps=args.env_steps, K=args.particles,
                                   seed=args.seed + 1, lengths=lengths, rec=rec, progress=bar, env_id=args.env)

@@ -17,7 +17,6 @@ Tolerances (float32 throughout):
 """
 import math
 
-import numpy as np
 import pytest
 import torch
 from hypothesis import HealthCheck, given, settings
