@@ -8,8 +8,8 @@ seeded by a drawn integer. Examples per test are sized so the file runs in well 
 Tolerances (float32 throughout):
 
 - exact where the operation is an index (ancestors, gather, slot selection);
-- normalised log-weights: |logsumexp| <= 1e-6 + 1.2e-7 * max|log w| (half an ulp of the largest
-  magnitude: the subtraction ``log w - logsumexp`` rounds there, see the xfail test at the end);
+- normalised log-weights: |logsumexp| <= 1e-5 whatever the magnitude of log w (the maximum is
+  subtracted first, so only O(1) numbers are rounded; ~2e-7 is typical for K <= 16);
 - shift invariance: 1e-5 + 3e-7 * (max|log w| + |c|);
 - ESS: within 1e-4 * K of [1, K] and of K for uniform weights;
 - soft resampling: the closed form within 1e-5 + 1e-6 * |value|; its expected weight sum 1 within 1e-5;
@@ -69,7 +69,7 @@ def test_normalised_log_weights_sum_to_one_and_ignore_a_shift(lw, c):
     assert n.shape == lw.shape
     m = _finite_max(lw)
     lse = torch.logsumexp(n.double(), -1)
-    assert lse.abs().max() <= 1e-6 + 1.2e-7 * m
+    assert lse.abs().max() <= 1e-5
     assert torch.equal(torch.isneginf(n), torch.isneginf(lw))  # zero weights stay zero
     shifted = normalize_log_weights(lw + c)
     live = torch.isfinite(lw)
@@ -245,14 +245,22 @@ def test_slot_selection_is_permutation_consistent_sorted_and_batch_consistent(dr
         assert torch.equal(one.u, slots.u.reshape(-1, *slots.u.shape[len(B):])[b])
 
 
-# ------------------------------------------------------------------------------ a known gap
-@pytest.mark.xfail(strict=True, reason="normalize_log_weights subtracts a logsumexp of ~2e4 nats in float32: "
-                                       "|logsumexp| of the result is up to ~1e-3 (half an ulp at 2e4), over the "
-                                       "1e-4 the soak states. Subtracting the max first "
-                                       "(d = lw - max; d - logsumexp(d)) gives ~2e-7. See docs/reliability.md")
-def test_normalised_log_weights_within_1e_4_at_pixel_likelihood_scale():
+# ------------------------------------------------------------------------------ pixel-likelihood scale
+def test_normalised_log_weights_within_1e_6_at_pixel_likelihood_scale():
     """The shipped models' log-weights before normalisation are ~2e4 nats (64 x 64 x 3 pixels at
-    sigma 0.05); after normalisation |logsumexp| must stay <= 1e-4 (benchmarks/soak.py's bound)."""
+    sigma 0.05); after normalisation |logsumexp| must stay far inside benchmarks/soak.py's 1e-4
+    bound. Subtracting logsumexp of the raw values (no max shift) leaves ~1e-3 here."""
     g = torch.Generator().manual_seed(0)
     lw = 22000 + 30 * torch.randn(10000, 4, generator=g)
-    assert torch.logsumexp(normalize_log_weights(lw).double(), -1).abs().max() <= 1e-4
+    assert torch.logsumexp(normalize_log_weights(lw).double(), -1).abs().max() <= 1e-6
+    naive = lw - torch.logsumexp(lw, -1, keepdim=True)  # the old formula, to show the test can fail
+    assert torch.logsumexp(naive.double(), -1).abs().max() > 1e-4
+
+
+def test_normalisation_gradient_is_softmax_jacobian():
+    """d/dlw_j sum_k c_k * (lw_k - logsumexp(lw)) = c_j - w_j * sum_k c_k (closed form)."""
+    lw = torch.randn(3, 5, dtype=torch.float64, requires_grad=True)
+    c = torch.randn(3, 5, dtype=torch.float64)
+    (normalize_log_weights(lw) * c).sum().backward()
+    w = torch.softmax(lw.detach(), -1)
+    assert torch.allclose(lw.grad, c - w * c.sum(-1, keepdim=True), atol=1e-12)

@@ -91,7 +91,12 @@ def _check_alpha(alpha: float) -> float:
 def normalize_log_weights(log_weights: torch.Tensor) -> torch.Tensor:
     """Normalise log-weights over the particle dim: ``log w̄_k = log w_k − log Σ_j w_j``.
 
-    Computed with ``logsumexp`` (never exponentiates unnormalised weights). Differentiable.
+    The (detached) maximum is subtracted first, then ``logsumexp`` of the shifted values:
+    the shifted weights are O(1) nats, so the result sums to one within float32 rounding of
+    O(1) numbers even when the raw log-weights are ~1e4 nats (pixel likelihoods). Subtracting
+    ``logsumexp`` of the raw values instead leaves an error of half an ulp at that magnitude
+    (~1e-3). Never exponentiates unnormalised weights. Differentiable (the shift is constant
+    per particle set, so the gradient is the same as without it).
 
     Args:
         log_weights: ``[*B, K]`` unnormalised log-weights; ``-inf`` marks a zero weight.
@@ -111,7 +116,8 @@ def normalize_log_weights(log_weights: torch.Tensor) -> torch.Tensor:
     tensor([0.5000, 0.5000])
     """
     _check_log_weights(log_weights)
-    return log_weights - torch.logsumexp(log_weights, dim=-1, keepdim=True)
+    shifted = log_weights - log_weights.detach().amax(dim=-1, keepdim=True)
+    return shifted - torch.logsumexp(shifted, dim=-1, keepdim=True)
 
 
 def log_mean_exp(x: torch.Tensor, dim: int = -1, keepdim: bool = False) -> torch.Tensor:
