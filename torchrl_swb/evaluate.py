@@ -1,8 +1,8 @@
 """Run the filter over held-out episodes and score the belief against the ground truth.
 
-Used by ``benchmarks/tracking_quick.py``, the pretraining example and the demo. Episodes are
-generated fresh from ``reset(seed=s)`` with seeds that recordings never use (recorded datasets
-seed their envs once with ``record.seed`` and then reset unseeded).
+Used by ``benchmarks/tracking_quick.py``, ``benchmarks/appearance.py``, the pretraining example
+and the demo. Episodes are generated fresh from ``reset(seed=s)`` with seeds that recordings never
+use (recorded datasets seed their envs once with ``record.seed`` and then reset unseeded).
 
 Example:
     >>> import torch
@@ -14,6 +14,11 @@ Example:
     >>> traj = filter_episodes(SWBWorldModel(SWBConfig.tiny()), eps["pixels"], num_particles=3)
     >>> traj["position"].shape                                # [E, T, K, N, 2]
     torch.Size([2, 4, 3, 3, 2])
+    >>> eps["gt_color"].shape, eps["gt_color"].dtype          # palette indices [E, T, J]
+    (torch.Size([2, 4, 2]), torch.int64)
+    >>> traj = filter_episodes(SWBWorldModel(SWBConfig.tiny()), eps["pixels"], num_particles=3, colours=True)
+    >>> traj["colour"].shape                                  # [E, T, K, N, 3]: each file's glimpse colour
+    torch.Size([2, 4, 3, 3, 3])
 """
 from __future__ import annotations
 
@@ -32,8 +37,10 @@ def heldout_episodes(env_id: str, *, num_episodes: int, steps: int, seed: int = 
     """Fresh episodes ``[E, T]`` (random actions) with pixels and ground truth, seeds ``seed + e``.
 
     Entries: ``pixels`` uint8 ``[E, T, S, S, 3]``, ``action`` ``[E, T]`` (a_{t-1}; 0 at t = 0),
-    ``gt_position`` ``[E, T, J, 2]``, ``gt_visible`` / ``gt_present`` ``[E, T, J]`` and, with the
-    env kwarg ``segments=True``, ``gt_segments`` uint8 ``[E, T, J, S, S, 3]``.
+    ``gt_position`` ``[E, T, J, 2]``, ``gt_visible`` / ``gt_present`` ``[E, T, J]``, ``gt_color``
+    int64 ``[E, T, J]`` (an index into the env module's ``PALETTE``, -1 while absent; when the
+    env's ``info`` has it, as every env of the package does) and, with the env kwarg
+    ``segments=True``, ``gt_segments`` uint8 ``[E, T, J, S, S, 3]``.
     """
     env = gym.make(env_id, max_steps=steps + 1, **env_kwargs)
     try:  # the env holds a renderer (MuJoCo for Food Chase): closed whatever happens
@@ -50,7 +57,8 @@ def heldout_episodes(env_id: str, *, num_episodes: int, steps: int, seed: int = 
                     break
             if len(frames) < steps:
                 continue  # an episode that ended early is skipped (none does in Branching Sprites)
-            gt_keys = ("gt_position", "gt_visible", "gt_present") + (("gt_segments",) if "gt_segments" in info else ())
+            gt_keys = ("gt_position", "gt_visible", "gt_present") + tuple(
+                k for k in ("gt_color", "gt_segments") if k in info)
             rows.append({"pixels": np.stack(frames), "action": np.array([0] + actions),
                          **{k: np.stack([i[k] for i in infos]) for k in gt_keys}})
     finally:
@@ -79,10 +87,36 @@ def render_file_segments(model, files: TensorDict) -> torch.Tensor:
         return model.renderer(expand(files[keys.WHAT]), expand(where), alone).clamp(0, 1)
 
 
+def file_colours(model, files: TensorDict) -> torch.Tensor:
+    """The alpha-weighted mean RGB of each file's decoded glimpse: ``[*B, N, 3]`` in (0, 1).
+
+    ``model.decoder(what)`` gives ``[*B, N, 4, g, g]`` (RGB then alpha, each in (0, 1)); the colour
+    is ``Σ_pixels α·rgb / Σ_pixels α``, the colour the file paints where it is opaque. Computed for
+    every file, visible or not (a hidden file's believed appearance); an inactive file (id 0)
+    gets the colour of whatever ``what`` it holds, meaningless.
+
+    Args:
+        model: an :class:`~torchrl_swb.model.SWBWorldModel` (anything with ``decoder``).
+        files: the belief's ``files`` TensorDict, batch ``[*B, N]``.
+
+    Example:
+        >>> from torchrl_swb import SWBConfig, SWBWorldModel
+        >>> model = SWBWorldModel(SWBConfig.tiny())
+        >>> files = model.init_belief([2], 3)[keys.FILES]          # batch [2, K=3, N]
+        >>> c = file_colours(model, files)
+        >>> c.shape[-1], bool(((c > 0) & (c < 1)).all())
+        (3, True)
+    """
+    with torch.no_grad():
+        glimpse = model.decoder(files[keys.WHAT])  # [*B, N, 4, g, g]
+    rgb, alpha = glimpse[..., :3, :, :], glimpse[..., 3:, :, :]
+    return (rgb * alpha).sum((-1, -2)) / alpha.sum((-1, -2)).clamp_min(1e-12)  # [*B, N, 3]
+
+
 @torch.no_grad()
 def filter_episodes(model, pixels, actions=None, *, num_particles: int = 10, num_files: int | None = None,
                     seed: int = 0, generate_from: int | None = None, segments: bool = False,
-                    files_of=None) -> dict:
+                    files_of=None, colours: bool = False) -> dict:
     """Filter ``pixels [E, T, ...]`` with K particles (eval mode, plain resampling).
 
     ``model`` is any world model with SWB's ``init_belief`` / ``filter_step`` / ``generate``
@@ -98,11 +132,13 @@ def filter_episodes(model, pixels, actions=None, *, num_particles: int = 10, num
         files_of: maps a belief to its object files ``[E, K, N]`` (``id``, ``visible``,
             ``position``); default ``belief["files"]``. An unstructured belief passes its
             read-out, e.g. AESMC's ``PositionProbe.as_files``.
+        colours: also return ``colour`` float ``[E, T, K, N, 3]``: every file's alpha-weighted
+            mean glimpse RGB (:func:`file_colours`), hidden files included.
 
     Returns:
         numpy-able tensors: ``log_weights [E, T, K]``, ``ids``/``visible [E, T, K, N]``,
         ``position [E, T, K, N, 2]``, ``ancestors [E, T, K]``, ``elbo_terms [E, T]`` (0 on
-        generated steps).
+        generated steps); ``file_segments`` and ``colour`` when asked for.
 
     Raises:
         ValueError: if ``generate_from`` is not in ``[1, T]``.
@@ -110,6 +146,8 @@ def filter_episodes(model, pixels, actions=None, *, num_particles: int = 10, num
     E, T = pixels.shape[:2]
     if segments and files_of is not None:
         raise ValueError("segments need SWB files (render_file_segments); files_of gives positions only")
+    if colours and files_of is not None:
+        raise ValueError("colours need SWB files (file_colours); files_of gives positions only")
     files_of = files_of or (lambda b: b[keys.FILES])
     if generate_from is not None and not 1 <= generate_from <= T:
         raise ValueError(f"generate_from must be in [1, T = {T}] (steps observed first), got {generate_from!r}")
@@ -121,6 +159,8 @@ def filter_episodes(model, pixels, actions=None, *, num_particles: int = 10, num
     out = {k: [] for k in ("log_weights", "ids", "visible", "position", "ancestors", "elbo_terms")}
     if segments:
         out["file_segments"] = []
+    if colours:
+        out["colour"] = []
     identity = torch.arange(num_particles).expand(E, num_particles)
 
     def record(b, ancestors, elbo_term):
@@ -134,6 +174,8 @@ def filter_episodes(model, pixels, actions=None, *, num_particles: int = 10, num
         if segments:
             seg = render_file_segments(model, files)  # [E, K, N, 3, S, S]
             out["file_segments"].append((seg * 255).round().to(torch.uint8).permute(0, 1, 2, 4, 5, 3))
+        if colours:
+            out["colour"].append(file_colours(model, files))  # [E, K, N, 3]
 
     for t in range(t_obs):
         a = None if actions is None or model.config.num_actions == 0 else actions[:, t]
