@@ -143,3 +143,19 @@ def test_rl_benchmark_quick_runs_the_grid_and_resumes(tmp_path):
     assert statuses.pop(other.stem.replace("__", "/")) == "missing" and set(statuses.values()) == {"kept"}
     assert not other.exists()
     assert json.loads((tmp_path / "rl.json").read_text())["curves"]["SWB K=3 (fully observable)"]["seeds"] == 1
+
+
+def test_appearance_benchmark_smoke(tmp_path):
+    """benchmarks/appearance.py --quick on a tiny model: figures in [0, 1] with their counts, and
+    the frame oracle (the snapping rule against the frames' own colours) at 1 on the sprites."""
+    from torchrl_swb.config import SWBConfig
+    from torchrl_swb.model import SWBWorldModel
+
+    ckpt = SWBWorldModel(SWBConfig.tiny(image_size=64)).save(tmp_path / "tiny.pt")
+    out = tmp_path / "appearance.json"
+    res = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "appearance.py"), "--quick", "--world", "sprites",
+                          "--checkpoint", str(ckpt), "--out", str(out)], capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr[-4000:]
+    s = json.loads(out.read_text())["sprites"]
+    assert s["num_visible_object_steps"] > 0 and 0 <= s["visible_colour_match"] <= 1
+    assert s["frame_colour_match"] == 1.0

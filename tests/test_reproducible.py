@@ -105,3 +105,22 @@ def test_train_resume_refuses_other_train_and_model_settings(dataset, tmp_path):
                     small(iterations=3, max_minutes=10.0, checkpoint_every_s=5.0, log_every=3),
                     state_path=state, resume=True, progress=False)
     assert [r["iteration"] for r in history] == [1, 2, 3]
+
+
+def test_a_state_written_before_a_field_existed_resumes_under_its_default():
+    """A training state lacks a TrainConfig / SWBConfig field added later: that run had the
+    field's default, so resuming with the default is no change and another value is one."""
+    from dataclasses import asdict
+
+    from torchrl_swb.config import SWBConfig
+    from torchrl_swb.model import SWBWorldModel
+    from torchrl_swb.train import TrainConfig, resume_changes
+
+    model = SWBWorldModel(SWBConfig.tiny())
+    old_train = {k: v for k, v in asdict(TrainConfig()).items() if k != "space_crop_weight"}
+    old_model = {k: v for k, v in model.config.to_dict().items() if k != "slot_nms_radius"}
+    state = {"train_config": old_train, "config": old_model}
+    assert resume_changes(state, TrainConfig(), model) == []
+    assert resume_changes(state, TrainConfig(space_crop_weight=1.0), model) == ["train.space_crop_weight: 0.0 -> 1.0"]
+    other = SWBWorldModel(SWBConfig.tiny(slot_nms_radius=0.25))
+    assert resume_changes(state, TrainConfig(), other) == ["model.slot_nms_radius: 0.0 -> 0.25"]

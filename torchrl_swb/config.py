@@ -27,7 +27,7 @@ from dataclasses import dataclass
 DEPARTURES = (
     "slot_nms_radius", "prior_velocity_max", "prior_velocity_max_std", "background_posterior_reads_state", "background_grid",
     "visibility_signal", "match_collision_penalty", "match_collision_radius", "new_id_log_prior",
-    "match_exclusive", "null_slot_invisible",
+    "match_exclusive", "null_slot_invisible", "prior_velocity_components",
 )
 
 
@@ -89,6 +89,7 @@ class SWBConfig:
     new_id_log_prior: float = 0.0  #: <= 0: log p(i) of a file taking a new id (a birth), carried ids 0 (w^ID; the paper leaves p(i) open)
     match_exclusive: bool = False  #: a slot drawn by several files goes to the one of highest q; the others get the null slot
     null_slot_invisible: bool = False  #: a file matched to the null slot is invisible, q(z^vis=1 | m=0) = 0
+    prior_velocity_components: int = 1  #: M: the prior's velocity is a mixture of M diagonal Gaussians, learned by the ELBO (1: the paper's single Gaussian); M > 1 lets K particles of a hidden file split at a branch
 
     def __post_init__(self) -> None:
         if not isinstance(self.background_grid, int) or self.background_grid < 0:
@@ -116,6 +117,9 @@ class SWBConfig:
             raise ValueError(f"new_id_log_prior must be <= 0 (a log prior), got {self.new_id_log_prior!r}")
         if not isinstance(self.num_actions, int) or isinstance(self.num_actions, bool) or self.num_actions < 0:
             raise ValueError(f"num_actions must be an int >= 0, got {self.num_actions!r}")
+        M = self.prior_velocity_components
+        if not isinstance(M, int) or isinstance(M, bool) or M < 1:
+            raise ValueError(f"prior_velocity_components must be an int >= 1, got {M!r}")
 
     def departures(self) -> dict:
         """The departures from the paper this config takes: ``{field: value}`` of the :data:`DEPARTURES`

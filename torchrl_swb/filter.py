@@ -35,6 +35,7 @@ from .belief import gather_particles, keep_hidden_lineage, normalize_log_weights
 from .config import FilterConfig
 from .nn.dynamics import (
     FileStats,
+    MixtureFileStats,
     assign_ids,
     capacity_full,
     delete_invisible,
@@ -42,6 +43,8 @@ from .nn.dynamics import (
     free_longest_invisible,
     sample_files,
     update_invisible_steps,
+    velocity_mixture,
+    with_mixture_moments,
     wrap_coordinate,
 )
 from .nn.encoder import GridCells, Slots, select_top_m
@@ -278,7 +281,12 @@ class MatchStage:
         by its jump; the shortest way round with ``wrap_x``). τ = ``match_distance_scale`` for a
         file visible at t − 1; (τ_x, τ_y) = ``match_distance_scale_hidden`` for a hidden one,
         −dx²/(2τ_x²) − dy²/(2τ_y²) (0: no term); the null slot and inactive files get 0. No
-        gradient: it shapes the proposal only, and the weight's p(m) / q(m) accounts for it."""
+        gradient: it shapes the proposal only, and the weight's p(m) / q(m) accounts for it.
+
+        With a velocity mixture prior the prediction is still each particle's own file (its
+        imagined position, which carries the branch that particle drew, plus its carried velocity),
+        not the mixture's mean: particles that took different branches look for the object in
+        different places, and none between the branches where no object is."""
         d = self.slot_offsets(files, slot_box)  # [*B, K, N, M, 2]
         active = files[keys.ID] > 0
         zero = d.new_zeros(d.shape[:-1])  # [*B, K, N, M]
@@ -340,6 +348,9 @@ class DynamicsStage:
     :mod:`torchrl_swb.model`), with the filter config's imagination of hidden files.
 
     :meth:`prior` gives p(z^obj_t, z^vis_t | s_{t-1}); :meth:`posterior` q(· | s_{t-1}, glimpse, box).
+    With ``SWBConfig.prior_velocity_components`` M > 1 the prior is a
+    :class:`~torchrl_swb.nn.dynamics.MixtureFileStats` whose every component gets the single
+    Gaussian's velocity transforms (:meth:`mixture_residual`).
     """
 
     def __init__(self, model: "SWBWorldModel", fc: FilterConfig):
@@ -405,7 +416,31 @@ class DynamicsStage:
                 step = torch.cat((wrap_coordinate(step[..., :1]), step[..., 1:]), -1)
             parts[2] = parts[2] + step
             parts[3] = parts[3] + what
-        return FileStats(torch.cat(parts, -1), scale, stats.vis_logits)
+        out = FileStats(torch.cat(parts, -1), scale, stats.vis_logits)
+        mix = velocity_mixture(stats) if prior else None
+        if mix is None:
+            return out
+        return self.mixture_residual(out, mix, files)
+
+    def mixture_residual(self, out: FileStats, mix, files: TensorDict) -> MixtureFileStats:
+        """The prior's velocity mixture (``prior_velocity_components`` M > 1) with the transforms the
+        single Gaussian gets above, per component: std soft cap, mean = previous velocity + residual
+        then the tanh bound, and with ``imagination_velocity_std`` a file hidden at t-1 gets, in every
+        component, its carried velocity and the fixed std (the mixture is then that one Gaussian).
+        ``loc`` / ``scale`` dims 3:5 become the mixture's moments (a summary)."""
+        logits, loc, scale = mix  # [*B, K, N, M], [*B, K, N, M, 2] x 2
+        if self.velocity_max_std > 0:
+            cap = self.velocity_max_std
+            scale = scale * cap / (scale + cap)
+        loc = loc + files[keys.VELOCITY].unsqueeze(-2)
+        if self.velocity_max > 0:
+            loc = self.velocity_max * torch.tanh(loc / self.velocity_max)
+        if self.imagination_std[0] > 0:
+            hidden = hidden_files(files)[..., None, None]  # [*B, K, N, 1, 1]
+            fixed = _per_axis(scale, self.imagination_std)
+            scale = torch.where(hidden, fixed.expand_as(scale), scale)
+            loc = torch.where(hidden, carried_velocity(files).unsqueeze(-2).expand_as(loc), loc)
+        return with_mixture_moments(MixtureFileStats(out.loc, out.scale, out.vis_logits, logits, loc, scale))
 
 
 class SampleStage:
@@ -428,7 +463,8 @@ class SampleStage:
     def priors(self, prior: FileStats, files: TensorDict) -> tuple[FileStats, FileStats | None]:
         """``(prior, prior_visible)``: the prior imagined files are drawn from (the appearance held
         with ``imagination_keeps_appearance``) and the density of visible ones (the learned prior
-        when appearance is kept; with ``reentry_velocity_std`` its velocity std floored)."""
+        when appearance is kept; with ``reentry_velocity_std`` its velocity std floored). A velocity
+        mixture passes through both unchanged but for the floor, applied to every component's std."""
         prior_vis = self.prior_visible(prior, files)
         if not self.keep_appearance:
             return prior, prior_vis
@@ -457,13 +493,18 @@ class SampleStage:
         s_parts = list(prior.scale.split((3, 2, prior.scale.shape[-1] - 5), -1))
         floor = _per_axis(s_parts[1], self.reentry_std)
         s_parts[1] = torch.where(hidden, torch.maximum(s_parts[1], floor), s_parts[1])
-        return prior._replace(scale=torch.cat(s_parts, -1))
+        out = prior._replace(scale=torch.cat(s_parts, -1))
+        if velocity_mixture(prior) is None:
+            return out
+        # a velocity mixture: every component's std floored (the weights and means unchanged)
+        mix_scale = torch.where(hidden.unsqueeze(-1), torch.maximum(prior.mix_scale, floor), prior.mix_scale)
+        return with_mixture_moments(out._replace(mix_scale=mix_scale))
 
     def draw(self, prior: FileStats, post: FileStats | None, position_prev: torch.Tensor, *, eps=None, uniform=None,
-             generator=None, prior_visible: FileStats | None = None):
+             generator=None, prior_visible: FileStats | None = None, mix_uniform=None):
         return sample_files(prior, post, position_prev, what_dim=self.what_dim, scale_range=(self.lo, self.hi),
                             eps=eps, uniform=uniform, generator=generator, prior_visible=prior_visible,
-                            wrap_x=self.wrap_x, clamp_position=self.clamp_position)
+                            wrap_x=self.wrap_x, clamp_position=self.clamp_position, mix_uniform=mix_uniform)
 
     def commit(self, files: TensorDict, s, next_id: torch.Tensor, dynamics_state=None) -> tuple[TensorDict, torch.Tensor]:
         """Ids, the deletion rules and the RNN update after a sample. Inactive files (id 0 after the
@@ -558,7 +599,7 @@ class RenderWeighStage:
 
     @torch.no_grad()
     def flip_signal(self, x, prior, post, position_prev, eps, s, m, log_ratio_match, log_ratio_bg, bg_image,
-                    log_w, increment, active_prev=None, prior_visible=None) -> torch.Tensor:
+                    log_w, increment, active_prev=None, prior_visible=None, mix_uniform=None) -> torch.Tensor:
         """Learning signal of each file's visibility by flipping it (``visibility_signal="flip"``).
 
         For a Bernoulli z with the other latents held fixed, E_q[f] has the exact gradient
@@ -568,14 +609,15 @@ class RenderWeighStage:
         particle k with file n's visibility flipped (the same noise: the other distribution's
         z^obj for that file) — N extra renders per particle, under no_grad. Other files' noise no
         longer drowns a file's own effect: a duplicate or an empty visible file sees exactly what
-        it adds to the likelihood against what it costs. Returns ``[*B, K, N]``.
+        it adds to the likelihood against what it costs. With a velocity mixture prior the flipped
+        file's imagined velocity keeps the step's component draw (``mix_uniform``). Returns ``[*B, K, N]``.
         """
         N = s.visible.shape[-1]
         eye = torch.eye(N, dtype=torch.bool, device=s.visible.device)
         flipped = torch.where(eye, ~s.visible.unsqueeze(-2), s.visible.unsqueeze(-2))  # [*B, K, N(flip), N]
         inc_cf = self.counterfactual_increments(x, prior, post, position_prev, eps, flipped, m, log_ratio_match,
                                                 log_ratio_bg, bg_image, active_prev=active_prev,
-                                                prior_visible=prior_visible)  # [*B, K, N]
+                                                prior_visible=prior_visible, mix_uniform=mix_uniform)  # [*B, K, N]
         # f with particle k's increment replaced by its flipped one, for every (k, n)
         lw_inc = log_w + increment  # [*B, K]
         full = torch.logsumexp(lw_inc, -1, keepdim=True)  # [*B, 1]
@@ -589,7 +631,8 @@ class RenderWeighStage:
 
     @torch.no_grad()
     def counterfactual_increments(self, x, prior, post, position_prev, eps, visible_sets, m, log_ratio_match,
-                                  log_ratio_bg, bg_image, active_prev=None, prior_visible=None) -> torch.Tensor:
+                                  log_ratio_bg, bg_image, active_prev=None, prior_visible=None,
+                                  mix_uniform=None) -> torch.Tensor:
         """The log-weight increment of each particle under R other visibility sets ``[*B, K, R, N]``
         with the step's noise ``eps`` (visible files from the posterior, others from the prior) and
         matches ``m``: ``[*B, K, R]``. ``log_ratio_match`` is log p(m) − log q(m) without the
@@ -597,9 +640,11 @@ class RenderWeighStage:
         R = visible_sets.shape[-2]
         uniform = torch.where(visible_sets, 0.0, 1.0).to(eps.dtype)  # 0 < sigmoid: visible; 1 < sigmoid: never
         grow = lambda t: t.unsqueeze(-3).expand(*t.shape[:-2], R, *t.shape[-2:])  # noqa: E731  [.., N, X] -> [.., R, N, X]
-        grow_stats = lambda f: FileStats(grow(f.loc), grow(f.scale), grow(f.vis_logits.unsqueeze(-1)).squeeze(-1))  # noqa: E731
+        grow_stats = lambda f: _grow_stats(f, R)  # noqa: E731
+        mix_u = None if mix_uniform is None else grow(mix_uniform.unsqueeze(-1)).squeeze(-1)
         cf = self.sample.draw(grow_stats(prior), grow_stats(post), grow(position_prev), eps=grow(eps), uniform=uniform,
-                              prior_visible=None if prior_visible is None else grow_stats(prior_visible))
+                              prior_visible=None if prior_visible is None else grow_stats(prior_visible),
+                              mix_uniform=mix_u)
         where = torch.cat((cf.position, cf.scale, cf.depth), -1)  # [*B, K, R, N, 5]
         rendered = self.renderer(cf.what, where, cf.visible,
                                  background=None if bg_image is None else bg_image.unsqueeze(-4))
@@ -608,6 +653,18 @@ class RenderWeighStage:
             m.unsqueeze(-2), cf.visible, cf.position, active_prev=None if active_prev is None else active_prev.unsqueeze(-2))
         own = cf.log_ratio_obj + cf.log_ratio_vis + match  # [*B, K, R, N]
         return log_lik + own.sum(-1) + log_ratio_bg.unsqueeze(-1)
+
+
+def _grow_stats(f, R: int):
+    """File stats ``[*B, K, N, ...]`` repeated over R sets: ``[*B, K, R, N, ...]`` (a velocity mixture too)."""
+    def grow(t: torch.Tensor, trailing: int) -> torch.Tensor:  # [*B, K, N, *X] -> [*B, K, R, N, *X]
+        at = t.dim() - trailing - 1
+        return t.unsqueeze(at).expand(*t.shape[:at], R, *t.shape[at:])
+
+    out = FileStats(grow(f.loc, 1), grow(f.scale, 1), grow(f.vis_logits, 0))
+    if velocity_mixture(f) is None:
+        return out
+    return MixtureFileStats(*out, grow(f.mix_logits, 1), grow(f.mix_loc, 2), grow(f.mix_scale, 2))
 
 
 class BeliefFilter:
@@ -659,14 +716,17 @@ class BeliefFilter:
         post = self.dynamics.posterior(e, files, obs, box, what_base, position_prev, m)
         # 7. sample and commit
         flip = self.flip and torch.is_grad_enabled()
-        eps = uniform = None
+        eps = uniform = mix_uniform = None
         if flip:  # the same draws, in the same order, as sample_files makes itself
             eps = torch.randn(prior.loc.shape, generator=generator, dtype=prior.loc.dtype, device=prior.loc.device)
             uniform = torch.rand(prior.vis_logits.shape, generator=generator, dtype=prior.loc.dtype,
                                  device=prior.loc.device)
+            if velocity_mixture(prior) is not None:
+                mix_uniform = torch.rand(prior.vis_logits.shape, generator=generator, dtype=prior.loc.dtype,
+                                         device=prior.loc.device)
         prior, prior_vis = self.sample.priors(prior, files)
         s = self.sample.draw(prior, post, position_prev, eps=eps, uniform=uniform, generator=generator,
-                             prior_visible=prior_vis)
+                             prior_visible=prior_vis, mix_uniform=mix_uniform)
         new_files, next_id = self.sample.commit(files, s, prev[NEXT_ID])
         # 8. render and weigh
         bg_image = None if bg is None else bg.image
@@ -688,7 +748,7 @@ class BeliefFilter:
         if flip:
             vis_signal = self.weigh.flip_signal(x, prior, post, position_prev, eps, s, m, base_ratio_match,
                                                 log_ratio_bg, bg_image, log_w, increment, active_prev=active,
-                                                prior_visible=prior_vis)
+                                                prior_visible=prior_vis, mix_uniform=mix_uniform)
         return out, StepOutput(increment, log_w, elbo_term, log_q_files.sum(-1), ancestors, log_lik, rendered,
                                s.log_ratio_obj, s.log_ratio_vis, log_ratio_match, log_ratio_bg, log_q_files,
                                log_q_m, s.log_q_vis, vis_signal)

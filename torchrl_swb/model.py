@@ -196,12 +196,14 @@ class SWBWorldModel(nn.Module):
             state_dim, hidden_dim=c.hidden_dim, bg_dim=c.background_context_dim if c.background else 0,
             action_dim=c.num_actions, node_dim=c.mlp_dim, message_dim=c.mlp_dim, out_dim=c.mlp_dim,
         )
-        self.prior = PriorHead(c.mlp_dim, what_dim=c.what_dim, dynamics_dim=c.dynamics_dim, hidden=c.mlp_dim)
+        self.prior = PriorHead(c.mlp_dim, what_dim=c.what_dim, dynamics_dim=c.dynamics_dim, hidden=c.mlp_dim,
+                               velocity_components=c.prior_velocity_components)
         self.posterior = PosteriorHead(c.mlp_dim, obs_dim, what_dim=c.what_dim, dynamics_dim=c.dynamics_dim, hidden=c.mlp_dim)
         self.rnn = FileRNN(state_dim, hidden_dim=c.hidden_dim)
         prior_std = torch.full((self.prior.obj_dim,), c.prior_init_std)
         prior_std[3:5] = c.prior_velocity_init_std  # layout: depth 1, scale 2, velocity 2, what, dynamics
         _start_at_residual_zero(self.prior, prior_std)
+        self.prior.start_mixture(0.5 * c.prior_velocity_init_std)  # M > 1 only: components half a std apart
         _start_at_residual_zero(self.posterior, torch.full((self.posterior.obj_dim,), c.posterior_init_std))
         self.renderer = Renderer(what_dim=c.what_dim, image_size=c.image_size, glimpse_size=c.glimpse_size,
                                  sigma=c.sigma, decoder=self.decoder)
@@ -444,7 +446,8 @@ class SWBWorldModel(nn.Module):
 
     # ------------------------------------------------------------------------------- SPACE curriculum
     def space_loss(self, x: torch.Tensor, *, foreground: bool = True, target: torch.Tensor | None = None,
-                   generator: torch.Generator | None = None, kl_weight: float = 1.0):
+                   generator: torch.Generator | None = None, kl_weight: float = 1.0, crop_weight: float = 0.0,
+                   crop_cells: int = 16):
         """The SPACE curriculum objective of single frames ``x [n, 3, H, W]`` (appendix "Curriculum").
 
         Without the background module this is ``encoder.space_loss(x)`` (cells over black). With
@@ -466,6 +469,7 @@ class SWBWorldModel(nn.Module):
             generator: for the samples' noise.
             kl_weight: β of the cells' where / depth / what KL (``Encoder.space_loss``); the
                 background's KL is not weighted.
+            crop_weight, crop_cells: the crop term of ``Encoder.space_loss`` (0: off).
 
         Returns:
             :class:`~torchrl_swb.nn.encoder.SpaceLoss` (``reconstruction`` includes the background).
@@ -477,7 +481,8 @@ class SWBWorldModel(nn.Module):
             (torch.Size([]), torch.Size([2, 3, 32, 32]))
         """
         if self.background is None:
-            return self.encoder.space_loss(x, generator=generator, kl_weight=kl_weight)
+            return self.encoder.space_loss(x, generator=generator, kl_weight=kl_weight, crop_weight=crop_weight,
+                                           crop_cells=crop_cells)
         n = x.shape[0]
         z0 = x.new_zeros(n, 1, self.config.background_dim)  # [n, K=1, Dbg]
         box = x.new_zeros(n, 1, 1, 2)  # one dummy file box (the context is not used here)
@@ -497,7 +502,8 @@ class SWBWorldModel(nn.Module):
             log_lik = gaussian_log_likelihood(x if target is None else target, recon, self.config.sigma).mean()
             zero = log_lik.new_zeros(())
             return SpaceLoss(kl - log_lik, log_lik, zero, zero, zero, zero, recon)
-        out = self.encoder.space_loss(x, background=bg.image[:, 0], generator=generator, kl_weight=kl_weight)
+        out = self.encoder.space_loss(x, background=bg.image[:, 0], generator=generator, kl_weight=kl_weight,
+                                      crop_weight=crop_weight, crop_cells=crop_cells)
         return out._replace(loss=out.loss + kl)
 
     # ------------------------------------------------------------------------------- ELBO

@@ -13,7 +13,9 @@ z^obj dimensions; jumps of more than 0.5 per velocity axis are dropped) and of z
 visible at t − 1. The encoder, matcher, posterior, interaction and RNN are frozen, so the
 posterior's samples stay what they were; the prior becomes the visible dynamics the data show.
 This is the M-step of the ELBO for the prior on those steps; it is not in the paper (see docs/experiments/pretraining_sprites.md
-for what it changes).
+for what it changes). A prior with a velocity mixture (``SWBConfig.prior_velocity_components`` M > 1)
+is fitted the same way, by maximum likelihood of the mixture density of the velocity (weights,
+means and stds of every component; the other dims keep their Normal).
 
 Example:
     >>> import torch
@@ -37,6 +39,7 @@ from . import keys
 from .belief import gather_particles
 from .filter import logit as _logit
 from .model import SWBWorldModel
+from .nn.dynamics import mixture_log_prob, velocity_mixture
 
 __all__ = ["collect_visible_transitions", "prior_nll", "refit_prior"]
 
@@ -98,11 +101,17 @@ def collect_visible_transitions(model: SWBWorldModel, pixels, actions=None, *, n
 
 def prior_nll(model: SWBWorldModel, data: TensorDict) -> torch.Tensor:
     """Mean negative log-likelihood (nats per transition) of ``data`` under the prior head:
-    z^obj of the visible-to-visible steps plus z^vis of every step of a file visible at t − 1."""
+    z^obj of the visible-to-visible steps plus z^vis of every step of a file visible at t − 1.
+    With a velocity mixture the velocity's term is the mixture's log Σ_m π_m N(v; μ_m, σ_m)."""
     stats = model.belief_filter().dynamics.prior(data["e"], data["files"])
     z, vis = data["z"], data["visible_next"]
     lp = -0.5 * ((z - stats.loc) / stats.scale) ** 2 - stats.scale.log() - 0.5 * math.log(2 * math.pi)
-    obj = torch.where(vis, lp.sum(-1), torch.zeros_like(lp[..., 0]))
+    mix = velocity_mixture(stats)
+    if mix is None:
+        lp_obj = lp.sum(-1)
+    else:  # the velocity (dims 3:5) under the mixture, the other dims Normal
+        lp_obj = lp[..., :3].sum(-1) + lp[..., 5:].sum(-1) + mixture_log_prob(z[..., 3:5], *mix)
+    obj = torch.where(vis, lp_obj, torch.zeros_like(lp[..., 0]))
     bern = -torch.nn.functional.binary_cross_entropy_with_logits(stats.vis_logits, vis.to(lp.dtype), reduction="none")
     return -(obj + bern).mean()
 

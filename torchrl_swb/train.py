@@ -26,7 +26,7 @@ from __future__ import annotations
 import numbers
 import os
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
 import torch
@@ -50,6 +50,8 @@ class TrainConfig:
     lr: float = 3e-4  #: Adam learning rate of the ELBO phase (the paper: 1e-4, with far more steps)
     space_lr: float = 1e-3  #: Adam learning rate of the SPACE curriculum
     space_background_iterations: int = 0  #: with the background module: the first curriculum steps train the background alone, to reconstruct each frame's episode median (not in the paper, see SWBWorldModel.space_loss)
+    space_crop_weight: float = 0.0  #: w of the crop term in the foreground curriculum steps (``Encoder.space_loss`` crop_weight; not in SPACE): every cell learns to draw what is under it, present or not (docs/experiments/appearance.md)
+    space_crop_cells: int = 16  #: cells per frame in the crop term
     space_kl_warmup_iterations: int = 0  #: the first foreground curriculum steps weight the cells' where / depth / what KL by a β rising linearly from 0 to 1, so cells on objects learn to draw them before the KL of every cell can switch all presences off (not in the paper; measured on Food Chase, docs/experiments/pretraining_foodchase.md)
     visibility_warmup_iterations: int = 0  #: the first ELBO steps tie visibility to the match (FilterConfig.visibility_from_match), so renderer and prior learn the objects before the visibility posterior may turn files off (not in the paper; measured on Food Chase, docs/experiments/pretraining_foodchase.md)
     grad_clip: float = 10.0  #: max gradient norm
@@ -260,11 +262,16 @@ def resume_changes(state: dict, cfg: TrainConfig, model) -> list[str]:
     """
     missing = "<absent>"
     changes = []
-    for prefix, old, new, free in (("train", state.get("train_config") or {}, asdict(cfg), RESUMABLE_FIELDS),
-                                   ("model", state.get("config") or {}, model.config.to_dict(), ())):
+    # a field the state lacks was added after it was written: that run had the field's default
+    train_defaults = {f.name: f.default for f in fields(TrainConfig)}
+    model_defaults = {f.name: f.default for f in fields(type(model.config))}
+    for prefix, old, new, free, defaults in (
+            ("train", state.get("train_config") or {}, asdict(cfg), RESUMABLE_FIELDS, train_defaults),
+            ("model", state.get("config") or {}, model.config.to_dict(), (), model_defaults)):
         for k in [*new, *(k for k in old if k not in new)]:
-            if k not in free and not _same(old.get(k, missing), new.get(k, missing)):
-                changes.append(f"{prefix}.{k}: {old.get(k, missing)!r} -> {new.get(k, missing)!r}")
+            before = old.get(k, defaults.get(k, missing))
+            if k not in free and not _same(before, new.get(k, missing)):
+                changes.append(f"{prefix}.{k}: {before!r} -> {new.get(k, missing)!r}")
     return changes
 
 
@@ -377,7 +384,8 @@ def train(model: SWBWorldModel, dataset: TensorDict, cfg: TrainConfig, *, state_
                     out = model.space_loss(x, foreground=False, target=target)
                 else:
                     x = sampler.frames(cfg.space_batch).movedim(-1, -3).float() / 255.0
-                    out = model.space_loss(x, kl_weight=space_kl_weight(cfg, it, model))
+                    out = model.space_loss(x, kl_weight=space_kl_weight(cfg, it, model), crop_weight=cfg.space_crop_weight,
+                                           crop_cells=cfg.space_crop_cells)
                 loss, phase, value = out.loss, "space", -out.loss.item()
             else:
                 batch = sampler.sample()

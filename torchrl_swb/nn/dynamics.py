@@ -15,9 +15,16 @@ Gradients: z^obj is reparameterised (``loc + scale * eps``), so it carries gradi
 that produced it (posterior for visible files, prior for imagined ones). The visibility sample
 z^vis is discrete and carries none; its log-probabilities (``log_q_vis``, ``log_ratio_vis``) do,
 for REINFORCE. IDs and counters are integers and carry none.
+
+Mixture prior (``PriorHead(velocity_components=M)``, M > 1; not in the paper): the prior's velocity
+is a mixture of M diagonal Gaussians (:class:`MixtureFileStats`); its density is
+log Σ_m π_m N(v; μ_m, σ_m) (:func:`mixture_log_prob`), a prior draw picks the component from
+Categorical(π) with a uniform (no gradient through the choice) and reparameterises the velocity
+from the chosen component. M = 1 is the paper's single Gaussian (:class:`FileStats`), unchanged.
 """
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from typing import NamedTuple
 
@@ -32,6 +39,12 @@ __all__ = [
     "file_features",
     "FileInteraction",
     "FileStats",
+    "MixtureFileStats",
+    "velocity_mixture",
+    "mixture_log_prob",
+    "mixture_moments",
+    "sample_mixture_velocity",
+    "file_log_prob",
     "PriorHead",
     "PosteriorHead",
     "FileSample",
@@ -46,6 +59,7 @@ __all__ = [
 ]
 
 _GEOM = 5  # depth 1 + scale 2 + velocity 2 at the start of z^obj
+_VEL = slice(3, 5)  # the velocity dims of z^obj
 
 
 def _expect_shape(name: str, t: torch.Tensor, shape: tuple[int, ...], layout: str) -> None:
@@ -249,7 +263,8 @@ class FileStats(NamedTuple):
     """Parameters of the file distributions: z^obj ~ Normal(loc, scale), z^vis ~ Bernoulli(logits).
 
     Paper: appendix "Foreground Inference" (μ^obj, σ^obj, ρ^vis of the prior and the posterior).
-    ``loc``, ``scale``: ``[*B, K, N, Dobj]``; ``vis_logits``: ``[*B, K, N]`` (ρ^vis).
+    ``loc``, ``scale``: ``[*B, K, N, Dobj]``; ``vis_logits``: ``[*B, K, N]`` (ρ^vis). A prior whose
+    velocity is a mixture is a :class:`MixtureFileStats` (the same three fields first).
 
     >>> s = FileStats(torch.zeros(2, 10), torch.ones(2, 10), torch.zeros(2))
     >>> s._replace(vis_logits=torch.ones(2)).vis_logits.tolist()
@@ -259,6 +274,113 @@ class FileStats(NamedTuple):
     loc: torch.Tensor
     scale: torch.Tensor
     vis_logits: torch.Tensor
+
+
+class MixtureFileStats(NamedTuple):
+    """:class:`FileStats` whose velocity (dims 3:5 of z^obj) is a mixture of M diagonal Gaussians.
+
+    Not in the paper (``SWBConfig.prior_velocity_components`` M > 1). ``loc``, ``scale``
+    ``[*B, K, N, Dobj]`` and ``vis_logits`` ``[*B, K, N]`` as :class:`FileStats`; every dim but the
+    velocity is the Normal(loc, scale) of :class:`FileStats`. The velocity is
+    Σ_m π_m N(μ_m, diag σ_m²) with ``mix_logits`` ``[*B, K, N, M]`` (π = softmax), ``mix_loc`` and
+    ``mix_scale`` ``[*B, K, N, M, 2]``. ``loc[..., 3:5]`` / ``scale[..., 3:5]`` hold the mixture's
+    mean and per-axis std (:func:`mixture_moments`), a summary only: densities and draws use the
+    mixture (:func:`file_log_prob`, :func:`sample_files`). A separate type, so a plain
+    :class:`FileStats` keeps its three fields (code that unpacks or iterates it is unchanged).
+
+    >>> s = MixtureFileStats(torch.zeros(10), torch.ones(10), torch.zeros(()), torch.zeros(3),
+    ...                      torch.zeros(3, 2), torch.ones(3, 2))
+    >>> velocity_mixture(s)[0].shape, velocity_mixture(FileStats(*s[:3])) is None
+    (torch.Size([3]), True)
+    """
+
+    loc: torch.Tensor
+    scale: torch.Tensor
+    vis_logits: torch.Tensor
+    mix_logits: torch.Tensor
+    mix_loc: torch.Tensor
+    mix_scale: torch.Tensor
+
+
+def velocity_mixture(stats) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None:
+    """``(mix_logits, mix_loc, mix_scale)`` of a :class:`MixtureFileStats`, ``None`` for a :class:`FileStats`."""
+    logits = getattr(stats, "mix_logits", None)
+    return None if logits is None else (logits, stats.mix_loc, stats.mix_scale)
+
+
+def mixture_log_prob(v: torch.Tensor, logits: torch.Tensor, loc: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
+    """log Σ_m π_m N(v; μ_m, diag σ_m²), π = softmax(logits): ``v [.., D]``, ``logits [.., M]``,
+    ``loc``, ``scale`` ``[.., M, D]`` -> ``[..]``. The same density as ``torch.distributions.MixtureSameFamily(
+    Categorical(logits), Independent(Normal(loc, scale), 1))``.
+
+    >>> v = torch.tensor([0.3, -0.2])
+    >>> one = mixture_log_prob(v, torch.zeros(1), torch.zeros(1, 2), torch.ones(1, 2))
+    >>> torch.allclose(one, torch.distributions.Normal(0.0, 1.0).log_prob(v).sum())
+    True
+    """
+    comp = torch.distributions.Normal(loc, scale).log_prob(v.unsqueeze(-2)).sum(-1)  # [.., M]
+    return torch.logsumexp(logits.log_softmax(-1) + comp, -1)
+
+
+def mixture_moments(logits: torch.Tensor, loc: torch.Tensor, scale: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Mean and per-axis std of the mixture: Σ π μ and sqrt(Σ π (σ² + μ²) − mean²), ``[.., D]`` each.
+
+    >>> mean, std = mixture_moments(torch.zeros(2), torch.tensor([[-1.0], [1.0]]), torch.zeros(2, 1) + 0.5)
+    >>> mean.item(), round(std.item(), 4)          # sqrt(0.25 + 1)
+    (0.0, 1.118)
+    """
+    pi = logits.softmax(-1).unsqueeze(-1)  # [.., M, 1]
+    mean = (pi * loc).sum(-2)
+    second = (pi * (scale**2 + loc**2)).sum(-2)
+    return mean, (second - mean**2).clamp_min(0.0).sqrt().maximum(scale.min(-2).values)
+
+
+def with_mixture_moments(stats: MixtureFileStats) -> MixtureFileStats:
+    """``stats`` with ``loc`` / ``scale`` dims 3:5 set to the mixture's :func:`mixture_moments` (a summary)."""
+    mean, std = mixture_moments(stats.mix_logits, stats.mix_loc, stats.mix_scale)
+    loc = torch.cat((stats.loc[..., :3], mean, stats.loc[..., 5:]), -1)
+    scale = torch.cat((stats.scale[..., :3], std, stats.scale[..., 5:]), -1)
+    return stats._replace(loc=loc, scale=scale)
+
+
+def sample_mixture_velocity(
+    logits: torch.Tensor, loc: torch.Tensor, scale: torch.Tensor, eps: torch.Tensor, uniform: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """A draw from the mixture: the component c ~ Categorical(softmax(logits)) by inverse CDF of
+    ``uniform [..]`` in [0, 1), then v = μ_c + σ_c ``eps [.., D]``. Returns ``(v [.., D], c [..] long)``.
+
+    Gradients: v is reparameterised w.r.t. the chosen component's μ_c, σ_c; the choice c is
+    discrete and passes none (the logits are detached here; they learn through the density).
+
+    >>> logits = torch.log(torch.tensor([0.25, 0.75]))
+    >>> loc, scale = torch.tensor([[-1.0, 0.0], [1.0, 0.0]]), torch.ones(2, 2)
+    >>> v, c = sample_mixture_velocity(logits, loc, scale, torch.zeros(2), torch.tensor(0.2))
+    >>> c.item(), v.tolist()
+    (0, [-1.0, 0.0])
+    """
+    cdf = logits.detach().softmax(-1).cumsum(-1)  # [.., M]
+    c = (uniform.unsqueeze(-1) >= cdf[..., :-1]).sum(-1)  # [..] in [0, M): #thresholds passed
+    idx = c[..., None, None].expand(*c.shape, 1, loc.shape[-1])  # [.., 1, D]
+    mu, sigma = loc.gather(-2, idx).squeeze(-2), scale.gather(-2, idx).squeeze(-2)
+    return mu + sigma * eps, c
+
+
+def file_log_prob(z: torch.Tensor, stats) -> torch.Tensor:
+    """log p(z^obj) summed over Dobj ``[*B, K, N]`` under :class:`FileStats` (Normal) or
+    :class:`MixtureFileStats` (Normal on every dim but the velocity, the mixture on the velocity).
+
+    >>> s = FileStats(torch.zeros(10), torch.ones(10), torch.zeros(()))
+    >>> z = torch.randn(10)
+    >>> m = MixtureFileStats(*s, torch.zeros(1), torch.zeros(1, 2), torch.ones(1, 2))
+    >>> torch.allclose(file_log_prob(z, s), file_log_prob(z, m))
+    True
+    """
+    mix = velocity_mixture(stats)
+    if mix is None:
+        return _normal_log_prob(z, stats.loc, stats.scale)
+    other = torch.distributions.Normal(stats.loc, stats.scale).log_prob(z)  # [.., Dobj]
+    rest = other[..., :3].sum(-1) + other[..., 5:].sum(-1)
+    return rest + mixture_log_prob(z[..., _VEL], *mix)
 
 
 class _Head(nn.Module):
@@ -280,6 +402,14 @@ class PriorHead(_Head):
 
     Paper: appendix "Foreground Inference", μ^obj,prior, σ^obj,prior, ρ^vis,prior = MLP_θ(e_n).
 
+    With ``velocity_components`` M > 1 (not in the paper) the velocity is a mixture of M
+    Gaussians: a second linear layer ``mixture`` on the MLP's hidden features (after its CELU)
+    gives, per component, a logit, a mean offset and a raw-std offset; component m has mean
+    μ_base + offset_m and std softplus(raw_base + raw_m) + min_std, where μ_base, raw_base are the
+    MLP's own velocity outputs (so the mixture shares the single Gaussian's output and only adds
+    per-component offsets: an M = 1 model's weights warm-start it). Output: :class:`MixtureFileStats`.
+    With M = 1 the module, its parameters and its outputs are the paper's head's exactly.
+
     Args:
         in_dim: size De of e^file-interaction.
 
@@ -287,29 +417,70 @@ class PriorHead(_Head):
         what_dim, dynamics_dim: sizes of what (32) and dynamics (8); Dobj = 5 + what + dynamics.
         hidden: MLP width.
         min_std: floor added to softplus for σ.
+        velocity_components: M >= 1, the velocity's mixture components (1: a single Gaussian).
 
     Example:
         >>> _ = torch.manual_seed(0)
         >>> p = PriorHead(5, what_dim=3, dynamics_dim=2, hidden=8)(torch.randn(2, 3, 4, 5))
         >>> p.loc.shape, p.vis_logits.shape, bool((p.scale > 0).all())
         (torch.Size([2, 3, 4, 10]), torch.Size([2, 3, 4]), True)
+        >>> m = PriorHead(5, what_dim=3, dynamics_dim=2, hidden=8, velocity_components=3)(torch.randn(2, 4, 5))
+        >>> m.mix_logits.shape, m.mix_loc.shape, m.mix_scale.shape
+        (torch.Size([2, 4, 3]), torch.Size([2, 4, 3, 2]), torch.Size([2, 4, 3, 2]))
     """
 
     def __init__(
-        self, in_dim: int, *, what_dim: int = 32, dynamics_dim: int = 8, hidden: int = 128, min_std: float = 1e-3
+        self,
+        in_dim: int,
+        *,
+        what_dim: int = 32,
+        dynamics_dim: int = 8,
+        hidden: int = 128,
+        min_std: float = 1e-3,
+        velocity_components: int = 1,
     ) -> None:
         super().__init__(in_dim, _GEOM + what_dim + dynamics_dim, hidden, min_std)
-        self.in_dim = in_dim
+        if not isinstance(velocity_components, int) or isinstance(velocity_components, bool) or velocity_components < 1:
+            raise ValueError(f"velocity_components must be an int >= 1, got {velocity_components!r}")
+        self.in_dim, self.velocity_components = in_dim, velocity_components
+        M = velocity_components
+        # per component: logit 1, mean offset 2, raw-std offset 2 (laid out as [M | 2M | 2M])
+        self.mixture = nn.Linear(hidden, 5 * M) if M > 1 else None
 
-    def forward(self, e: torch.Tensor) -> FileStats:
-        """``e [*B, K, N, De]`` -> :class:`FileStats` (``[*B, K, N, Dobj]``, ``[*B, K, N]``).
+    def start_mixture(self, spread: float) -> None:
+        """Start the mixture as (almost) the single Gaussian: equal weights, std offsets 0 and the
+        component means on a ring of radius ``spread`` around the base mean (angles 2πm/M + π/4),
+        the layer's weights 0. The offsets break the components' symmetry (identical components
+        would get identical gradients) and average to 0. No-op with M = 1."""
+        if self.mixture is None:
+            return
+        M = self.velocity_components
+        angle = 2 * math.pi * torch.arange(M, dtype=torch.float64) / M + math.pi / 4
+        with torch.no_grad():
+            self.mixture.weight.zero_()
+            self.mixture.bias.zero_()
+            ring = torch.stack((angle.cos(), angle.sin()), -1) * spread  # [M, 2]
+            self.mixture.bias[M:3 * M] = ring.reshape(-1).to(self.mixture.bias.dtype)
+
+    def forward(self, e: torch.Tensor) -> FileStats | MixtureFileStats:
+        """``e [*B, K, N, De]`` -> :class:`FileStats` (``[*B, K, N, Dobj]``, ``[*B, K, N]``), or with
+        M > 1 :class:`MixtureFileStats` (``mix_*`` ``[*B, K, N, M(, 2)]``).
 
         Raises:
             ValueError, TypeError: if ``e`` is not a float ``[*B, K, N, in_dim]``.
         """
         check_float("e", e)
         check_shape("e", e, (self.in_dim,), "[*B, K, N, De]")
-        return self.stats(e)
+        if self.mixture is None:
+            return self.stats(e)
+        h = self.mlp[:-1](e)  # [*B, K, N, hidden]: the hidden features
+        loc, raw, vis = self.mlp[-1](h).split((self.obj_dim, self.obj_dim, 1), dim=-1)
+        M = self.velocity_components
+        logits, off, raw_off = self.mixture(h).split((M, 2 * M, 2 * M), dim=-1)
+        mix_loc = loc[..., None, _VEL] + off.unflatten(-1, (M, 2))  # [*B, K, N, M, 2]
+        mix_scale = F.softplus(raw[..., None, _VEL] + raw_off.unflatten(-1, (M, 2))) + self.min_std
+        stats = MixtureFileStats(loc, F.softplus(raw) + self.min_std, vis.squeeze(-1), logits, mix_loc, mix_scale)
+        return with_mixture_moments(stats)
 
 
 class PosteriorHead(_Head):
@@ -403,6 +574,15 @@ def _check_stats(name: str, s: FileStats) -> tuple[int, ...]:
             f"{name}: scale must match loc {tuple(s.loc.shape)} and vis_logits must be {dims}, "
             f"got {tuple(s.scale.shape)} and {tuple(s.vis_logits.shape)}"
         )
+    mix = velocity_mixture(s)
+    if mix is not None:
+        logits, loc, scale = mix
+        M = logits.shape[-1] if logits.dim() else 0
+        if tuple(logits.shape) != dims + (M,) or tuple(loc.shape) != dims + (M, 2) or tuple(scale.shape) != dims + (M, 2):
+            raise ValueError(
+                f"{name}: mix_logits must be {dims + (M,)} ([*B, K, N, M]) and mix_loc, mix_scale {dims + (M, 2)}, "
+                f"got {tuple(logits.shape)}, {tuple(loc.shape)} and {tuple(scale.shape)}"
+            )
     return dims
 
 
@@ -430,6 +610,7 @@ def sample_files(
     prior_visible: FileStats | None = None,
     wrap_x: bool = False,
     clamp_position: bool = False,
+    mix_uniform: torch.Tensor | None = None,
 ) -> FileSample:
     """Sample z^vis, then z^obj from the posterior where visible and from the prior elsewhere.
 
@@ -440,6 +621,13 @@ def sample_files(
     are 0. ``log_ratio_obj`` = log p(z^obj) − log q(z^obj) summed over Dobj for visible files and
     exactly 0 for imagined ones (q = p there, so it is set to 0, not computed);
     ``log_ratio_vis`` = log p(z^vis) − log q(z^vis).
+
+    A :class:`MixtureFileStats` prior (velocity mixture, not in the paper): a prior draw's velocity
+    comes from the component c ~ Categorical(π) that ``mix_uniform`` picks (inverse CDF), as
+    μ_c + σ_c eps[3:5] (:func:`sample_mixture_velocity`), and the density of visible files' z^obj
+    is the mixture's on the velocity (:func:`file_log_prob`). The same ``mix_uniform`` picks the
+    component of ``prior`` and of ``prior_visible``. With a :class:`FileStats` prior nothing of
+    this runs and no extra noise is drawn.
 
     Args:
         prior: :class:`FileStats` of p_θ, ``[*B, K, N, Dobj]`` / ``[*B, K, N]``.
@@ -459,6 +647,8 @@ def sample_files(
             (:func:`wrap_coordinate`).
         clamp_position: a world with walls: position = clamp(position_prev + velocity, -1, 1) per
             axis (y only with ``wrap_x``), so a file imagined against a wall stays at it.
+        mix_uniform: U[0, 1) noise ``[*B, K, N]`` picking the mixture component of a
+            :class:`MixtureFileStats` prior; drawn (after ``eps`` and ``uniform``) if ``None``.
 
     Returns:
         :class:`FileSample`.
@@ -470,7 +660,10 @@ def sample_files(
     posterior's loc/scale for visible files and the prior's for imagined ones. ``visible`` is
     a discrete sample without gradient, and the choice posterior/prior passes none. ``log_q_vis``
     and ``log_ratio_vis`` carry gradients to ρ (REINFORCE score and weight); ``log_ratio_obj``
-    to both heads and through z.
+    to both heads and through z. With a mixture prior an imagined velocity reaches the chosen
+    component's μ_c, σ_c only: the component choice is discrete and passes none (no score term
+    for it: the weight of an imagined file is 0 whatever the component); the mixture logits
+    and every component get gradients through ``log_ratio_obj`` of visible files.
 
     Example:
         >>> _ = torch.manual_seed(0)
@@ -485,6 +678,8 @@ def sample_files(
     dims = _check_stats("prior", prior)
     if posterior is not None:
         _check_stats("posterior", posterior)
+        if velocity_mixture(posterior) is not None:
+            raise ValueError("posterior must be a FileStats: only the prior's velocity may be a mixture")
         _expect_shape("posterior.loc", posterior.loc, tuple(prior.loc.shape), "[*B, K, N, Dobj] of prior.loc")
     _expect_shape("position_prev", position_prev, dims + (2,), "[*B, K, N, 2]")
     obj_dim = prior.loc.shape[-1]
@@ -498,23 +693,40 @@ def sample_files(
     if uniform is None:
         uniform = torch.rand(dims, generator=generator, dtype=like.dtype, device=like.device)
     _expect_shape("uniform", uniform, dims, "[*B, K, N]")
+    mix = velocity_mixture(prior)
+    if mix is not None and mix_uniform is None:
+        mix_uniform = torch.rand(dims, generator=generator, dtype=like.dtype, device=like.device)
+    if mix is not None:
+        _expect_shape("mix_uniform", mix_uniform, dims, "[*B, K, N]")
+
+    def draw(stats) -> torch.Tensor:  # z^obj ~ stats with the noise eps (and mix_uniform)
+        z = stats.loc + stats.scale * eps  # [*B, K, N, Dobj]
+        m = velocity_mixture(stats)
+        if m is None:
+            return z
+        v, _ = sample_mixture_velocity(*m, eps[..., _VEL], mix_uniform)
+        return torch.cat((z[..., :3], v, z[..., 5:]), -1)
 
     src = prior if posterior is None else posterior
     visible = uniform < torch.sigmoid(src.vis_logits.detach())  # [*B, K, N] bool, no gradient
     vis_f = visible.to(like.dtype)
     log_q_vis = _bernoulli_log_prob(vis_f, src.vis_logits)  # [*B, K, N]
-    z_prior = prior.loc + prior.scale * eps  # [*B, K, N, Dobj]
+    z_prior = draw(prior)  # [*B, K, N, Dobj]
     pv = prior if prior_visible is None else prior_visible
     if prior_visible is not None:
         _expect_shape("prior_visible.loc", pv.loc, tuple(prior.loc.shape), "[*B, K, N, Dobj] of prior.loc")
+        if velocity_mixture(pv) is not None:
+            _check_stats("prior_visible", pv)
+            if mix is None:
+                raise ValueError("prior_visible has a velocity mixture but prior has none")
     zero = torch.zeros(dims, dtype=like.dtype, device=like.device)
     if posterior is None:
-        z = z_prior if prior_visible is None else torch.where(visible.unsqueeze(-1), pv.loc + pv.scale * eps, z_prior)
+        z = z_prior if prior_visible is None else torch.where(visible.unsqueeze(-1), draw(pv), z_prior)
         log_ratio_obj, log_ratio_vis = zero, zero
     else:
         z_post = posterior.loc + posterior.scale * eps  # [*B, K, N, Dobj]
         z = torch.where(visible.unsqueeze(-1), z_post, z_prior)
-        diff = _normal_log_prob(z, pv.loc, pv.scale) - _normal_log_prob(z, posterior.loc, posterior.scale)
+        diff = file_log_prob(z, pv) - _normal_log_prob(z, posterior.loc, posterior.scale)
         log_ratio_obj = torch.where(visible, diff, zero)  # exactly 0 where imagined
         log_ratio_vis = _bernoulli_log_prob(vis_f, prior.vis_logits) - log_q_vis
     depth, scale, velocity, what, dynamics = z.split((1, 2, 2, what_dim, dyn_dim), dim=-1)
