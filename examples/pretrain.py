@@ -163,8 +163,15 @@ def main(cfg: DictConfig) -> None:
         if kind != "swb":
             raise ValueError("model.init needs model.kind=swb")
         start = SWBWorldModel.load(cfg.model.init)
+        state, fresh = start.state_dict(), model.state_dict()
+        # a single-Gaussian model warm-starts a mixture prior: its new entries keep their start
+        # (near the single Gaussian by construction, PriorHead.start_mixture)
+        added = sorted(k for k in fresh if k not in state and k.startswith("prior.mixture."))
+        if added and start.config.prior_velocity_components == 1 < config.prior_velocity_components:
+            state = {**state, **{k: fresh[k] for k in added}}
+            print(f"model.init: {len(added)} entries of the mixture prior start fresh ({', '.join(added)})")
         try:
-            model.load_state_dict(start.state_dict())
+            model.load_state_dict(state)
         except RuntimeError as err:
             raise ValueError(f"model.init={cfg.model.init!r} does not fit model.preset={cfg.model.preset!r} with "
                              f"these overrides (another architecture): {err}") from None

@@ -114,6 +114,15 @@ def test_pretrain_model_init_starts_from_a_model_files_weights(tmp_path):
     res = subprocess.run([sys.executable, str(ROOT / "examples" / "pretrain.py"), f"model.init={other}", f"out={tmp_path}/bad",
                           *common], capture_output=True, text=True, timeout=600, cwd=tmp_path)
     assert res.returncode != 0 and "model.init=" in res.stderr and "another architecture" in res.stderr
+    # a single-Gaussian file warm-starts a mixture prior: every entry it has is taken, the mixture's start fresh
+    out = run("pretrain.py", f"model.init={start}", "+model.overrides.prior_velocity_components=3", f"out={tmp_path}/mix",
+              *common, cwd=tmp_path)
+    assert "entries of the mixture prior start fresh" in out
+    mixed = SWBWorldModel.load(tmp_path / "mix" / "model.pt")
+    assert mixed.config.prior_velocity_components == 3
+    got = mixed.state_dict()
+    assert all(torch.equal(got[k], want[k]) for k in want)
+    assert {k for k in got if k not in want} == {"prior.mixture.weight", "prior.mixture.bias"}
 
 
 def test_pretrain_example_smoke(tmp_path):
