@@ -37,6 +37,8 @@ train:
   space_iterations: 600          # SPACE curriculum (the paper: 3000 on a GPU)
   space_background_iterations: 0 # of those, first the background alone against episode medians (background module only)
   space_kl_warmup_iterations: 0  # of the foreground curriculum steps, the first ramp the cells' KL weight 0 -> 1 (docs/experiments/pretraining_sprites.md)
+  space_crop_weight: 0.0         # the crop term: every cell's glimpse taught on a crop of what is under it, present or not (docs/experiments/appearance.md)
+  space_crop_cells: 16           # ... cells per frame
   visibility_warmup_iterations: 0 # the first ELBO steps: a file is visible iff matched to a real slot (docs/experiments/pretraining_sprites.md)
   batch_size: 4
   seq_len: 30                    # >= a visible -> hidden (15-20 steps) -> visible cycle, to learn re-attachment

@@ -264,3 +264,18 @@ def test_what_reads_the_cells_features_only():
     x = torch.rand(1, 3, 32, 32, generator=torch.Generator().manual_seed(1))
     other = 1.0 - x
     torch.testing.assert_close(enc(other).what_loc, enc(x).what_loc)
+
+
+def test_presence_logit_bound_squashes_logits_keeping_their_order():
+    """presence_logit_bound L: logits L tanh(l / L) (closed form against the unbounded encoder's),
+    inside (-L, L), the same top-M slots; a negative bound is refused."""
+    x = _squares(2, gen=torch.Generator().manual_seed(3))
+    free, bounded = _small_encoder(), _small_encoder(presence_logit_bound=0.5)
+    with torch.no_grad():
+        free.head.bias[0] = bounded.head.bias[0] = 0.0
+    raw, cells = free(x).pres_logits, bounded(x).pres_logits
+    torch.testing.assert_close(cells, 0.5 * torch.tanh(raw / 0.5))
+    assert cells.abs().max() < 0.5
+    assert torch.equal(cells.argsort(-1), raw.argsort(-1))
+    with pytest.raises(ValueError, match="presence_logit_bound must be >= 0"):
+        _small_encoder(presence_logit_bound=-1.0)

@@ -176,6 +176,7 @@ class SWBWorldModel(nn.Module):
             image_size=c.image_size, grid_size=c.grid_size, feature_dim=c.feature_dim, what_dim=c.what_dim,
             channels=tuple(c.encoder_channels), min_scale=c.min_scale, max_scale=c.max_scale,
             glimpse_size=c.glimpse_size, sigma=c.sigma, prior_pres_prob=c.space_prior_presence, decoder=self.decoder,
+            presence_logit_bound=c.presence_logit_bound,
         )
         state_dim = file_state_dim(c.what_dim, c.dynamics_dim)  # Ds
         self.file_dim = state_dim + 1 + c.hidden_dim  # matcher / proposal input: z, active, h

@@ -181,6 +181,10 @@ class GridEncoder(nn.Module):
             attribute to anneal). On 4 images of coloured squares, 30 Adam steps (lr 3e-3)
             learnt the squares from all 6 seeds tried at 2.0 (and 4 of 4 at 0), but collapsed
             to "nothing present" from 2 of 6 seeds at 1.0 and 5 of 6 at 0.5: hence 2.0.
+        presence_logit_bound: L > 0 bounds the presence logits to L tanh(l / L) (not in SPACE):
+            a cell whose presence was pushed down while the glimpse decoder could not yet draw
+            its object keeps a gradient and comes back on once it can (measured on Food Chase,
+            docs/experiments/appearance.md); 0: unbounded.
         depth_temperature: temperature of the depth softmax when compositing cells.
         max_rendered_cells: render only this many cells of highest presence in the SPACE loss
             (``None`` = all G * G; the others are treated as absent for the reconstruction but
@@ -221,6 +225,7 @@ class GridEncoder(nn.Module):
         sigma: float = 0.05,
         prior_pres_prob: float = 0.1,
         pres_temperature: float = 2.0,
+        presence_logit_bound: float = 0.0,
         depth_temperature: float = 1.0,
         max_rendered_cells: int | None = None,
         decoder: GlimpseDecoder | None = None,
@@ -235,6 +240,9 @@ class GridEncoder(nn.Module):
         self.min_scale, self.max_scale = min_scale, max_scale
         self.sigma, self.prior_pres_prob = sigma, prior_pres_prob
         self.pres_temperature, self.depth_temperature = pres_temperature, depth_temperature
+        if not presence_logit_bound >= 0:
+            raise ValueError(f"presence_logit_bound must be >= 0, got {presence_logit_bound!r}")
+        self.presence_logit_bound = float(presence_logit_bound)
         self.max_rendered_cells = max_rendered_cells
         layers: list[nn.Module] = []
         c_in = 3
@@ -287,8 +295,11 @@ class GridEncoder(nn.Module):
         )
         position, scale = self.box(where_loc)
         what_loc, what_std = self.what_head(features).chunk(2, dim=-1)  # [*B, C, Dw] each
+        pres_logits = pres_logits.squeeze(-1)
+        if self.presence_logit_bound > 0:  # L tanh(l / L): no cell's presence saturates past +-L
+            pres_logits = self.presence_logit_bound * torch.tanh(pres_logits / self.presence_logit_bound)
         return GridCells(
-            pres_logits=pres_logits.squeeze(-1),
+            pres_logits=pres_logits,
             position=position,
             scale=scale,
             features=features,
@@ -395,15 +406,17 @@ class GridEncoder(nn.Module):
     def _crop_log_likelihood(self, x, z_what, box, background, n: int, generator) -> torch.Tensor:
         """Mean log-likelihood per crop of ``n`` cells per image, each glimpse over the background
         crop (black without one) against the image crop at its box. The cells are drawn without
-        replacement with probability proportional to 1e-3 + the squared error of the background
-        alone on the cell's own pixels (detached), so the crops fall on what the background does
-        not draw: the objects, whatever their presence."""
+        replacement, half of the probability uniform over the cells and half in proportion to the
+        squared error of the background alone on the cell's own pixels (detached), so most crops
+        fall on what the background does not draw, the objects, whatever their presence, and every
+        cell is drawn sometimes (measured on Food Chase: uniform crops taught three of the four
+        objects, crops on the residual alone the food only; docs/experiments/appearance.md)."""
         batch, C = z_what.shape[:-2], z_what.shape[-2]
         G, S = self.grid_size, self.image_size
         under = x.new_zeros(()) if background is None else background
         err = (x - under).detach().square().sum(-3).reshape(-1, 1, S, S)  # [B', 1, S, S]
         err = F.avg_pool2d(err, S // G).reshape(-1, C)  # [B', C], row-major cells
-        prob = err / err.sum(-1, keepdim=True).clamp_min(1e-12) + 1e-3
+        prob = err / err.sum(-1, keepdim=True).clamp_min(1e-12) + 1.0 / C  # half uniform, half on the residual
         idx = torch.multinomial(prob, min(n, C), replacement=False, generator=generator).view(*batch, -1)  # [*B, n]
         pick = lambda t: t.gather(-2, idx.unsqueeze(-1).expand(*idx.shape, t.shape[-1]))  # noqa: E731
         box = pick(box)  # [*B, n, 4]
