@@ -32,13 +32,13 @@ test_overrides:                  # the trained model's FilterConfig (inference s
   velocity_smoothing: 0.8
   wrap_x: true                   # x on a circle, as the world
   reentry_velocity_std: 0.3      # a re-emerging file's velocity scored under std >= 0.3
+  max_hidden_steps: 60           # bounded imagination for long episodes (docs/reliability.md)
+  clamp_position: true
 train:
   iterations: 5000
-  space_iterations: 600          # SPACE curriculum (the paper: 3000 on a GPU)
+  space_iterations: 1500         # SPACE curriculum (the paper: 3000 on a GPU); at 600 the decoder drew every sprite grey (docs/experiments/appearance.md)
   space_background_iterations: 0 # of those, first the background alone against episode medians (background module only)
   space_kl_warmup_iterations: 0  # of the foreground curriculum steps, the first ramp the cells' KL weight 0 -> 1 (docs/experiments/pretraining_sprites.md)
-  space_crop_weight: 0.0         # the crop term: every cell's glimpse taught on a crop of what is under it, present or not (docs/experiments/appearance.md)
-  space_crop_cells: 16           # ... cells per frame
   visibility_warmup_iterations: 0 # the first ELBO steps: a file is visible iff matched to a real slot (docs/experiments/pretraining_sprites.md)
   batch_size: 4
   seq_len: 30                    # >= a visible -> hidden (15-20 steps) -> visible cycle, to learn re-attachment

@@ -24,7 +24,8 @@ train:
                                      # every presence fell to the prior and no cell drew an object)
   visibility_warmup_iterations: 100  # the first ELBO steps: visible iff matched (without it every file turned off)
 test_overrides:                  # pretrain.yaml's sprite switches that do not hold here
-  wrap_x: false                  # no wrap-around: the room has walls (clamp_position, the maze's, is not measured here)
+  wrap_x: false                  # no wrap-around: the room has walls
+  max_hidden_steps: 50           # over 200 steps the filter broke down without it (docs/reliability.md); pretrain.yaml clamps positions
   match_distance_scale_hidden: 0.15  # isotropic (one number: both axes): the movers turn along both axes
   imagination_velocity_std: 0.0  # the learned prior imagines a hidden mover (no constant-velocity walk)
 out: outputs/pretrain_foodchase

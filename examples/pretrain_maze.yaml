@@ -30,4 +30,5 @@ test_overrides:                  # pretrain.yaml's sprite switches that do not h
   reentry_velocity_std: 1.0      # ... and its return is scored under std >= 1 from where it was imagined
   match_unclaimed_bonus: 5.0     # hidden and free files propose the slots no visible file explains
   imagination_velocity_std: 0.0  # the learned prior imagines a hidden enemy (no constant-velocity walk)
+  max_hidden_steps: 80           # hidden phases last 25-40 steps (docs/reliability.md)
 out: outputs/pretrain_maze

@@ -1,8 +1,6 @@
 """SPACE-like grid encoder, SelectTopM with the null slot, and the SPACE curriculum loss (appendix)."""
 from __future__ import annotations
 
-import math
-
 import pytest
 import torch
 
@@ -198,46 +196,6 @@ def test_space_loss_kl_weight_scales_the_cells_kl_only(beta):
         enc.space_loss(x, kl_weight=1.5)
 
 
-def test_crop_term_adds_minus_w_times_its_log_likelihood_with_the_same_draws():
-    """crop_weight w: loss = SPACE loss - w * crop_ll, the SPACE terms unchanged (the crop cells are
-    drawn after SPACE's noise); crop_ll is a Gaussian log-likelihood per crop, so it is at most the
-    perfect-fit value -n (log sigma + log(2 pi) / 2) with n = 3 g^2."""
-    enc = _small_encoder(max_rendered_cells=10)
-    x = _squares(2, gen=torch.Generator().manual_seed(3))
-    full = enc.space_loss(x, generator=torch.Generator().manual_seed(0))
-    assert full.crop_log_likelihood is None
-    out = enc.space_loss(x, generator=torch.Generator().manual_seed(0), crop_weight=2.5, crop_cells=5)
-    for name in ("log_likelihood", "kl_pres", "kl_where", "kl_depth", "kl_what"):
-        torch.testing.assert_close(getattr(out, name), getattr(full, name))
-    torch.testing.assert_close(out.loss, full.loss - 2.5 * out.crop_log_likelihood)
-    n = 3 * enc.decoder.glimpse_size**2
-    assert out.crop_log_likelihood < -n * (math.log(enc.sigma) + 0.5 * math.log(2 * math.pi))
-    for bad, match in (({"crop_weight": -1.0}, "crop_weight must be >= 0"),
-                       ({"crop_weight": 1.0, "crop_cells": 0}, "crop_cells must be a positive int")):
-        with pytest.raises(ValueError, match=match):
-            enc.space_loss(x, **bad)
-
-
-def test_crop_term_teaches_the_glimpse_of_cells_that_are_switched_off():
-    """With every presence logit at -60 the composite gives the decoder and the what head almost no
-    gradient (it is proportional to the relaxed presence, ~e^-30 here); the crop term gives them one."""
-    enc = _small_encoder()
-    with torch.no_grad():
-        enc.head.bias[0] = -60.0
-        enc.head.weight[0].zero_()
-    x = _squares(2, gen=torch.Generator().manual_seed(3))
-
-    def grads(**kw):
-        enc.zero_grad()
-        enc.space_loss(x, generator=torch.Generator().manual_seed(0), **kw).loss.backward()
-        return [sum(p.grad.abs().sum() for p in m.parameters()) for m in (enc.decoder, enc.what_head)]
-
-    off, on = grads(), grads(crop_weight=1.0)
-    # what_head still gets the KL's gradient without the crop term; the decoder next to none
-    assert on[0] > 1e-3 and on[0] > 1e4 * off[0]
-    assert on[1] > off[1]
-
-
 def test_bad_images_are_refused():
     enc = _small_encoder()
     with pytest.raises(TypeError, match="x must be a floating-point"):
@@ -264,18 +222,3 @@ def test_what_reads_the_cells_features_only():
     x = torch.rand(1, 3, 32, 32, generator=torch.Generator().manual_seed(1))
     other = 1.0 - x
     torch.testing.assert_close(enc(other).what_loc, enc(x).what_loc)
-
-
-def test_presence_logit_bound_squashes_logits_keeping_their_order():
-    """presence_logit_bound L: logits L tanh(l / L) (closed form against the unbounded encoder's),
-    inside (-L, L), the same top-M slots; a negative bound is refused."""
-    x = _squares(2, gen=torch.Generator().manual_seed(3))
-    free, bounded = _small_encoder(), _small_encoder(presence_logit_bound=0.5)
-    with torch.no_grad():
-        free.head.bias[0] = bounded.head.bias[0] = 0.0
-    raw, cells = free(x).pres_logits, bounded(x).pres_logits
-    torch.testing.assert_close(cells, 0.5 * torch.tanh(raw / 0.5))
-    assert cells.abs().max() < 0.5
-    assert torch.equal(cells.argsort(-1), raw.argsort(-1))
-    with pytest.raises(ValueError, match="presence_logit_bound must be >= 0"):
-        _small_encoder(presence_logit_bound=-1.0)

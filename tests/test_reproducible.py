@@ -117,10 +117,11 @@ def test_a_state_written_before_a_field_existed_resumes_under_its_default():
     from torchrl_swb.train import TrainConfig, resume_changes
 
     model = SWBWorldModel(SWBConfig.tiny())
-    old_train = {k: v for k, v in asdict(TrainConfig()).items() if k != "space_crop_weight"}
+    old_train = {k: v for k, v in asdict(TrainConfig()).items() if k != "space_kl_warmup_iterations"}
     old_model = {k: v for k, v in model.config.to_dict().items() if k != "slot_nms_radius"}
     state = {"train_config": old_train, "config": old_model}
     assert resume_changes(state, TrainConfig(), model) == []
-    assert resume_changes(state, TrainConfig(space_crop_weight=1.0), model) == ["train.space_crop_weight: 0.0 -> 1.0"]
+    assert resume_changes(state, TrainConfig(space_kl_warmup_iterations=5), model) == [
+        "train.space_kl_warmup_iterations: 0 -> 5"]
     other = SWBWorldModel(SWBConfig.tiny(slot_nms_radius=0.25))
     assert resume_changes(state, TrainConfig(), other) == ["model.slot_nms_radius: 0.0 -> 0.25"]

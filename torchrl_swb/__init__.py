@@ -38,6 +38,7 @@ _LAZY = {
     "filter_episodes": "evaluate",
     "tracking_figures": "evaluate",
     "belief_metrics": "evaluate",
+    "colour_figures": "appearance",
     "QUALITY_BARS": "tracking",
     "meets_quality_bar": "tracking",
     # baselines

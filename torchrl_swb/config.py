@@ -27,7 +27,7 @@ from dataclasses import dataclass
 DEPARTURES = (
     "slot_nms_radius", "prior_velocity_max", "prior_velocity_max_std", "background_posterior_reads_state", "background_grid",
     "visibility_signal", "match_collision_penalty", "match_collision_radius", "new_id_log_prior",
-    "match_exclusive", "null_slot_invisible", "presence_logit_bound", "prior_velocity_components",
+    "match_exclusive", "null_slot_invisible", "prior_velocity_components",
 )
 
 
@@ -89,7 +89,6 @@ class SWBConfig:
     new_id_log_prior: float = 0.0  #: <= 0: log p(i) of a file taking a new id (a birth), carried ids 0 (w^ID; the paper leaves p(i) open)
     match_exclusive: bool = False  #: a slot drawn by several files goes to the one of highest q; the others get the null slot
     null_slot_invisible: bool = False  #: a file matched to the null slot is invisible, q(z^vis=1 | m=0) = 0
-    presence_logit_bound: float = 0.0  #: > 0: the encoder's presence logits are bounded to L tanh(l / L) (no cell saturates off)
     prior_velocity_components: int = 1  #: M: the prior's velocity is a mixture of M diagonal Gaussians, learned by the ELBO (1: the paper's single Gaussian); M > 1 lets K particles of a hidden file split at a branch
 
     def __post_init__(self) -> None:
@@ -109,7 +108,7 @@ class SWBConfig:
             raise ValueError(f"alpha must be in (0, 1], got {self.alpha}")
         if not self.sigma > 0:
             raise ValueError(f"sigma must be > 0, got {self.sigma}")
-        for name in ("prior_velocity_max", "prior_velocity_max_std", "slot_nms_radius", "presence_logit_bound"):
+        for name in ("prior_velocity_max", "prior_velocity_max_std", "slot_nms_radius"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)!r}")
         if self.visibility_signal not in ("vimco", "flip"):

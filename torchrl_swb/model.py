@@ -176,7 +176,6 @@ class SWBWorldModel(nn.Module):
             image_size=c.image_size, grid_size=c.grid_size, feature_dim=c.feature_dim, what_dim=c.what_dim,
             channels=tuple(c.encoder_channels), min_scale=c.min_scale, max_scale=c.max_scale,
             glimpse_size=c.glimpse_size, sigma=c.sigma, prior_pres_prob=c.space_prior_presence, decoder=self.decoder,
-            presence_logit_bound=c.presence_logit_bound,
         )
         state_dim = file_state_dim(c.what_dim, c.dynamics_dim)  # Ds
         self.file_dim = state_dim + 1 + c.hidden_dim  # matcher / proposal input: z, active, h
@@ -447,8 +446,7 @@ class SWBWorldModel(nn.Module):
 
     # ------------------------------------------------------------------------------- SPACE curriculum
     def space_loss(self, x: torch.Tensor, *, foreground: bool = True, target: torch.Tensor | None = None,
-                   generator: torch.Generator | None = None, kl_weight: float = 1.0, crop_weight: float = 0.0,
-                   crop_cells: int = 16):
+                   generator: torch.Generator | None = None, kl_weight: float = 1.0):
         """The SPACE curriculum objective of single frames ``x [n, 3, H, W]`` (appendix "Curriculum").
 
         Without the background module this is ``encoder.space_loss(x)`` (cells over black). With
@@ -470,7 +468,6 @@ class SWBWorldModel(nn.Module):
             generator: for the samples' noise.
             kl_weight: β of the cells' where / depth / what KL (``Encoder.space_loss``); the
                 background's KL is not weighted.
-            crop_weight, crop_cells: the crop term of ``Encoder.space_loss`` (0: off).
 
         Returns:
             :class:`~torchrl_swb.nn.encoder.SpaceLoss` (``reconstruction`` includes the background).
@@ -482,8 +479,7 @@ class SWBWorldModel(nn.Module):
             (torch.Size([]), torch.Size([2, 3, 32, 32]))
         """
         if self.background is None:
-            return self.encoder.space_loss(x, generator=generator, kl_weight=kl_weight, crop_weight=crop_weight,
-                                           crop_cells=crop_cells)
+            return self.encoder.space_loss(x, generator=generator, kl_weight=kl_weight)
         n = x.shape[0]
         z0 = x.new_zeros(n, 1, self.config.background_dim)  # [n, K=1, Dbg]
         box = x.new_zeros(n, 1, 1, 2)  # one dummy file box (the context is not used here)
@@ -503,8 +499,7 @@ class SWBWorldModel(nn.Module):
             log_lik = gaussian_log_likelihood(x if target is None else target, recon, self.config.sigma).mean()
             zero = log_lik.new_zeros(())
             return SpaceLoss(kl - log_lik, log_lik, zero, zero, zero, zero, recon)
-        out = self.encoder.space_loss(x, background=bg.image[:, 0], generator=generator, kl_weight=kl_weight,
-                                      crop_weight=crop_weight, crop_cells=crop_cells)
+        out = self.encoder.space_loss(x, background=bg.image[:, 0], generator=generator, kl_weight=kl_weight)
         return out._replace(loss=out.loss + kl)
 
     # ------------------------------------------------------------------------------- ELBO

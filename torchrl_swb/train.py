@@ -50,8 +50,6 @@ class TrainConfig:
     lr: float = 3e-4  #: Adam learning rate of the ELBO phase (the paper: 1e-4, with far more steps)
     space_lr: float = 1e-3  #: Adam learning rate of the SPACE curriculum
     space_background_iterations: int = 0  #: with the background module: the first curriculum steps train the background alone, to reconstruct each frame's episode median (not in the paper, see SWBWorldModel.space_loss)
-    space_crop_weight: float = 0.0  #: w of the crop term in the foreground curriculum steps (``Encoder.space_loss`` crop_weight; not in SPACE): every cell learns to draw what is under it, present or not (docs/experiments/appearance.md)
-    space_crop_cells: int = 16  #: cells per frame in the crop term
     space_kl_warmup_iterations: int = 0  #: the first foreground curriculum steps weight the cells' where / depth / what KL by a β rising linearly from 0 to 1, so cells on objects learn to draw them before the KL of every cell can switch all presences off (not in the paper; measured on Food Chase, docs/experiments/pretraining_foodchase.md)
     visibility_warmup_iterations: int = 0  #: the first ELBO steps tie visibility to the match (FilterConfig.visibility_from_match), so renderer and prior learn the objects before the visibility posterior may turn files off (not in the paper; measured on Food Chase, docs/experiments/pretraining_foodchase.md)
     grad_clip: float = 10.0  #: max gradient norm
@@ -384,8 +382,7 @@ def train(model: SWBWorldModel, dataset: TensorDict, cfg: TrainConfig, *, state_
                     out = model.space_loss(x, foreground=False, target=target)
                 else:
                     x = sampler.frames(cfg.space_batch).movedim(-1, -3).float() / 255.0
-                    out = model.space_loss(x, kl_weight=space_kl_weight(cfg, it, model), crop_weight=cfg.space_crop_weight,
-                                           crop_cells=cfg.space_crop_cells)
+                    out = model.space_loss(x, kl_weight=space_kl_weight(cfg, it, model))
                 loss, phase, value = out.loss, "space", -out.loss.item()
             else:
                 batch = sampler.sample()

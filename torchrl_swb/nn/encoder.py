@@ -23,7 +23,6 @@ import torch.nn.functional as F
 from torch import nn
 
 from ._checks import check_float, check_shape
-from .glimpse import crop
 from .renderer import GlimpseDecoder, composite_glimpses, gaussian_log_likelihood
 
 
@@ -78,7 +77,6 @@ class SpaceLoss(NamedTuple):
     kl_depth: torch.Tensor
     kl_what: torch.Tensor
     reconstruction: torch.Tensor
-    crop_log_likelihood: torch.Tensor | None = None  #: the crop term's mean log-likelihood per crop (``crop_weight`` > 0)
 
 
 def suppress_overlapping_cells(cells: GridCells, radius: float) -> torch.Tensor:
@@ -181,10 +179,6 @@ class GridEncoder(nn.Module):
             attribute to anneal). On 4 images of coloured squares, 30 Adam steps (lr 3e-3)
             learnt the squares from all 6 seeds tried at 2.0 (and 4 of 4 at 0), but collapsed
             to "nothing present" from 2 of 6 seeds at 1.0 and 5 of 6 at 0.5: hence 2.0.
-        presence_logit_bound: L > 0 bounds the presence logits to L tanh(l / L) (not in SPACE):
-            a cell whose presence was pushed down while the glimpse decoder could not yet draw
-            its object keeps a gradient and comes back on once it can (measured on Food Chase,
-            docs/experiments/appearance.md); 0: unbounded.
         depth_temperature: temperature of the depth softmax when compositing cells.
         max_rendered_cells: render only this many cells of highest presence in the SPACE loss
             (``None`` = all G * G; the others are treated as absent for the reconstruction but
@@ -225,7 +219,6 @@ class GridEncoder(nn.Module):
         sigma: float = 0.05,
         prior_pres_prob: float = 0.1,
         pres_temperature: float = 2.0,
-        presence_logit_bound: float = 0.0,
         depth_temperature: float = 1.0,
         max_rendered_cells: int | None = None,
         decoder: GlimpseDecoder | None = None,
@@ -240,9 +233,6 @@ class GridEncoder(nn.Module):
         self.min_scale, self.max_scale = min_scale, max_scale
         self.sigma, self.prior_pres_prob = sigma, prior_pres_prob
         self.pres_temperature, self.depth_temperature = pres_temperature, depth_temperature
-        if not presence_logit_bound >= 0:
-            raise ValueError(f"presence_logit_bound must be >= 0, got {presence_logit_bound!r}")
-        self.presence_logit_bound = float(presence_logit_bound)
         self.max_rendered_cells = max_rendered_cells
         layers: list[nn.Module] = []
         c_in = 3
@@ -295,11 +285,8 @@ class GridEncoder(nn.Module):
         )
         position, scale = self.box(where_loc)
         what_loc, what_std = self.what_head(features).chunk(2, dim=-1)  # [*B, C, Dw] each
-        pres_logits = pres_logits.squeeze(-1)
-        if self.presence_logit_bound > 0:  # L tanh(l / L): no cell's presence saturates past +-L
-            pres_logits = self.presence_logit_bound * torch.tanh(pres_logits / self.presence_logit_bound)
         return GridCells(
-            pres_logits=pres_logits,
+            pres_logits=pres_logits.squeeze(-1),
             position=position,
             scale=scale,
             features=features,
@@ -322,8 +309,6 @@ class GridEncoder(nn.Module):
         background: torch.Tensor | None = None,
         generator: torch.Generator | None = None,
         kl_weight: float = 1.0,
-        crop_weight: float = 0.0,
-        crop_cells: int = 16,
     ) -> SpaceLoss:
         """SPACE auto-encoding objective (appendix "Curriculum"), a scalar to minimise.
 
@@ -342,26 +327,12 @@ class GridEncoder(nn.Module):
             kl_weight: β in [0, 1] multiplying the where / depth / what KL terms in ``loss`` (the
                 terms themselves are reported unweighted); ``TrainConfig.space_kl_warmup_iterations``
                 ramps it from 0 to 1.
-            crop_weight: w >= 0 of a crop term (not in SPACE): ``crop_cells`` cells per image,
-                drawn whatever their presence where the background alone explains the image worst
-                (:meth:`_crop_log_likelihood`), each decode their z_what and are scored,
-                composited over the background alone, against the image crop at their (detached)
-                box; ``loss`` gets −w × its mean log-likelihood per crop. The composite's gradient
-                to a cell's glimpse is proportional to its presence, so a cell that draws the wrong
-                colour on an object is switched off and its glimpse never learns that object's
-                colour; the crop term teaches every cell's what and the decoder to draw what is
-                under it, present or not (docs/experiments/appearance.md). 0: SPACE's objective.
-            crop_cells: cells per image in the crop term.
 
         Returns:
             :class:`SpaceLoss`; ``loss`` is differentiable w.r.t. the encoder and its decoder.
         """
         if not 0.0 <= kl_weight <= 1.0:
             raise ValueError(f"kl_weight must be in [0, 1], got {kl_weight!r}")
-        if not crop_weight >= 0.0:
-            raise ValueError(f"crop_weight must be >= 0, got {crop_weight!r}")
-        if crop_weight > 0 and (not isinstance(crop_cells, int) or crop_cells < 1):
-            raise ValueError(f"crop_cells must be a positive int, got {crop_cells!r}")
         cells = self(x)  # checks x
         noise = lambda t: torch.randn(t.shape, generator=generator, device=t.device, dtype=t.dtype)  # noqa: E731
         u = torch.rand(cells.pres_logits.shape, generator=generator, device=x.device, dtype=x.dtype)
@@ -396,34 +367,4 @@ class GridEncoder(nn.Module):
         kl_what = (_kl_normal(cells.what_loc, cells.what_std).sum(-1) * z_pres).sum(-1)
         terms = [t.mean() for t in (log_lik, kl_pres, kl_where, kl_depth, kl_what)]
         loss = -(terms[0] - terms[1] - kl_weight * (terms[2] + terms[3] + terms[4]))
-        crop_ll = None
-        if crop_weight > 0:
-            crop_ll = self._crop_log_likelihood(x, z_what, torch.cat((position, size), -1).detach(), background,
-                                                crop_cells, generator)
-            loss = loss - crop_weight * crop_ll
-        return SpaceLoss(loss, *terms, reconstruction=recon, crop_log_likelihood=crop_ll)
-
-    def _crop_log_likelihood(self, x, z_what, box, background, n: int, generator) -> torch.Tensor:
-        """Mean log-likelihood per crop of ``n`` cells per image, each glimpse over the background
-        crop (black without one) against the image crop at its box. The cells are drawn without
-        replacement, half of the probability uniform over the cells and half in proportion to the
-        squared error of the background alone on the cell's own pixels (detached), so most crops
-        fall on what the background does not draw, the objects, whatever their presence, and every
-        cell is drawn sometimes (measured on Food Chase: uniform crops taught three of the four
-        objects, crops on the residual alone the food only; docs/experiments/appearance.md)."""
-        batch, C = z_what.shape[:-2], z_what.shape[-2]
-        G, S = self.grid_size, self.image_size
-        under = x.new_zeros(()) if background is None else background
-        err = (x - under).detach().square().sum(-3).reshape(-1, 1, S, S)  # [B', 1, S, S]
-        err = F.avg_pool2d(err, S // G).reshape(-1, C)  # [B', C], row-major cells
-        prob = err / err.sum(-1, keepdim=True).clamp_min(1e-12) + 1.0 / C  # half uniform, half on the residual
-        idx = torch.multinomial(prob, min(n, C), replacement=False, generator=generator).view(*batch, -1)  # [*B, n]
-        pick = lambda t: t.gather(-2, idx.unsqueeze(-1).expand(*idx.shape, t.shape[-1]))  # noqa: E731
-        box = pick(box)  # [*B, n, 4]
-        g = self.decoder(pick(z_what))  # [*B, n, 4, gs, gs]
-        size = g.shape[-1]
-        target = crop(x, box, size)  # [*B, n, 3, gs, gs]
-        alpha = g[..., -1:, :, :]
-        under = 0.0 if background is None else crop(background.expand_as(x), box, size)
-        mean = alpha * g[..., :-1, :, :] + (1 - alpha) * under
-        return gaussian_log_likelihood(target, mean, self.sigma).mean()
+        return SpaceLoss(loss, *terms, reconstruction=recon)
