@@ -14,6 +14,7 @@ from torchrl_swb.model import SWBWorldModel
 
 
 @pytest.mark.parametrize("name, env_id, bound", [("branching_sprites", "swb/BranchingSprites-NoSpawn2-v0", 0.1),
+                                                 ("branching_sprites_colour", "swb/BranchingSprites-NoSpawn2-v0", 0.1),
                                                  ("maze", "swb/Maze-v0", 0.1),
                                                  ("foodchase", "swb/FoodChase3D-v0", 0.2)])
 def test_shipped_model_tracks_visible_objects(name, env_id, bound):
@@ -23,3 +24,30 @@ def test_shipped_model_tracks_visible_objects(name, env_id, bound):
     figures = tracking_figures(model, episodes, num_particles=4, seed=0)
     assert figures["visible_position_error"] < bound, figures
     assert figures["false_files_per_step"] < 0.3, figures
+
+
+# visible colour match on 30 held-out episodes of 50 steps, K = 10 (benchmarks/appearance.py,
+# docs/experiments/appearance.md): branching_sprites_colour 0.927, maze 0.971, Food Chase 0.686 (chance
+# 0.21 / 0.51 / 0.26). Here 3 episodes of 20 steps at K = 4 (measured 0.931, 0.919 and 0.692; chance
+# 0.35 / 0.35 / 0.25) must stay above a bound between chance and the measured figure. The grey
+# branching_sprites (0.119) has no colour test.
+@pytest.mark.parametrize("world, name, env_id, bound", [("sprites", "branching_sprites_colour",
+                                                         "swb/BranchingSprites-NoSpawn2-v0", 0.8),
+                                                        ("maze", "maze", "swb/Maze-v0", 0.8),
+                                                        ("foodchase", "foodchase", "swb/FoodChase3D-v0", 0.45)])
+def test_shipped_model_draws_its_objects_colours(world, name, env_id, bound):
+    import importlib
+
+    import numpy as np
+
+    from torchrl_swb.appearance import colour_figures
+
+    module = {"sprites": "torchrl_swb.envs.branching_sprites", "maze": "torchrl_swb.envs.maze",
+              "foodchase": "torchrl_swb.envs.foodchase3d"}[world]
+    palette = np.asarray(importlib.import_module(module).PALETTE)
+    torch.manual_seed(0)
+    model = SWBWorldModel.from_pretrained(name).eval()
+    episodes = heldout_episodes(env_id, num_episodes=3, steps=20, image_size=model.config.image_size)
+    figures = colour_figures(model, episodes, palette, num_particles=4, seed=0)
+    assert figures["num_visible_object_steps"] > 50
+    assert figures["visible_colour_match"] > bound, figures
