@@ -40,10 +40,10 @@ class Pretrained:
 #: The shipped checkpoints, the SWB world models of the three worlds first.
 PRETRAINED: dict[str, Pretrained] = {p.name: p for p in (
     Pretrained("branching_sprites", "SWB", "sprites", _SPRITES, "the shipped Branching Sprites world model"),
-    Pretrained("branching_sprites_colour", "SWB", "sprites", _SPRITES,
-               "Branching Sprites drawn in their colours (re-attachment 0.74 < 0.8; docs/experiments/appearance.md)"),
     Pretrained("maze", "SWB", "maze", "swb/Maze-v0", "the maze world model"),
     Pretrained("foodchase", "SWB", "foodchase", "swb/FoodChase3D-v0", "the Food Chase 3D world model"),
+    Pretrained("branching_sprites_colour", "SWB", "sprites", _SPRITES,
+               "Branching Sprites drawn in their colours (re-attachment 0.74 < 0.8; docs/experiments/appearance.md)"),
     Pretrained("gswm_like_sprites", "SWB", "sprites", _SPRITES,
                "baseline: GSWM-like (no object permanence, K = 1 in training)"),
     Pretrained("ablation_no_match_interaction", "SWB", "sprites", _SPRITES,
