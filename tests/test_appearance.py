@@ -7,7 +7,6 @@ import torch
 from torchrl_swb import keys
 from torchrl_swb.appearance import (
     RULES,
-    _remembered,
     aggregate,
     appearance_figures,
     colour_figures,
@@ -19,7 +18,6 @@ from torchrl_swb.config import SWBConfig
 from torchrl_swb.envs import branching_sprites, foodchase3d, maze
 from torchrl_swb.evaluate import filter_episodes, heldout_episodes
 from torchrl_swb.model import SWBWorldModel
-from torchrl_swb.tracking import _Episode, imagination_hit_rate
 
 PALETTES = {"sprites": branching_sprites.PALETTE, "maze": maze.PALETTE, "foodchase": foodchase3d.PALETTE}
 SPRITES = branching_sprites.PALETTE  # red, green, blue, yellow, magenta, cyan
@@ -185,29 +183,6 @@ def test_hidden_colour_follows_the_remembered_id_through_resampling():
     # without resampling (identity ancestors) particle 0 would remember id 10 and hit at t = 1
     f0 = appearance_figures(belief_of(ids, colours, W, position), gt, SPRITES)
     assert f0["hidden_colour_hits"] == pytest.approx(0.5)  # (and particle 1's id 20 is gone)
-
-
-def test_remembered_ids_are_those_of_tracking_imagination():
-    # random beliefs: the imagination hit rate from appearance's bookkeeping equals tracking's
-    rng = np.random.default_rng(3)
-    T, K, N, J = 30, 4, 3, 3
-    for _ in range(5):
-        gt_position = rng.uniform(-0.5, 0.5, (T, J, 2))
-        belief = dict(log_weights=rng.normal(size=(T, K)), ids=rng.integers(0, 5, (T, K, N)),
-                      visible=rng.random((T, K, N)) < 0.7,
-                      position=gt_position[:, None, rng.integers(0, J, N)] + rng.normal(0, 0.1, (T, K, N, 2)),
-                      ancestors=rng.integers(0, K, (T, K)))
-        gt = dict(gt_position=gt_position, gt_visible=rng.random((T, J)) < 0.5, gt_present=rng.random((T, J)) < 0.9)
-        ep = _Episode(belief, gt, 0.3)
-        hits, count = 0.0, 0
-        for t, remembered, query in _remembered(ep):
-            near = np.linalg.norm(ep.position[t][:, None] - ep.gt_position[t][None, :, None], axis=-1) <= 0.15
-            same = (ep.ids[t][:, None, :] == remembered[:, :, None]) & (remembered[:, :, None] > 0)
-            hits += float((ep.weights[t] @ (near & same).any(-1)[:, query]).sum())
-            count += int(query.sum())
-        ref = imagination_hit_rate(belief, gt)
-        assert count == ref["num_invisible_object_steps"] > 0
-        assert hits == pytest.approx(ref["imagination_hits_weighted"])
 
 
 def test_chance_is_the_most_common_colour_and_aggregate_pools():

@@ -56,11 +56,11 @@ holds ``log_weights [T, K]``, ``ids`` / ``visible [T, K, N]``, ``position [T, K,
 from __future__ import annotations
 
 import time
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 
 import numpy as np
 
-from .tracking import MAX_DISTANCE, _Episode, _ratio
+from .tracking import MAX_DISTANCE, _Episode, _ratio, remembered_ids
 
 __all__ = [
     "RULES",
@@ -143,28 +143,6 @@ def snap_to_palette(rgb, palette, *, rule: str = "chromaticity") -> np.ndarray:
     distance = ((x[..., None, :] - ref) ** 2).sum(-1)  # [..., P]
     finite = np.isfinite(rgb).all(-1)
     return np.where(finite, np.argmin(np.where(finite[..., None], distance, 0.0), -1), -1).astype(np.int64)
-
-
-def _remembered(ep: _Episode) -> Iterator[tuple[int, np.ndarray, np.ndarray]]:
-    """``(t, remembered [K, J], query [J])`` for the steps with hidden, seen-before objects.
-
-    ``remembered[k, j]``: the id of the file matched to j at its last visible step in particle
-    k's ancestor (0 where it was unmatched); memories follow the lineage at each resampling.
-    The bookkeeping of :func:`torchrl_swb.tracking.imagination_hit_rate`, step for step (a test
-    checks that both give the same imagination figures).
-    """
-    T, K, _ = ep.ids.shape
-    remembered = np.zeros((K, ep.gt_present.shape[1]), dtype=ep.matched_id.dtype)
-    seen = np.zeros(ep.gt_present.shape[1], dtype=bool)
-    for t in range(T):
-        if t > 0:  # resampling at the start of step t: memories follow the lineage
-            remembered = remembered[ep.ancestors[t]]
-        shown = ep.gt_visible[t]
-        remembered[:, shown] = ep.matched_id[t][:, shown]
-        seen |= shown
-        query = ep.gt_present[t] & ~shown & seen
-        if query.any():
-            yield t, remembered, query
 
 
 def _counts(colours: np.ndarray, P: int) -> list[int]:
@@ -252,7 +230,7 @@ def appearance_figures(
     # hidden: the remembered file's colour against the current one
     last_colour = np.full(J, -1, dtype=np.int64)
     h_hits, h_found, h_last, h_count, h_colours = 0.0, 0.0, 0, 0, []
-    memory = _remembered(ep)
+    memory = remembered_ids(ep)
     pending = next(memory, None)
     for t in range(T):
         if pending is not None and pending[0] == t:

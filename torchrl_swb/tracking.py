@@ -344,11 +344,16 @@ def _false_files_per_step(ep: _Episode) -> dict:
     }
 
 
-def _imagination_hit_rate(ep: _Episode, radius: float) -> dict:
+def remembered_ids(ep: _Episode):
+    """``(t, remembered [K, J], query [J])`` for every step with hidden, seen-before objects.
+
+    ``remembered[k, j]``: the id of the file matched to object j at its last visible step in
+    particle k's ancestor (0 where it was unmatched); the memories follow the lineage at each
+    resampling. The bookkeeping of the imagination figure, shared with :mod:`torchrl_swb.appearance`.
+    """
     T, K, _ = ep.ids.shape
     remembered = np.zeros((K, ep.gt_present.shape[1]), dtype=ep.matched_id.dtype)  # [K, J]
     seen = np.zeros(ep.gt_present.shape[1], dtype=bool)
-    hits, hits_weighted, count = 0, 0.0, 0
     for t in range(T):
         if t > 0:  # resampling at the start of step t: memories follow the lineage
             remembered = remembered[ep.ancestors[t]]
@@ -356,8 +361,13 @@ def _imagination_hit_rate(ep: _Episode, radius: float) -> dict:
         remembered[:, shown] = ep.matched_id[t][:, shown]
         seen |= shown
         query = ep.gt_present[t] & ~shown & seen  # [J]
-        if not query.any():
-            continue
+        if query.any():
+            yield t, remembered, query
+
+
+def _imagination_hit_rate(ep: _Episode, radius: float) -> dict:
+    hits, hits_weighted, count = 0, 0.0, 0
+    for t, remembered, query in remembered_ids(ep):
         # [K, 1, N, 2] - [1, J, 1, 2] -> [K, J, N]
         offset = ep.position[t][:, None] - ep.gt_position[t][None, :, None]
         near = np.linalg.norm(offset, axis=-1) <= radius
