@@ -1,23 +1,39 @@
-"""Average episode reward against frames on the Branching Sprites Game (the seed's Fig. 7, left).
+"""Average episode reward against frames on the Branching Sprites Game (the seed's Fig. 7, left),
+calibrated between a floor and a ceiling.
 
     python benchmarks/rl.py                      # full grid (sizes below), resumable
     python benchmarks/rl.py --jobs 2             # two runs at a time (one thread each)
     python benchmarks/rl.py --quick              # tiny untrained models, a few hundred frames (smoke run)
     python benchmarks/rl.py --reverse            # a second process beside a first: from the grid's end
     python benchmarks/rl.py --gather             # run nothing: rl.json / rl.png from the kept runs so far
+    python benchmarks/rl.py --tune               # choose the A2C settings on the oracle row (validation seeds)
 
-Rows: SWB K = 10, 3, 1 (``examples/a2c.py`` over the shipped world model, frozen) and DVRL
-(``examples/dvrl.py``: AESMC trained with the A2C loss) when that script exists; each on the
-partially observable game and the fully observable one (``env.observable=true``), ``--seeds``
-seeds each. Every run writes its outputs under ``--runs`` (an ignored folder) and its
-``summary.json`` is copied to ``--keep`` (``benchmarks/results/rl_runs/``, committed, a few KB a
-run); a run whose kept summary exists is not run again, so the grid resumes after an
-interruption, also on a fresh clone in a later session, and a run killed half-way goes on from
-its last checkpoint (``resume=true``; written every 20k frames and every 10 minutes) when its
-``--runs`` folder is still there. ``--ks`` (none: no SWB row), ``--no-dvrl`` and
-``--observability`` run part of the grid (rl.json and rl.png then hold that part; a last call
-with the defaults gathers every kept run). The curve of a
-row is the greedy evaluation reward (``logger.num_test_episodes`` episodes per point) averaged
+Rows, every one trained by ``examples/a2c.py`` with the same A2C settings (:data:`TUNED`, chosen by
+``--tune`` on the ``oracle`` row only, on validation seeds) and frame budget, on the partially
+observable game and the fully observable one (``env.observable=true``), ``--seeds`` seeds each:
+
+- ``oracle``: the game's true state (``agent.input=oracle``, :mod:`torchrl_swb.game`): the ceiling
+  a perfect belief gives at this budget;
+- ``lstm``: the frames through a CNN -> LSTM (``agent.input=lstm``,
+  :mod:`torchrl_swb.baselines.pixel_lstm`): what a TorchRL user would pick for a POMDP without this plug-in;
+- ``SWB K = 10, 3, 1``: the belief of the shipped world model (``--model``, frozen);
+- ``DVRL`` (``examples/dvrl.py``: AESMC trained with the A2C loss) live, at ``--dvrl-frames``.
+
+Computed, not trained, and printed with every table: ``greedy-oracle`` (each step the best action
+of the true state) and ``random`` (uniform actions), on the evaluation seeds.
+
+The game's actions change nothing in the world, so every row but DVRL trains on a **belief cache**
+(``outputs/rl_cache/``, recorded once per (what the agent reads, K, observability) by
+:func:`torchrl_swb.game.record_belief_cache`; every row trains on the same ``--cache-episodes``
+episodes, those of seeds 100+) and
+evaluates live (``logger.num_test_episodes`` fresh episodes per point, seeds 1000+). Every run
+writes its outputs under ``--runs`` (an ignored folder) and its ``summary.json`` is copied to
+``--keep`` (``benchmarks/results/rl_runs/``, committed, a few KB a run); a run whose kept summary
+of the same budget exists is not run again, so the grid resumes after an interruption, also on a
+fresh clone in a later session, and a run killed half-way goes on from its last checkpoint
+(``resume=true``) when its ``--runs`` folder is still there. ``--rows``, ``--ks`` and
+``--observability`` run part of the grid (rl.json and rl.png then hold that part; a last call with
+the defaults gathers every kept run). The curve of a row is the greedy evaluation reward averaged
 over seeds, shaded by the standard error. Writes benchmarks/results/rl.json and rl.png with the
 frame budget and every setting used.
 """
@@ -40,11 +56,38 @@ from _belief import RESULTS, ROOT, pyplot, save_figure, write  # noqa: E402
 EXAMPLES = ROOT / "examples"
 
 
+#: A2C settings of every row, chosen on the oracle row by --tune (benchmarks/results/rl_tuning.json;
+#: docs/experiments/rl.md): the game is a contextual bandit (a step's reward depends on that step's
+#: state and action only, and actions change nothing), so the discount and GAE's lambda are 0
+TUNED = {"loss.gamma": 0.0, "loss.gae_lambda": 0.0, "optim.lr": 1e-3, "loss.entropy_coeff": 0.01,
+         "env.num_envs": 32, "collector.frames_per_batch": 640}
+#: the candidates --tune tries (each a change to TUNE_BASE), on validation seeds
+TUNE_BASE = {"loss.gamma": 0.0, "loss.gae_lambda": 0.0, "optim.lr": 1e-3, "loss.entropy_coeff": 0.01,
+             "env.num_envs": 32, "collector.frames_per_batch": 640}
+TUNE_GRID = [
+    {},
+    {"optim.lr": 3e-3},
+    {"optim.lr": 3e-4},
+    {"loss.entropy_coeff": 0.001},
+    {"env.num_envs": 8, "collector.frames_per_batch": 160},  # 4x the updates per frame
+    {"loss.gamma": 0.99, "loss.gae_lambda": 0.95, "optim.lr": 3e-4},  # examples/a2c.yaml's own
+]
+ROWS = ("oracle", "lstm", "swb", "dvrl")
+DEFAULT_MODEL = "branching_sprites_colour"
+
+
 def grid(args) -> list[dict]:
-    rows = [{"label": f"SWB K={k}", "script": "a2c.py", "overrides": [f"world_model.num_particles={k}"]}
-            for k in args.ks]
-    if (EXAMPLES / "dvrl.py").exists() and not args.no_dvrl:
-        rows.append({"label": "DVRL", "script": "dvrl.py", "overrides": []})
+    rows = []
+    if "oracle" in args.rows:
+        rows.append({"label": "oracle", "script": "a2c.py", "overrides": ["agent.input=oracle"], "cache": "truth"})
+    if "lstm" in args.rows:
+        rows.append({"label": "lstm", "script": "a2c.py", "overrides": ["agent.input=lstm"], "cache": "truth"})
+    if "swb" in args.rows:
+        rows += [{"label": f"SWB K={k}", "script": "a2c.py", "cache": ("swb", k),
+                  "overrides": [f"world_model.pretrained={args.model}", f"world_model.num_particles={k}"]}
+                 for k in args.ks]
+    if "dvrl" in args.rows and (EXAMPLES / "dvrl.py").exists() and not args.no_dvrl:
+        rows.append({"label": "DVRL", "script": "dvrl.py", "overrides": [], "cache": None})
     runs = []  # seed-major: every row and observability gets seed 0 before any gets seed 1
     kinds = {"both": (False, True), "partial": (False,), "full": (True,)}[args.observability]
     for seed in range(args.seeds):
@@ -53,6 +96,49 @@ def grid(args) -> list[dict]:
                 name = f"{row['label'].replace(' ', '_').replace('=', '')}/{'full' if observable else 'partial'}/seed{seed}"
                 runs.append({**row, "observable": observable, "seed": seed, "name": name})
     return runs
+
+
+def cache_path(run: dict, args) -> Path | None:
+    """The belief cache a run trains on (None: it trains live)."""
+    obs = "full" if run["observable"] else "partial"
+    if run["cache"] is None:
+        return None
+    if run["cache"] == "truth":
+        return Path(args.cache_dir) / f"truth_{obs}"
+    _, k = run["cache"]
+    model = "tiny_random" if args.quick else args.model
+    return Path(args.cache_dir) / f"{model}_K{k}_{obs}"
+
+
+def ensure_caches(runs: list[dict], args) -> None:
+    """Record every cache the runs need that is not there yet (its cache.json is written last)."""
+    from torchrl_swb.game import cache_meta, record_belief_cache
+
+    todo = {}
+    for run in runs:
+        path = cache_path(run, args)
+        if path is not None:
+            todo[path] = run
+    for path, run in todo.items():
+        try:
+            meta = cache_meta(path)
+            if meta["num_episodes"] >= args.cache_episodes and meta["max_steps"] == args.max_steps:
+                continue  # a larger cache of the same seeds holds these episodes first
+        except (FileNotFoundError, ValueError):
+            pass
+        model, k = None, None
+        if run["cache"] != "truth":
+            from torchrl_swb import SWBConfig, SWBWorldModel
+
+            k = run["cache"][1]
+            model = SWBWorldModel(SWBConfig.tiny()) if args.quick else SWBWorldModel.from_pretrained(args.model)
+        t0 = time.time()
+        torch.set_num_threads(args.threads)
+        record_belief_cache(path, model, num_episodes=args.cache_episodes, num_particles=k or 1,
+                            observable=run["observable"], seed=100, num_envs=8, max_steps=args.max_steps,
+                            pixels=run["cache"] == "truth", overwrite=True, progress=not args.quick,
+                            model_name=None if model is None or args.quick else f"pretrained:{args.model}")
+        print(f"cache {path}: {args.cache_episodes} episodes in {time.time() - t0:.0f} s", flush=True)
 
 
 def resumable(out: Path) -> bool:
@@ -66,24 +152,53 @@ def resumable(out: Path) -> bool:
         return False
 
 
+def settings(args) -> dict:
+    """The A2C settings of every row: TUNED, with --set's changes."""
+    return {**TUNED, **dict(kv.split("=", 1) for kv in args.set)}
+
+
 def command(run: dict, args, *, resume: bool = False) -> list[str]:
     out = Path(args.runs) / run["name"]
+    frames = args.dvrl_frames if run["script"] == "dvrl.py" else args.frames
     cmd = [sys.executable, str(EXAMPLES / run["script"]), *run["overrides"], f"env.observable={str(run['observable']).lower()}",
-           f"env.seed={run['seed']}", f"collector.total_frames={args.frames}", f"logger.test_interval={args.test_interval}",
-           f"logger.out={out}", "logger.progress=false", "logger.backend=csv", f"threads={args.threads}"]
+           f"env.seed={run['seed'] + args.seed_offset}", f"collector.total_frames={frames}",
+           f"logger.test_interval={args.test_interval}", f"logger.num_test_episodes={args.test_episodes}",
+           f"logger.out={out}", "logger.progress=false", "logger.backend=csv", f"threads={args.threads}",
+           f"env.max_steps={args.max_steps}"]
+    if run["script"] == "a2c.py":
+        cmd += [f"{k}={v}" for k, v in settings(args).items()]
+        path = cache_path(run, args)
+        if path is not None:
+            cmd += [f"env.cache={path}", f"env.cache_episodes={args.cache_episodes}"]
     if resume:
         cmd.append("resume=true")
     if args.quick:
-        cmd += ["world_model.random_init=true", "world_model.random_init_preset=tiny", "env.batched=serial",
-                "env.num_envs=2", "env.max_steps=10", "collector.frames_per_batch=20", "logger.num_test_episodes=2"]
+        cmd += ["env.batched=serial", "env.num_envs=2", "collector.frames_per_batch=20"]
+        if run["label"].startswith("SWB"):
+            cmd += ["world_model.random_init=true", "world_model.random_init_preset=tiny"]
         if run["script"] == "dvrl.py":
-            cmd = [c for c in cmd if not c.startswith("world_model.")] + ["model.preset=tiny"]
+            cmd += ["model.preset=tiny"]
     return cmd
 
 
 def kept(run: dict, args) -> Path:
     """Where the run's summary is kept across sessions."""
     return Path(args.keep) / f"{run['name'].replace('/', '__')}.json"
+
+
+def is_done(run: dict, args, keep: Path | None = None) -> bool:
+    """Whether the run's kept summary holds its budget: the collector ends at the first whole batch
+    at or past the budget, so the summary's frames lie in [budget, budget + one batch)."""
+    frames = _kept_frames(kept(run, args) if keep is None else keep)
+    if frames is None:
+        return False
+    if run["script"] == "a2c.py":
+        batch = int(dict(settings(args)).get("collector.frames_per_batch", 1))
+        if args.quick:
+            batch = 20
+    else:
+        batch = 1
+    return budget(run, args) <= frames < budget(run, args) + batch
 
 
 def _kept_frames(keep: Path) -> int | None:
@@ -93,10 +208,14 @@ def _kept_frames(keep: Path) -> int | None:
     return json.loads(keep.read_text()).get("frames")
 
 
+def budget(run: dict, args) -> int:
+    return args.dvrl_frames if run["script"] == "dvrl.py" else args.frames
+
+
 def run_one(run: dict, args) -> dict:
     out = Path(args.runs) / run["name"]
     summary, keep = out / "summary.json", kept(run, args)
-    if _kept_frames(keep) == args.frames:
+    if is_done(run, args, keep):
         return {"name": run["name"], "status": "done before"}
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.time()
@@ -117,7 +236,7 @@ def curves(runs: list[dict], args) -> dict:
     rows: dict = {}
     for run in runs:
         summary = kept(run, args)
-        if _kept_frames(summary) != args.frames:
+        if not is_done(run, args, summary):
             continue
         evals = json.loads(summary.read_text())["eval_rewards"]
         key = f"{run['label']} ({'fully' if run['observable'] else 'partially'} observable)"
@@ -127,8 +246,10 @@ def curves(runs: list[dict], args) -> dict:
         frames = sorted(set.intersection(*(set(s) for s in seeds)))
         values = np.array([[s[f] for f in frames] for s in seeds])  # [seeds, points]
         se = values.std(0, ddof=1) / np.sqrt(len(seeds)) if len(seeds) > 1 else np.full(len(frames), np.nan)
+        final_se = float(values[:, -1].std(ddof=1) / np.sqrt(len(seeds))) if len(seeds) > 1 else float("nan")
         out[key] = {"frames": frames, "mean": values.mean(0), "se": se, "seeds": len(seeds),
-                    "final_mean": float(values[:, -1].mean()), **_late(frames, values, args.frames)}
+                    "final_mean": float(values[:, -1].mean()), "final_se": final_se,
+                    **_late(frames, values, frames[-1])}
     return out
 
 
@@ -147,12 +268,12 @@ def train_curves(runs: list[dict], args) -> dict:
     rows: dict = {}
     for run in runs:
         summary = kept(run, args)
-        if _kept_frames(summary) != args.frames:
+        if not is_done(run, args, summary):
             continue
         points = json.loads(summary.read_text()).get("train_reward_curve", [])
         bins: dict = {}
         for p in points:
-            end = min(args.frames, -(-int(p["frames"]) // args.test_interval) * args.test_interval)  # bin's right edge
+            end = min(budget(run, args), -(-int(p["frames"]) // args.test_interval) * args.test_interval)  # bin's right edge
             bins.setdefault(end, []).append(p["mean"])
         key = f"{run['label']} ({'fully' if run['observable'] else 'partially'} observable)"
         rows.setdefault(key, []).append({f: float(np.mean(v)) for f, v in bins.items()})
@@ -164,7 +285,7 @@ def train_curves(runs: list[dict], args) -> dict:
         values = np.array([[s[f] for f in frames] for s in seeds])
         se = values.std(0, ddof=1) / np.sqrt(len(seeds)) if len(seeds) > 1 else np.full(len(frames), np.nan)
         out[key] = {"frames": frames, "mean": values.mean(0), "se": se, "seeds": len(seeds),
-                    "first_mean": float(values[:, 0].mean()), **_late(frames, values, args.frames)}
+                    "first_mean": float(values[:, 0].mean()), **_late(frames, values, frames[-1])}
     return out
 
 
@@ -180,6 +301,8 @@ def plot(result: dict, path: Path) -> None:
                 x, y, se = np.array(c["frames"]), np.array(c["mean"], float), np.array(c["se"], float)
                 ax.plot(x, y, label=f"{key.split(' (')[0]} ({c['seeds']} seeds)")
                 ax.fill_between(x, y - se, y + se, alpha=0.2)
+            for (cname, c), style in zip(result.get("computed", {}).items(), ("--", ":")):
+                ax.axhline(c["mean"], color="k", ls=style, lw=1, label=f"{cname} (computed)")
             ax.set_title(f"{kind} observable: {label}", fontsize=10)
             ax.grid(alpha=0.3)
             ax.legend(fontsize=8)
@@ -190,18 +313,124 @@ def plot(result: dict, path: Path) -> None:
     save_figure(fig, path)
 
 
+def computed_rows(args) -> dict:
+    """greedy-oracle and random on ``--computed-episodes`` live episodes of the evaluation seeds
+    (1000+), each observability (the rewards do not depend on it: the same numbers twice)."""
+    from torchrl_swb.game import GreedyOraclePolicy, UniformRandomPolicy, make_game_env, play
+
+    out = {}
+    E = args.computed_episodes
+    batch = min(E, 20)
+    env = make_game_env(None, num_envs=batch, seed=1000, max_steps=args.max_steps)
+    try:
+        for label, policy in (("greedy-oracle", GreedyOraclePolicy()), ("random", UniformRandomPolicy(seed=0))):
+            env.set_seed(1000)
+            rewards = []
+            while len(rewards) < E:
+                rewards += play(policy, env, max_steps=args.max_steps)
+            r = np.array(rewards[:E])
+            out[label] = {"mean": float(r.mean()), "std": float(r.std(ddof=1)), "se": float(r.std(ddof=1) / np.sqrt(E)),
+                          "episodes": E}
+    finally:
+        env.close()
+    return out
+
+
+def table(result: dict) -> list[str]:
+    """The RL table: reward at the budget (final greedy evaluation, mean +- se over seeds), the
+    fraction of the way from random to the oracle row, frames and wall time."""
+    computed = result["computed"]
+    lines = [f"{'row':44s} {'reward':>16s} {'of oracle':>9s} {'frames':>9s} {'wall s':>8s}"]
+    for name, c in computed.items():
+        lines.append(f"{name + ' (computed)':44s} {c['mean']:+7.2f} +- {c['se']:5.2f} {'':>9s} {'-':>9s} {'-':>8s}")
+    for kind in ("partially", "fully"):
+        oracle = result["curves"].get(f"oracle ({kind} observable)")
+        for key, c in result["curves"].items():
+            if f"({kind} observable)" not in key:
+                continue
+            frac = ""
+            if oracle is not None and oracle["final_mean"] != computed["random"]["mean"]:
+                frac = f"{(c['final_mean'] - computed['random']['mean']) / (oracle['final_mean'] - computed['random']['mean']):9.2f}"
+            wall = result.get("wall_s", {}).get(key)
+            lines.append(f"{key:44s} {c['final_mean']:+7.2f} +- {c['final_se']:5.2f} {frac:>9s} {c['frames'][-1]:9d} "
+                         f"{'' if wall is None else f'{wall:8.0f}'}")
+    return lines
+
+
+def wall_times(runs: list[dict], args) -> dict:
+    """Median wall time of a row's kept runs (their summary's ``wall_s``)."""
+    rows: dict = {}
+    for run in runs:
+        path = kept(run, args)
+        if not is_done(run, args, path):
+            continue
+        w = json.loads(path.read_text()).get("wall_s")
+        if w is not None:
+            key = f"{run['label']} ({'fully' if run['observable'] else 'partially'} observable)"
+            rows.setdefault(key, []).append(float(w))
+    return {k: float(np.median(v)) for k, v in rows.items()}
+
+
+def tune(args) -> None:
+    """The TUNE_GRID candidates (``--candidates``, default all) on the oracle row, ``--tune-seeds``
+    validation seeds each (training cache seeds 100+, evaluation seeds 1200+: none of the table's),
+    partially observable game; then rl_tuning.json from every candidate run kept so far (so two
+    processes may each take some candidates)."""
+    keep = Path(args.keep).parent / "rl_tuning_runs"
+
+    def runs_of(i):
+        return [{"label": "oracle", "script": "a2c.py", "overrides": ["agent.input=oracle"], "cache": "truth",
+                 "observable": False, "seed": seed, "name": f"tune/cand{i}/seed{seed}"} for seed in range(args.tune_seeds)]
+
+    def sub(i):
+        return argparse.Namespace(**{**vars(args), "set": [f"{k}={v}" for k, v in {**TUNE_BASE, **TUNE_GRID[i]}.items()],
+                                     "seed_offset": 200, "keep": str(keep)})
+
+    for i in args.candidates if args.candidates is not None else range(len(TUNE_GRID)):
+        for run in runs_of(i):
+            ensure_caches([run], sub(i))
+            run_one(run, sub(i))
+    results, summary = [], []
+    for i, change in enumerate(TUNE_GRID):
+        finals = []
+        for run in runs_of(i):
+            path = kept(run, sub(i))
+            if not is_done(run, sub(i), path):
+                continue
+            evals = json.loads(path.read_text())["eval_rewards"]
+            finals.append(evals[-1]["mean"])
+            results.append({"candidate": i, "seed": run["seed"], "curve": [(e["frames"], e["mean"]) for e in evals]})
+        summary.append({"candidate": i, "change": change, "settings": {**TUNE_BASE, **change}, "seeds": len(finals),
+                        "mean_final": float(np.mean(finals)) if finals else None})
+    done = [c for c in summary if c["mean_final"] is not None]
+    best = max(done, key=lambda c: c["mean_final"]) if done else None
+    write({"frames_per_run": args.frames, "test_episodes": args.test_episodes, "computed": computed_rows(args),
+           "runs": results, "candidates": summary, "best": best}, Path(args.out).with_name("rl_tuning.json"))
+    for c in summary:
+        print(f"candidate {c['candidate']} {c['change'] or '(base)'}: {c['seeds']} seeds, final greedy eval "
+              f"{'-' if c['mean_final'] is None else format(c['mean_final'], '+.2f')}")
+    if best is not None:
+        print(f"best: candidate {best['candidate']} ({best['mean_final']:+.2f}): {best['settings']}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--rows", nargs="*", choices=ROWS, default=list(ROWS), help="which trained rows")
     parser.add_argument("--ks", type=int, nargs="*", default=[10, 3, 1], help="SWB rows' K (none: no SWB row)")
+    parser.add_argument("--model", default=DEFAULT_MODEL, help="the shipped world model of the SWB rows")
     parser.add_argument("--observability", choices=("both", "partial", "full"), default="both")
-    parser.add_argument("--seeds", type=int, default=3)
-    # 24 runs (4 rows x 2 observabilities x 3 seeds); measured ~125 frames/s a run at one thread beside
-    # another job (30k frames in 190-245 s), so 100k frames take ~14 min a run: ~6 h at one job, ~3 h at two.
-    # At 30k frames no row had learned (greedy evaluation rewards within +-1.75 of 0 at every point).
-    # DVRL (examples/dvrl.py, which flushes denormal floats; before the flush ~8 frames/s): a whole 100k run
-    # with its evaluations took 1,948-3,255 s at one thread beside another RL job, so the 6 take ~3.5-5.5 h at one job.
-    parser.add_argument("--frames", type=int, default=100_000, help="frames per run")
-    parser.add_argument("--test-interval", type=int, default=10_000)
+    parser.add_argument("--seeds", type=int, default=5)
+    parser.add_argument("--frames", type=int, default=500_000, help="frames per cached run (oracle, lstm, SWB)")
+    parser.add_argument("--dvrl-frames", type=int, default=100_000, help="frames per DVRL run (live: ~10-30 frames/s)")
+    parser.add_argument("--test-interval", type=int, default=50_000)
+    parser.add_argument("--test-episodes", type=int, default=20, help="fresh live episodes per evaluation point")
+    parser.add_argument("--computed-episodes", type=int, default=200, help="episodes of the greedy-oracle / random rows")
+    parser.add_argument("--cache-episodes", type=int, default=400,
+                        help="episodes every trained row trains on (the first of each cache: the same for every row)")
+    parser.add_argument("--cache-dir", default=str(ROOT / "outputs" / "rl_cache"))
+    parser.add_argument("--max-steps", type=int, default=100)
+    parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="change a TUNED setting")
+    parser.add_argument("--seed-offset", type=int, default=0, help=argparse.SUPPRESS)
     parser.add_argument("--jobs", type=int, default=1, help="runs at a time")
     parser.add_argument("--threads", type=int, default=1, help="torch threads per run")
     parser.add_argument("--no-dvrl", action="store_true")
@@ -211,24 +440,41 @@ def main() -> None:
                         help="run the grid from its last run backwards (a second process beside a first one)")
     parser.add_argument("--gather", action="store_true",
                         help="run nothing: write rl.json / rl.png from the kept runs (the others listed as missing)")
+    parser.add_argument("--tune", action="store_true", help="choose the A2C settings on the oracle row")
+    parser.add_argument("--candidates", type=int, nargs="*", default=None, help="--tune: which TUNE_GRID entries")
+    parser.add_argument("--tune-seeds", type=int, default=1, help="--tune: validation seeds per candidate")
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--out", default=str(RESULTS / "rl.json"))
     args = parser.parse_args()
+    for kv in args.set:
+        if "=" not in kv:
+            parser.error(f"--set takes KEY=VALUE, got {kv!r}")
     if args.quick:
-        args.ks, args.seeds, args.frames, args.test_interval = [3], 2, 40, 20
+        args.ks, args.seeds, args.frames, args.dvrl_frames, args.test_interval = [3], 2, 40, 40, 20
+        args.test_episodes, args.computed_episodes, args.cache_episodes, args.max_steps = 2, 4, 4, 10
+        if args.cache_dir == parser.get_default("cache_dir"):
+            args.cache_dir = str(Path(args.runs) / "cache")
+    if args.tune:
+        return tune(args)
     runs = grid(args)
     order = runs[::-1] if args.reverse else runs
     if args.gather:
-        done = {r["name"]: {"name": r["name"], "status": "kept" if _kept_frames(kept(r, args)) == args.frames
+        done = {r["name"]: {"name": r["name"], "status": "kept" if is_done(r, args)
                             else "missing"} for r in runs}
     else:
+        ensure_caches([r for r in runs if not is_done(r, args)], args)
         with ThreadPoolExecutor(max_workers=args.jobs) as pool:
             done = {s["name"]: s for s in pool.map(lambda r: run_one(r, args), order)}
     statuses = [done[r["name"]] for r in runs]
-    result = {"settings": {"quick": args.quick, "ks": args.ks, "seeds": args.seeds, "frames_per_run": args.frames,
-                           "test_interval": args.test_interval, "jobs": args.jobs, "threads": args.threads,
-                           "env": "swb/BranchingSpritesGame-v0", "commands": {r["name"]: command(r, args) for r in runs}},
-              "runs": statuses, "curves": curves(runs, args), "train_curves": train_curves(runs, args)}
+    result = {"settings": {"quick": args.quick, "rows": args.rows, "ks": args.ks, "model": args.model, "seeds": args.seeds,
+                           "frames_per_run": args.frames, "dvrl_frames_per_run": args.dvrl_frames,
+                           "test_interval": args.test_interval, "test_episodes": args.test_episodes,
+                           "cache_episodes": args.cache_episodes, "a2c": settings(args), "jobs": args.jobs,
+                           "threads": args.threads, "env": "swb/BranchingSpritesGame-v0",
+                           "commands": {r["name"]: command(r, args) for r in runs}},
+              "runs": statuses, "computed": computed_rows(args), "curves": curves(runs, args),
+              "train_curves": train_curves(runs, args), "wall_s": wall_times(runs, args)}
+    print("\n".join(table(result)))
     for key, c in result["curves"].items():
         t = result["train_curves"].get(key)
         print(f"{key:40s}: {c['seeds']} seeds; greedy eval reward final {c['final_mean']:+.2f}, from "

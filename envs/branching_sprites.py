@@ -130,6 +130,28 @@ def leaf_edge(x: np.ndarray, signs: np.ndarray) -> np.ndarray:
     return np.where(x >= SPLIT_X[-1], edge, -1)
 
 
+def reward_vector(visible, present, edge, color) -> np.ndarray:
+    """The game's reward of every action in one state: ``[..., 9]`` (index = action).
+
+    The rule of :meth:`BranchingSpritesEnv.step` (the env computes its reward with it): action 0
+    pays 0; action a in 1..8 pays the sum of :data:`REWARD_TABLE` at the current colour over the
+    sprites that are present, invisible and on leaf edge a - 1. Arguments are the ground truth of
+    the state the agent acts in, ``[..., J]`` each: ``gt_visible``, ``gt_present``, ``gt_edge``
+    (-1 off the leaves) and ``gt_color`` (-1 while absent). Batched over leading dimensions.
+
+    Example:
+        >>> reward_vector([False, True], [True, True], [2, 2], [1, 0]).tolist()
+        [0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0]
+    """
+    visible, present = np.asarray(visible, dtype=bool), np.asarray(present, dtype=bool)
+    edge, color = np.asarray(edge, dtype=np.int64), np.asarray(color, dtype=np.int64)
+    pays = present & ~visible & (edge >= 0)  # [..., J]
+    value = np.where(pays, REWARD_TABLE[np.clip(color, 0, None)], 0.0)  # [..., J]
+    onehot = edge[..., None] == np.arange(NUM_EDGES)  # [..., J, 8]
+    per_edge = (value[..., None] * onehot).sum(-2)  # [..., 8]
+    return np.concatenate([np.zeros(per_edge.shape[:-1] + (1,)), per_edge], -1)
+
+
 class BranchingSpritesEnv(gym.Env):
     """2D Branching Sprites (tracking variants) and its game; see the module docstring.
 
@@ -249,8 +271,8 @@ class BranchingSpritesEnv(gym.Env):
     def _reward(self, action: int) -> float:
         if not self.is_game or action == 0:
             return 0.0
-        hit = self.present & ~self.timer.visible & (leaf_edge(self.x, self.signs) == action - 1)
-        return float(REWARD_TABLE[self.color[hit]].sum())
+        edge = np.where(self.present, leaf_edge(self.x, self.signs), -1)
+        return float(reward_vector(self.timer.visible, self.present, edge, self.color)[action])
 
     # -------------------------------------------------------------- rendering
     def _observe(self) -> np.ndarray:

@@ -28,6 +28,8 @@ from omegaconf import DictConfig, OmegaConf
 from torchrl.objectives import A2CLoss
 from torchrl.objectives.value import GAE
 
+from torchrl_swb.baselines.pixel_lstm import recurrent_advantage
+
 if __package__:  # torchrl_swb.examples.a2c: the swb-a2c console script
     from . import rl_common as rl
 else:  # python examples/a2c.py: examples/ is on sys.path
@@ -47,8 +49,9 @@ def main(cfg: DictConfig) -> None:
     collector = None
     try:
         # --- algorithm: GAE + A2C ----------------------------------------------------------------------
+        recurrent = cfg.get("agent", {}).get("input", "belief") == "lstm"  # the pixel LSTM: [B, T] batches, BPTT
         advantage = GAE(gamma=cfg.loss.gamma, lmbda=cfg.loss.gae_lambda, value_network=critic,
-                        average_gae=cfg.loss.average_gae)
+                        average_gae=cfg.loss.average_gae, deactivate_vmap=recurrent)
         loss_module = A2CLoss(actor_network=actor, critic_network=critic, entropy_coeff=cfg.loss.entropy_coeff,
                               critic_coeff=cfg.loss.critic_coeff, loss_critic_type=cfg.loss.loss_critic_type)
         optimizer = torch.optim.Adam(loss_module.parameters(), lr=cfg.optim.lr, eps=cfg.optim.eps)
@@ -59,7 +62,8 @@ def main(cfg: DictConfig) -> None:
 
         def checkpoint(frames):
             rl.save_checkpoint(record.out / "checkpoint.pt", actor=actor, critic=critic, optimizer=optimizer,
-                               frames=frames, world_model_config=model.config, settings=settings, record=record)
+                               frames=frames, world_model_config=None if model is None else model.config,
+                               settings=settings, record=record)
 
         # --- training loop ---------------------------------------------------------------------------------
         frames, collector, clock = rl.start_training(cfg, "a2c", train_env=train_env, actor=actor,
@@ -68,11 +72,15 @@ def main(cfg: DictConfig) -> None:
         pbar = tqdm.tqdm(total=cfg.collector.total_frames, initial=frames, disable=not cfg.logger.progress)
         for batch in collector or []:  # [num_envs, frames_per_batch // num_envs]
             before, frames = frames, frames + batch.numel()
-            with torch.no_grad():
-                batch = advantage(batch)
-            losses = rl.gradient_step(loss_module, optimizer, batch.reshape(-1), max_grad_norm=cfg.optim.max_grad_norm)
+            if recurrent:  # GAE and the loss replay each env's [T] steps through the LSTM
+                batch = recurrent_advantage(advantage, batch)
+            else:
+                with torch.no_grad():
+                    batch = advantage(batch)
+                batch = batch.reshape(-1)
+            losses = rl.gradient_step(loss_module, optimizer, batch, max_grad_norm=cfg.optim.max_grad_norm)
             rl.check_finite(losses, frames)
-            record.train_batch(frames, batch, losses)
+            record.train_batch(frames, batch, losses)  # flat or [B, T]: it reads finished episodes
             collector.update_policy_weights_()
             if rl.crossed(cfg.logger.test_interval, before, frames):
                 mean = record.evaluate(frames, actor, eval_env, max_steps=cfg.env.max_steps)

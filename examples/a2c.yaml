@@ -9,6 +9,13 @@ env:
   image_size: null               # null: the world model's; any other value must equal it
   observable: false              # true: hidden sprites drawn hollow (the fully observable game)
   seed: 0
+  cache: null                    # a belief cache folder (torchrl_swb.game.record_belief_cache; benchmarks/rl.py writes
+                                 # them): training replays it (the game's actions change nothing), evaluation stays live
+  cache_episodes: null           # train on the cache's first this many episodes (null: all)
+agent:
+  input: belief                  # belief (the world model's, through a BeliefEncoder) | oracle (the game's true state:
+                                 # the ceiling a perfect belief gives; no world model) | lstm (a2c only: the frames
+                                 # through a CNN -> LSTM, torchrl_swb.baselines.pixel_lstm; no world model)
 world_model:
   checkpoint: null               # a model.pt of examples/pretrain.py (wins over `pretrained`)
   pretrained: branching_sprites  # a shipped name for SWBWorldModel.from_pretrained
@@ -67,6 +74,8 @@ hydra:
         env.batched=KIND              parallel (ParallelEnv) | serial (SerialEnv) [${env.batched}]
         env.max_steps=T               episode length [${env.max_steps}]
         env.observable=BOOL           hidden sprites drawn hollow [${env.observable}]
+        env.cache=DIR                 train on a belief cache (evaluation live) [${env.cache}]
+        agent.input=KIND              belief | oracle (the true state) | lstm (pixels, a2c) [${agent.input}]
         world_model.pretrained=NAME   a shipped world model [${world_model.pretrained}]
         world_model.checkpoint=FILE   a model.pt of swb-pretrain (wins when set) [${world_model.checkpoint}]
         world_model.num_particles=K   particles of the belief [${world_model.num_particles}]

@@ -49,6 +49,8 @@ def main(cfg: DictConfig) -> None:
                          f"collector.frames_per_batch={cfg.collector.frames_per_batch}")
     num_mini_batches = cfg.collector.frames_per_batch // cfg.loss.mini_batch_size
 
+    if cfg.agent.input == "lstm":
+        raise ValueError("agent.input=lstm runs with examples/a2c.py (PPO's minibatches would cut the LSTM's sequences)")
     # --- world model, envs, agent ----------------------------------------------------------------
     model, train_env, eval_env, actor, critic = rl.build_run(cfg)
     collector = None
@@ -70,7 +72,8 @@ def main(cfg: DictConfig) -> None:
 
         def checkpoint(frames):
             rl.save_checkpoint(record.out / "checkpoint.pt", actor=actor, critic=critic, optimizer=optimizer,
-                               frames=frames, world_model_config=model.config, settings=settings, record=record)
+                               frames=frames, world_model_config=None if model is None else model.config,
+                               settings=settings, record=record)
 
         # --- training loop ---------------------------------------------------------------------------------
         frames, collector, clock = rl.start_training(cfg, "ppo", train_env=train_env, actor=actor,

@@ -116,8 +116,12 @@ def fit_aesmc_probe(model, dataset, cfg: DictConfig, out: Path) -> None:
 
     E = min(cfg.probe.episodes, dataset.shape[0])
     part = dataset[:E]
+    actions = None
+    if model.config.num_actions > 0:  # the dataset holds at step t the action taken after x_t; the model reads a_{t-1}
+        actions = torch.cat((torch.zeros_like(part["action"][:, :1]), part["action"][:, :-1]), 1)
     t0 = time.time()
     fit = fit_probe(model, part["pixels"], part["gt_position"], part["gt_visible"], gt_present=part["gt_present"],
+                    actions=actions,
                     iterations=cfg.probe.iterations, lr=cfg.probe.lr, num_particles=10,
                     batch_size=cfg.probe.batch_size, generator=torch.Generator().manual_seed(0))
     path = save_probe(fit.probe, out / "model_probe.pt")

@@ -55,6 +55,7 @@ from torchrl_swb.viz import episode_from_rollout, log_belief
 #: keys of the two embeddings (distinct, so the critic never overwrites the actor's in a batch)
 ACTOR_EMBEDDING, CRITIC_EMBEDDING, LOGITS = "actor_belief_embedding", "critic_belief_embedding", "logits"
 EPISODE_REWARD = "episode_reward"
+NUM_GAME_ACTIONS = 9  # the Branching Sprites Game's Discrete(9)
 BATCHED_ENVS = {"parallel": ParallelEnv, "serial": SerialEnv}
 PRETRAIN_HINT = (
     "pretrain one with `python examples/pretrain.py` (writes outputs/pretrain/model.pt) and pass "
@@ -100,11 +101,11 @@ def load_world_model(*, checkpoint: str | None = None, pretrained: str | None = 
 
 # ------------------------------------------------------------------------------------------ envs
 def make_belief_env(env_id: str, transform, *, image_size: int, num_envs: int = 4, batched: str = "parallel",
-                    seed: int = 0, max_steps: int = 100, observable: bool = False) -> TransformedEnv:
+                    seed: int = 0, max_steps: int = 100, observable: bool = False, transforms=()) -> TransformedEnv:
     """``TransformedEnv(ParallelEnv(num_envs, gym env), Compose(transform, RewardSum, StepCounter))``.
 
     ``transform`` is the belief transform (``SWBTransform``, or ``DVRLTransform`` for the DVRL
-    baseline); it sits outside the batched env, so its model runs once per step for all envs in
+    baseline; ``None``: none, the agent reads the frames), ``transforms`` more after it; it sits outside the batched env, so its model runs once per step for all envs in
     this process (TORCHRL_NOTES). The envs render ``image_size`` frames.
 
     Raises:
@@ -116,7 +117,9 @@ def make_belief_env(env_id: str, transform, *, image_size: int, num_envs: int = 
         raise ValueError(f"env.num_envs must be a positive int, got {num_envs!r}")
     factory = functools.partial(make_torchrl_env, env_id, ground_truth=False, image_size=image_size,
                                 max_steps=max_steps, observable=observable)  # picklable for spawn
-    env = TransformedEnv(BATCHED_ENVS[batched](num_envs, factory), Compose(transform, RewardSum(), StepCounter()))
+    belief = [] if transform is None else [transform]
+    env = TransformedEnv(BATCHED_ENVS[batched](num_envs, factory),
+                         Compose(*belief, *transforms, RewardSum(), StepCounter()))
     try:
         env.set_seed(seed)
     except BaseException:  # a batched env left open keeps its workers (and the interpreter) alive
@@ -154,24 +157,118 @@ def make_env(env_id: str, model: SWBWorldModel, *, num_envs: int = 4, batched: s
 
 
 # ---------------------------------------------------------------------------------------- agent
+#: what the agent reads: the belief of the world model, the game's true state (the ceiling row), or
+#: the frames through a CNN -> LSTM (the recurrent baseline without a world model)
+AGENT_INPUTS = ("belief", "oracle", "lstm")
+
+
+def world_model_label(wm) -> str:
+    """The world model a run's belief comes from: its checkpoint path, else its shipped name."""
+    return str(wm.checkpoint) if wm.checkpoint else f"pretrained:{wm.pretrained}"
+
+
+def make_cached_env(path, *, num_envs: int, seed: int, max_steps: int, observable: bool, num_particles: int | None,
+                    model_label: str | None, pixels: bool = False, transforms=(),
+                    num_episodes: int | None = None) -> TransformedEnv:
+    """Training env that replays a belief cache (:class:`torchrl_swb.game.CachedGameEnv`, random
+    episode order) with ``RewardSum`` and ``StepCounter``. The cache must have been recorded with the
+    run's settings (``observable``, ``max_steps``, K and world model when the agent reads the belief).
+
+    Raises:
+        FileNotFoundError: no cache at ``path``. ValueError: a cache recorded with other settings.
+    """
+    from torchrl_swb.game import CachedGameEnv, cache_meta
+
+    meta = cache_meta(path)
+    want = {"observable": bool(observable), "max_steps": max_steps}
+    if pixels:
+        want["pixels"] = True
+    if num_particles is not None:
+        want.update(belief=True, num_particles=num_particles)
+        if meta.get("model") is not None and model_label is not None:
+            want["model"] = model_label
+    wrong = {k: (meta.get(k), v) for k, v in want.items() if meta.get(k) != v}
+    if wrong:
+        raise ValueError(f"env.cache={str(path)!r} was recorded with other settings (cache, run): {wrong}")
+    return TransformedEnv(CachedGameEnv(path, num_envs=num_envs, order="random", seed=seed, num_episodes=num_episodes),
+                          Compose(*transforms, RewardSum(), StepCounter()))
+
+
+def make_oracle_env(*, num_envs: int, seed: int, max_steps: int, observable: bool) -> TransformedEnv:
+    """The live game with its true state as the agent's input (``"oracle"``, no world model)."""
+    from torchrl_swb.game import make_game_env
+
+    env = make_game_env(None, num_envs=num_envs, seed=seed, max_steps=max_steps, observable=observable)
+    env.append_transform(RewardSum())
+    env.append_transform(StepCounter())
+    return env
+
+
 def build_run(cfg) -> tuple:
     """The pieces both scripts build from their hydra config, in order: the world model
-    (``cfg.world_model``), the training env (``cfg.env``), the serial evaluation env
-    (``cfg.logger.num_test_episodes`` envs, seeds + 1000) and the actor and critic
-    (``cfg.model``). Returns ``(model, train_env, eval_env, actor, critic)``."""
+    (``cfg.world_model``; ``None`` when ``agent.input=oracle``), the training env (``cfg.env``; a
+    replay of ``env.cache`` when set), the serial evaluation env (always live;
+    ``cfg.logger.num_test_episodes`` envs, seeds + 1000) and the actor and critic (``cfg.model``).
+    Returns ``(model, train_env, eval_env, actor, critic)``.
+
+    Raises:
+        ValueError: an unknown ``agent.input``; ``env.cache`` recorded with other settings.
+    """
     wm = cfg.world_model
-    model = load_world_model(checkpoint=wm.checkpoint, pretrained=wm.pretrained, random_init=wm.random_init,
-                             random_init_preset=wm.random_init_preset)
+    agent_input = cfg.get("agent", {}).get("input", "belief")
+    if agent_input not in AGENT_INPUTS:
+        raise ValueError(f"agent.input must be one of {list(AGENT_INPUTS)}, got {agent_input!r}")
+    cache = cfg.env.get("cache")
+    model = None
+    if agent_input == "belief":
+        model = load_world_model(checkpoint=wm.checkpoint, pretrained=wm.pretrained, random_init=wm.random_init,
+                                 random_init_preset=wm.random_init_preset)
     env_kwargs = dict(num_particles=wm.num_particles, num_files=wm.num_files, max_steps=cfg.env.max_steps,
                       image_size=cfg.env.image_size, observable=cfg.env.observable)
-    train_env = make_env(cfg.env.id, model, num_envs=cfg.env.num_envs, batched=cfg.env.batched,
-                         seed=cfg.env.seed, **env_kwargs)
+
+    lstm = None
+    if agent_input == "lstm":  # the networks first: every env gets its own InitTracker and primer
+        from torchrl.data import Categorical
+
+        from torchrl_swb.baselines.pixel_lstm import PixelLSTMConfig, lstm_transforms, make_lstm_actor_critic
+
+        image_size = cfg.env.image_size or 64
+        actor, critic, _ = make_lstm_actor_critic(
+            NUM_GAME_ACTIONS, Categorical(NUM_GAME_ACTIONS, dtype=torch.int64),
+            PixelLSTMConfig(image_size=image_size, embedding_dim=cfg.model.embedding_dim,
+                            lstm_hidden=cfg.model.hidden_dim, head_hidden=cfg.model.hidden_dim))
+        lstm = functools.partial(lstm_transforms, actor)
+
+    def live(num_envs, batched, seed):
+        if agent_input == "oracle":
+            return make_oracle_env(num_envs=num_envs, seed=seed, max_steps=cfg.env.max_steps,
+                                   observable=cfg.env.observable)
+        if agent_input == "lstm":
+            return make_belief_env(cfg.env.id, None, image_size=image_size, num_envs=num_envs, batched=batched,
+                                   seed=seed, max_steps=cfg.env.max_steps, observable=cfg.env.observable,
+                                   transforms=lstm())
+        return make_env(cfg.env.id, model, num_envs=num_envs, batched=batched, seed=seed, **env_kwargs)
+
+    if cache:
+        train_env = make_cached_env(cache, num_envs=cfg.env.num_envs, seed=cfg.env.seed, max_steps=cfg.env.max_steps,
+                                    observable=cfg.env.observable,
+                                    num_particles=wm.num_particles if agent_input == "belief" else None,
+                                    model_label=None if wm.random_init else world_model_label(wm),
+                                    pixels=agent_input == "lstm", transforms=lstm() if lstm else (),
+                                    num_episodes=cfg.env.get("cache_episodes"))
+    else:
+        train_env = live(cfg.env.num_envs, cfg.env.batched, cfg.env.seed)
     eval_env = None
     try:
-        eval_env = make_env(cfg.env.id, model, num_envs=cfg.logger.num_test_episodes, batched="serial",
-                            seed=cfg.env.seed + 1000, **env_kwargs)
-        actor, critic = make_actor_critic(model.config, train_env.action_spec.n, train_env.action_spec,
-                                          embedding_dim=cfg.model.embedding_dim, hidden_dim=cfg.model.hidden_dim)
+        eval_env = live(cfg.logger.num_test_episodes, "serial", cfg.env.seed + 1000)
+        if agent_input == "oracle":
+            actor, critic = make_oracle_actor_critic(eval_env.observation_spec["oracle"].shape[-1],
+                                                     train_env.action_spec.n, train_env.action_spec,
+                                                     embedding_dim=cfg.model.embedding_dim,
+                                                     hidden_dim=cfg.model.hidden_dim)
+        elif agent_input == "belief":
+            actor, critic = make_actor_critic(model.config, train_env.action_spec.n, train_env.action_spec,
+                                              embedding_dim=cfg.model.embedding_dim, hidden_dim=cfg.model.hidden_dim)
     except BaseException:  # no worker of the training env left running
         with contextlib.suppress(Exception):
             close_run(None, train_env, eval_env)
@@ -205,6 +302,28 @@ def make_actor_critic(config: SWBConfig, num_actions: int, action_spec=None, *, 
         BeliefEncoder(config, out_features=embedding_dim, hidden=hidden_dim, out_key=CRITIC_EMBEDDING),
         ValueOperator(_head(embedding_dim, 1, hidden_dim), in_keys=[CRITIC_EMBEDDING]),
     )
+    return actor, critic
+
+
+def make_oracle_actor_critic(in_features: int, num_actions: int, action_spec=None, *, embedding_dim: int = 128,
+                             hidden_dim: int = 128) -> tuple[ProbabilisticActor, TensorDictSequential]:
+    """:func:`make_actor_critic` with the game's true state (``"oracle"``, ``[*B, in_features]``) in
+    place of the belief: each encoder is an MLP (``hidden_dim`` -> ``embedding_dim``), the heads the same."""
+    if num_actions < 2:
+        raise ValueError(f"num_actions must be >= 2 for a policy to choose, got {num_actions}")
+
+    def encoder(out_key):
+        return TensorDictModule(MLP(in_features=in_features, out_features=embedding_dim, num_cells=[hidden_dim],
+                                    activation_class=nn.ReLU), in_keys=["oracle"], out_keys=[out_key])
+
+    actor_body = TensorDictSequential(
+        encoder(ACTOR_EMBEDDING),
+        TensorDictModule(_head(embedding_dim, num_actions, hidden_dim), in_keys=[ACTOR_EMBEDDING], out_keys=[LOGITS]),
+    )
+    actor = ProbabilisticActor(actor_body, in_keys=[LOGITS], spec=action_spec,
+                               distribution_class=torch.distributions.Categorical, return_log_prob=True)
+    critic = TensorDictSequential(encoder(CRITIC_EMBEDDING),
+                                  ValueOperator(_head(embedding_dim, 1, hidden_dim), in_keys=[CRITIC_EMBEDDING]))
     return actor, critic
 
 
@@ -278,7 +397,7 @@ def _atomic(path: Path, write) -> Path:
     return path
 
 
-def save_checkpoint(path, *, actor, critic, optimizer, frames: int, world_model_config: SWBConfig,
+def save_checkpoint(path, *, actor, critic, optimizer, frames: int, world_model_config: SWBConfig | None,
                     settings: dict, record: "RunRecord | None" = None, extra: dict | None = None) -> Path:
     """Write actor, critic and optimizer state atomically (a temporary file, then ``os.replace``).
 
@@ -288,7 +407,8 @@ def save_checkpoint(path, *, actor, critic, optimizer, frames: int, world_model_
     """
     state = {"format": "torchrl_swb.rl_agent", "frames": frames, "actor": actor.state_dict(),
              "critic": critic.state_dict(), "optimizer": optimizer.state_dict(),
-             "world_model_config": world_model_config.to_dict(), "settings": settings}
+             "world_model_config": None if world_model_config is None else world_model_config.to_dict(),
+             "settings": settings}
     if record is not None:
         state.update(record=record.state(), rng=torch.get_rng_state())
     clash = sorted(set(extra or {}) & set(state))

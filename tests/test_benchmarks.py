@@ -96,24 +96,31 @@ def test_collector_speed_quick(tmp_path):
 
 
 def test_rl_benchmark_quick_runs_the_grid_and_resumes(tmp_path):
-    cmd = [sys.executable, str(ROOT / "benchmarks" / "rl.py"), "--quick", "--no-dvrl", "--runs", str(tmp_path / "runs"),
-           "--keep", str(tmp_path / "kept"), "--out", str(tmp_path / "rl.json")]
+    cmd = [sys.executable, str(ROOT / "benchmarks" / "rl.py"), "--quick", "--rows", "oracle", "swb", "--runs",
+           str(tmp_path / "runs"), "--keep", str(tmp_path / "kept"), "--out", str(tmp_path / "rl.json")]
     res = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     assert res.returncode == 0, res.stderr[-4000:] + res.stdout[-2000:]
     result = json.loads((tmp_path / "rl.json").read_text())
-    assert [r["status"] for r in result["runs"]] == ["ran"] * 4
-    assert set(result["curves"]) == {"SWB K=3 (partially observable)", "SWB K=3 (fully observable)"}
+    assert [r["status"] for r in result["runs"]] == ["ran"] * 8
+    assert set(result["curves"]) == {f"{row} ({kind} observable)" for row in ("oracle", "SWB K=3")
+                                     for kind in ("partially", "fully")}
+    # the computed rows: the greedy ceiling never loses reward; both on the same evaluation episodes
+    assert result["computed"]["greedy-oracle"]["mean"] >= 0 and result["computed"]["random"]["episodes"] == 4
+    # every trained row ran on its belief cache (recorded once, under the runs folder in --quick)
+    assert all(any(c.startswith("env.cache=") for c in cmd) for cmd in result["settings"]["commands"].values())
+    assert sorted(p.name for p in (tmp_path / "runs" / "cache").iterdir()) == [
+        "tiny_random_K3_full", "tiny_random_K3_partial", "truth_full", "truth_partial"]
     assert all(c["seeds"] == 2 and c["frames"][-1] == 40 for c in result["curves"].values())
     # training episodes binned per test interval, one curve per row as for the evaluations
     assert set(result["train_curves"]) == set(result["curves"])
     assert all(c["seeds"] == 2 and c["frames"] == [20, 40] for c in result["train_curves"].values())
-    assert len(list((tmp_path / "kept").glob("*.json"))) == 4
+    assert len(list((tmp_path / "kept").glob("*.json"))) == 8
     # a fresh clone has the kept summaries but no run folders: nothing reruns, the curves are the same
     cmd[cmd.index("--runs") + 1] = str(tmp_path / "fresh_runs")
     again = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     assert again.returncode == 0
     assert json.loads((tmp_path / "rl.json").read_text())["curves"] == result["curves"]
-    assert [r["status"] for r in json.loads((tmp_path / "rl.json").read_text())["runs"]] == ["done before"] * 4
+    assert [r["status"] for r in json.loads((tmp_path / "rl.json").read_text())["runs"]] == ["done before"] * 8
     assert (tmp_path / "rl.png").exists()
     # a kept summary of another frame budget is neither reused nor plotted: that run runs again
     other = sorted((tmp_path / "kept").glob("*.json"))[0]
@@ -129,8 +136,9 @@ def test_rl_benchmark_quick_runs_the_grid_and_resumes(tmp_path):
     fourth = subprocess.run(cmd + ["--observability", "full"], capture_output=True, text=True, timeout=600)
     assert fourth.returncode == 0, fourth.stderr[-3000:]
     partial_grid = json.loads((tmp_path / "rl.json").read_text())
-    assert set(partial_grid["curves"]) == {"SWB K=3 (fully observable)"}  # --observability: that part only
-    assert sorted(r["status"] for r in partial_grid["runs"]) == ["done before", "ran"]
+    # --observability: that part only
+    assert set(partial_grid["curves"]) == {"SWB K=3 (fully observable)", "oracle (fully observable)"}
+    assert sorted(r["status"] for r in partial_grid["runs"]) == ["done before"] * 3 + ["ran"]
     log = (tmp_path / "fresh_runs" / other.stem.replace("__", "/") / "stdout.log").read_text()
     assert "resumed at 40 frames" in log
     assert json.loads(other.read_text())["frames"] == 40
@@ -138,7 +146,7 @@ def test_rl_benchmark_quick_runs_the_grid_and_resumes(tmp_path):
     other.unlink()
     gathered = subprocess.run(cmd + ["--gather"], capture_output=True, text=True, timeout=600)
     assert gathered.returncode == 0, gathered.stderr[-3000:]
-    assert "1 of 4 runs not kept yet" in gathered.stdout
+    assert "1 of 8 runs not kept yet" in gathered.stdout
     statuses = {r["name"]: r["status"] for r in json.loads((tmp_path / "rl.json").read_text())["runs"]}
     assert statuses.pop(other.stem.replace("__", "/")) == "missing" and set(statuses.values()) == {"kept"}
     assert not other.exists()
@@ -159,3 +167,17 @@ def test_appearance_benchmark_smoke(tmp_path):
     s = json.loads(out.read_text())["sprites"]
     assert s["num_visible_object_steps"] > 0 and 0 <= s["visible_colour_match"] <= 1
     assert s["frame_colour_match"] == 1.0
+
+
+def test_rl_probe_quick(tmp_path):
+    """benchmarks/rl_probe.py --quick: the probe on the true state and on a tiny model's belief; the
+    greedy ceiling bounds what acting on any probe collects."""
+    out = tmp_path / "rl_probe.json"
+    res = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "rl_probe.py"), "--quick", "--observability",
+                          "partial", "--cache-dir", str(tmp_path / "cache"), "--out", str(out)],
+                         capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr[-4000:]
+    rows = json.loads(out.read_text())["rows"]
+    assert set(rows) == {"oracle (partially observable)", "SWB K=2 (partially observable)"}
+    for r in rows.values():
+        assert r["argmax_reward"] <= r["greedy_ceiling"] + 1e-6 and r["test_episodes"] == 2

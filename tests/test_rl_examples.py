@@ -265,3 +265,39 @@ def test_an_evaluation_logs_the_belief_picture_of_its_first_episode(tmp_path):
                                                         ["belief_40.mp4", "belief_strip_40.mp4"])
     assert not any((tmp_path / "off" / "logs" / "run" / "videos").iterdir())
     assert env.is_closed
+
+
+@pytest.fixture(scope="module")
+def truth_cache(tmp_path_factory):
+    """A 10-step cache of the true state and the frames (no world model), partially observable."""
+    from torchrl_swb.game import record_belief_cache
+
+    return record_belief_cache(tmp_path_factory.mktemp("cache") / "truth", None, num_episodes=4, num_envs=2,
+                               max_steps=10, pixels=True, progress=False)
+
+
+CACHED = ["env.num_envs=2", "env.max_steps=10", "collector.frames_per_batch=20", "collector.total_frames=40",
+          "logger.num_test_episodes=2", "logger.test_interval=20", "logger.progress=false", "threads=1",
+          "model.embedding_dim=16", "model.hidden_dim=16"]
+
+
+@pytest.mark.parametrize("agent", ["oracle", "lstm"])
+def test_a2c_on_a_cache_without_world_model(agent, truth_cache, tmp_path):
+    """The oracle row (true-state features) and the pixel LSTM train on a cache and evaluate live."""
+    res = run("a2c.py", f"agent.input={agent}", f"env.cache={truth_cache}", *CACHED, f"logger.out={tmp_path}/run",
+              cwd=tmp_path)
+    assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-4000:]
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert summary["frames"] == 40 and [e["frames"] for e in summary["eval_rewards"]] == [0, 20, 40]
+    assert all(math.isfinite(v) for losses in summary["losses"] for v in losses.values())
+    ckpt = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=True)
+    assert ckpt["world_model_config"] is None  # no world model in these rows
+
+
+def test_a2c_refuses_a_cache_of_other_settings(truth_cache, tmp_path):
+    res = run("a2c.py", "agent.input=oracle", f"env.cache={truth_cache}", *CACHED, "env.observable=true",
+              f"logger.out={tmp_path}/run", cwd=tmp_path)
+    assert res.returncode != 0
+    assert "env.cache=" in res.stderr and "observable" in res.stderr
+    res = run("a2c.py", "agent.input=bogus", *CACHED, f"logger.out={tmp_path}/run2", cwd=tmp_path)
+    assert res.returncode != 0 and "agent.input must be one of" in res.stderr

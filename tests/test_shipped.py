@@ -51,3 +51,32 @@ def test_shipped_model_draws_its_objects_colours(world, name, env_id, bound):
     figures = colour_figures(model, episodes, palette, num_particles=4, seed=0)
     assert figures["num_visible_object_steps"] > 50
     assert figures["visible_colour_match"] > bound, figures
+
+
+# The AESMC baselines beside the SWB models (same data and training budget as theirs; the planning
+# and reasoning tables compare against them). Held-out ELBO per step on 2 episodes of 10 steps,
+# K = 4: the shipped file must beat an untrained model of its config by more than `margin` nats (measured
+# gaps: sprites 675,647, maze 159,177, Food Chase 202,193; 15,651 / -5,780 / 14,916 against -659,995 /
+# -164,956 / -187,277), and its position probe reads out every object of its world.
+@pytest.mark.parametrize("name, env_id, objects, margin", [
+    ("aesmc_sprites", "swb/BranchingSprites-NoSpawn2-v0", 2, 300_000.0),
+    ("aesmc_maze", "swb/Maze-v0", 3, 80_000.0),
+    ("aesmc_foodchase", "swb/FoodChase3D-v0", 4, 100_000.0),
+])
+def test_shipped_aesmc_baselines_fit_their_world(name, env_id, objects, margin):
+    from torchrl_swb.baselines.aesmc import AESMCWorldModel, load_probe
+    from torchrl_swb.pretrained import checkpoint_path
+
+    model = AESMCWorldModel.load(checkpoint_path(name)).eval()
+    probe = load_probe(checkpoint_path(f"{name}_probe"))
+    assert probe.num_objects == objects
+    episodes = heldout_episodes(env_id, num_episodes=2, steps=10, image_size=model.config.image_size)
+    actions = episodes["action"] if model.config.num_actions > 0 else None
+    torch.manual_seed(0)
+    untrained = AESMCWorldModel(model.config).eval()
+    with torch.no_grad():
+        trained_elbo = model.elbo(episodes["pixels"], actions, num_particles=4,
+                                  generator=torch.Generator().manual_seed(0)).elbo.mean()
+        untrained_elbo = untrained.elbo(episodes["pixels"], actions, num_particles=4,
+                                        generator=torch.Generator().manual_seed(0)).elbo.mean()
+    assert trained_elbo > untrained_elbo + margin, (float(trained_elbo), float(untrained_elbo))

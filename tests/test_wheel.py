@@ -53,10 +53,11 @@ inside = lambda p: Path(p).resolve().is_relative_to(venv)
 loaded = {}
 for name in list_pretrained():
     loaded[name] = [inside(checkpoint_path(name)), SWBWorldModel.from_pretrained(name).config.num_files]
-aesmc = AESMCWorldModel.load(checkpoint_path("aesmc_sprites"))
-probe = load_probe(checkpoint_path("aesmc_sprites_probe"))
-loaded["aesmc_sprites"] = [inside(checkpoint_path("aesmc_sprites")), aesmc.config.latent_dim]
-loaded["aesmc_sprites_probe"] = [inside(checkpoint_path("aesmc_sprites_probe")), probe.num_objects]
+for name, p in PRETRAINED.items():  # the baselines and their probes
+    if p.kind == "AESMC":
+        loaded[name] = [inside(checkpoint_path(name)), AESMCWorldModel.load(checkpoint_path(name)).config.latent_dim]
+    elif p.kind == "probe":
+        loaded[name] = [inside(checkpoint_path(name)), load_probe(checkpoint_path(name)).num_objects]
 obs, _ = gymnasium.make("swb/BranchingSprites-NoSpawn2-v0").reset(seed=0)
 print(json.dumps({"file": torchrl_swb.__file__, "inside": inside(torchrl_swb.__file__), "editable": editable,
                   "loaded": loaded, "kinds": sorted({p.kind for p in PRETRAINED.values()}),
@@ -113,7 +114,8 @@ def test_the_installed_wheel_loads_every_pretrained_model(installed):
     out = json.loads(_run([venv / "bin" / "python", "-c", CHECK, venv], timeout=300, cwd=cwd).strip().split("\n")[-1])
     assert out["inside"], out["file"]  # torchrl_swb is the wheel's, not the repository's
     assert out["editable"] == []
-    assert list(out["loaded"]) == list_pretrained() + ["aesmc_sprites", "aesmc_sprites_probe"]
+    assert list(out["loaded"]) == list_pretrained() + [n for n, p in PRETRAINED.items() if p.kind != "SWB"]
+    assert {"aesmc_sprites", "aesmc_maze_probe", "aesmc_foodchase"} <= set(out["loaded"])
     assert all(inside for inside, _ in out["loaded"].values()), out["loaded"]  # every file from the venv
     assert out["loaded"]["branching_sprites"][1] == 4 and out["loaded"]["aesmc_sprites_probe"][1] == 2
     assert out["kinds"] == ["AESMC", "SWB", "probe"] and out["obs"] == [64, 64, 3]

@@ -52,6 +52,13 @@ PRETRAINED: dict[str, Pretrained] = {p.name: p for p in (
     Pretrained("aesmc_sprites", "AESMC", "sprites", _SPRITES, "baseline: AESMC (unstructured belief)"),
     Pretrained("aesmc_sprites_probe", "probe", "sprites", _SPRITES,
                "the position probe read out of aesmc_sprites' frozen belief"),
+    Pretrained("aesmc_maze", "AESMC", "maze", "swb/Maze-v0", "baseline: AESMC on the maze (same data and budget as maze)"),
+    Pretrained("aesmc_maze_probe", "probe", "maze", "swb/Maze-v0",
+               "the position probe read out of aesmc_maze's frozen belief"),
+    Pretrained("aesmc_foodchase", "AESMC", "foodchase", "swb/FoodChase3D-v0",
+               "baseline: AESMC on Food Chase (same data and budget as foodchase)"),
+    Pretrained("aesmc_foodchase_probe", "probe", "foodchase", "swb/FoodChase3D-v0",
+               "the position probe read out of aesmc_foodchase's frozen belief"),
 )}
 
 
