@@ -59,11 +59,15 @@ EXAMPLES = ROOT / "examples"
 #: A2C settings of every row, chosen on the oracle row by --tune (benchmarks/results/rl_tuning.json;
 #: docs/experiments/rl.md): the game is a contextual bandit (a step's reward depends on that step's
 #: state and action only, and actions change nothing), so the discount and GAE's lambda are 0
-TUNED = {"loss.gamma": 0.0, "loss.gae_lambda": 0.0, "optim.lr": 1e-3, "loss.entropy_coeff": 0.01,
+TUNED = {"loss.gamma": 0.0, "loss.gae_lambda": 0.0, "optim.lr": 3e-3, "loss.entropy_coeff": 0.01,
          "env.num_envs": 32, "collector.frames_per_batch": 640}
+#: the frame budget of every cached row: twice the frames the tuned oracle row took to reach 80 % of the
+#: greedy ceiling on the validation seeds (rl_tuning.json)
+BUDGET = 200_000
 #: the candidates --tune tries (each a change to TUNE_BASE), on validation seeds
 TUNE_BASE = {"loss.gamma": 0.0, "loss.gae_lambda": 0.0, "optim.lr": 1e-3, "loss.entropy_coeff": 0.01,
              "env.num_envs": 32, "collector.frames_per_batch": 640}
+TUNE_FRAMES, TUNE_INTERVAL, TUNE_CACHE_EPISODES = 500_000, 50_000, 1000
 TUNE_GRID = [
     {},
     {"optim.lr": 3e-3},
@@ -377,6 +381,8 @@ def tune(args) -> None:
     partially observable game; then rl_tuning.json from every candidate run kept so far (so two
     processes may each take some candidates)."""
     keep = Path(args.keep).parent / "rl_tuning_runs"
+    if not args.quick:  # the tuning's own budget: long enough to see every candidate's plateau
+        args.frames, args.test_interval, args.cache_episodes = TUNE_FRAMES, TUNE_INTERVAL, TUNE_CACHE_EPISODES
 
     def runs_of(i):
         return [{"label": "oracle", "script": "a2c.py", "overrides": ["agent.input=oracle"], "cache": "truth",
@@ -390,6 +396,8 @@ def tune(args) -> None:
         for run in runs_of(i):
             ensure_caches([run], sub(i))
             run_one(run, sub(i))
+    computed = computed_rows(args)
+    ceiling = computed["greedy-oracle"]["mean"]
     results, summary = [], []
     for i, change in enumerate(TUNE_GRID):
         finals = []
@@ -400,17 +408,39 @@ def tune(args) -> None:
             evals = json.loads(path.read_text())["eval_rewards"]
             finals.append(evals[-1]["mean"])
             results.append({"candidate": i, "seed": run["seed"], "curve": [(e["frames"], e["mean"]) for e in evals]})
+        curves_i = [r["curve"] for r in results if r["candidate"] == i]
+        late = [np.mean([v for f, v in c if f >= 0.8 * args.frames]) for c in curves_i]
         summary.append({"candidate": i, "change": change, "settings": {**TUNE_BASE, **change}, "seeds": len(finals),
-                        "mean_final": float(np.mean(finals)) if finals else None})
-    done = [c for c in summary if c["mean_final"] is not None]
-    best = max(done, key=lambda c: c["mean_final"]) if done else None
-    write({"frames_per_run": args.frames, "test_episodes": args.test_episodes, "computed": computed_rows(args),
+                        "mean_final": float(np.mean(finals)) if finals else None,
+                        "late_mean": float(np.mean(late)) if late else None,
+                        "frames_to_80pc": _frames_to(curves_i, 0.8 * ceiling) if curves_i else None})
+    done = [c for c in summary if c["late_mean"] is not None]
+    # the rule: the highest late mean (points >= 80 % of the budget), candidates within one standard error of a
+    # 20-episode point (~1.5) of it tied, the tie broken by the fewest frames from which the mean over seeds
+    # stays >= 80 % of the greedy ceiling
+    top = max((c["late_mean"] for c in done), default=None)
+    tied = [c for c in done if c["late_mean"] >= top - 1.5] if done else []
+    best = min(tied, key=lambda c: c["frames_to_80pc"] if c["frames_to_80pc"] is not None else float("inf")) if tied else None
+    write({"frames_per_run": args.frames, "test_episodes": args.test_episodes, "computed": computed,
            "runs": results, "candidates": summary, "best": best}, Path(args.out).with_name("rl_tuning.json"))
     for c in summary:
         print(f"candidate {c['candidate']} {c['change'] or '(base)'}: {c['seeds']} seeds, final greedy eval "
-              f"{'-' if c['mean_final'] is None else format(c['mean_final'], '+.2f')}")
+              f"{'-' if c['mean_final'] is None else format(c['mean_final'], '+.2f')}, last fifth "
+              f"{'-' if c['late_mean'] is None else format(c['late_mean'], '+.2f')}, frames to 80 % of the greedy "
+              f"ceiling ({0.8 * ceiling:.2f}): {c['frames_to_80pc']}")
     if best is not None:
-        print(f"best: candidate {best['candidate']} ({best['mean_final']:+.2f}): {best['settings']}")
+        print(f"chosen: candidate {best['candidate']} (last fifth {best['late_mean']:+.2f}, 80 % at "
+              f"{best['frames_to_80pc']} frames): {best['settings']}")
+
+
+def _frames_to(curves: list, level: float) -> int | None:
+    """The first evaluation frames from which the mean over seeds stays >= level (None: never)."""
+    frames = sorted(set.intersection(*({f for f, _ in c} for c in curves)))
+    mean = {f: np.mean([dict(c)[f] for c in curves]) for f in frames}
+    for f in frames:
+        if all(mean[g] >= level for g in frames if g >= f):
+            return int(f)
+    return None
 
 
 def main() -> None:
@@ -420,9 +450,9 @@ def main() -> None:
     parser.add_argument("--model", default=DEFAULT_MODEL, help="the shipped world model of the SWB rows")
     parser.add_argument("--observability", choices=("both", "partial", "full"), default="both")
     parser.add_argument("--seeds", type=int, default=5)
-    parser.add_argument("--frames", type=int, default=500_000, help="frames per cached run (oracle, lstm, SWB)")
+    parser.add_argument("--frames", type=int, default=BUDGET, help="frames per cached run (oracle, lstm, SWB)")
     parser.add_argument("--dvrl-frames", type=int, default=100_000, help="frames per DVRL run (live: ~10-30 frames/s)")
-    parser.add_argument("--test-interval", type=int, default=50_000)
+    parser.add_argument("--test-interval", type=int, default=20_000)
     parser.add_argument("--test-episodes", type=int, default=20, help="fresh live episodes per evaluation point")
     parser.add_argument("--computed-episodes", type=int, default=200, help="episodes of the greedy-oracle / random rows")
     parser.add_argument("--cache-episodes", type=int, default=400,
