@@ -9,7 +9,8 @@ MLP on the true-state features for the ``oracle`` row) and a linear head regress
 reward of every action (``"action_rewards"``, ``[9]``) from what the agent reads at that step,
 trained on the first 80 % of the cache's episodes (Adam, MSE) and scored on the other 20 %:
 
-- ``r2``: 1 - SSE / SST over the held-out steps and the 8 edge actions;
+- ``r2``: 1 - SSE / SST over the held-out steps and the 8 edge actions (``--target where``: of
+  ``|reward|``, whether hidden sprites sit on the edge, which needs positions but no colour);
 - ``argmax_reward``: the mean episode reward of acting on the probe's argmax (what a perfect
   policy on that input could reach at best, up to the probe's capacity), beside the greedy
   ceiling (the true argmax) and uniform random actions on the same episodes.
@@ -51,7 +52,8 @@ class Probe(nn.Module):
         return self.head(torch.relu(z) if self.kind == "belief" else z)
 
 
-def probe(data, kind: str, config, *, iterations: int, batch_size: int, lr: float, seed: int) -> dict:
+def probe(data, kind: str, config, *, iterations: int, batch_size: int, lr: float, seed: int,
+          target: str = "reward") -> dict:
     E, T1 = data.shape
     T = T1 - 1  # the last observation is never acted on
     split = int(0.8 * E)
@@ -66,20 +68,22 @@ def probe(data, kind: str, config, *, iterations: int, batch_size: int, lr: floa
     for it in range(iterations):
         idx = torch.randint(train.shape[0], (batch_size,), generator=g)
         batch = train[idx]
-        loss = (model(batch) - batch[ACTION_REWARDS])[..., 1:].pow(2).mean()
+        y = batch[ACTION_REWARDS].abs() if target == "where" else batch[ACTION_REWARDS]
+        loss = (model(batch) - y)[..., 1:].pow(2).mean()
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
     with torch.no_grad():
         flat = test.reshape(-1)
         pred = torch.cat([model(flat[i:i + 4096]) for i in range(0, flat.shape[0], 4096)]).reshape(*test.shape, 9)
-    target = test[ACTION_REWARDS]
+    truth = test[ACTION_REWARDS]
+    target = truth.abs() if target == "where" else truth
     sse = (pred - target)[..., 1:].pow(2).sum()
     sst = (target[..., 1:] - target[..., 1:].mean()).pow(2).sum()
-    collected = target.gather(-1, pred.argmax(-1, keepdim=True)).squeeze(-1).sum(-1)  # [E_test]
-    greedy = target.max(-1).values.sum(-1)
+    collected = truth.gather(-1, pred.argmax(-1, keepdim=True)).squeeze(-1).sum(-1)  # [E_test]
+    greedy = truth.max(-1).values.sum(-1)
     rng = torch.Generator().manual_seed(seed + 1)
-    random = target.gather(-1, torch.randint(9, target.shape[:-1] + (1,), generator=rng)).squeeze(-1).sum(-1)
+    random = truth.gather(-1, torch.randint(9, target.shape[:-1] + (1,), generator=rng)).squeeze(-1).sum(-1)
     se = lambda v: float(v.std() / np.sqrt(v.numel())) if v.numel() > 1 else float("nan")  # noqa: E731
     return {"r2": float(1 - sse / sst), "argmax_reward": float(collected.mean()), "argmax_reward_se": se(collected),
             "greedy_ceiling": float(greedy.mean()), "random": float(random.mean()), "test_episodes": int(E - split),
@@ -97,6 +101,8 @@ def main() -> None:
     parser.add_argument("--batch-size", type=int, default=256)
     parser.add_argument("--lr", type=float, default=1e-3)
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--target", choices=("reward", "where"), default="reward",
+                        help="where: regress |reward| (is a hidden sprite on the edge: positions only, no colour)")
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--out", default=str(RESULTS / "rl_probe.json"))
     args = parser.parse_args()
@@ -121,7 +127,8 @@ def main() -> None:
             if not args.quick:
                 data = data.exclude("pixels").clone()  # in RAM: the probe samples steps at random
             row = probe(data, "oracle" if k is None else "belief", None if k is None else model.config,
-                        iterations=args.iterations, batch_size=args.batch_size, lr=args.lr, seed=0)
+                        iterations=args.iterations, batch_size=args.batch_size, lr=args.lr, seed=0,
+                        target=args.target)
             key = f"{label} ({'fully' if observable else 'partially'} observable)"
             rows[key] = row
             print(f"{key:40s} R2 {row['r2']:.3f}; argmax reward {row['argmax_reward']:+.2f} +- {row['argmax_reward_se']:.2f} "
