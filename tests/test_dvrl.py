@@ -349,7 +349,9 @@ def test_shipped_config_is_consistent():
     cfg = OmegaConf.load(EXAMPLES / "dvrl.yaml")
     example().check_settings(cfg)
     a2c = OmegaConf.load(EXAMPLES / "a2c.yaml")
-    assert cfg.env == a2c.env and cfg.collector == a2c.collector  # the same game and batches as a2c.py
+    # the same game and batches as a2c.py (whose belief caches DVRL cannot use: it trains its world model)
+    a2c_env = {k: v for k, v in OmegaConf.to_container(a2c.env).items() if not k.startswith("cache")}
+    assert OmegaConf.to_container(cfg.env) == a2c_env and cfg.collector == a2c.collector
     assert cfg.model.preset == "sprites" and cfg.model.num_particles == 10
 
 
