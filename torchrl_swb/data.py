@@ -247,13 +247,20 @@ def record_dataset(
         "policy": "random",
     }
     (partial_dir / META_FILE).write_text(json.dumps(meta, indent=2))
-    if path.exists():  # overwrite: move the old one aside only now that the new one is complete
+    return publish_folder(partial_dir, path)
+
+
+def publish_folder(partial, path) -> Path:
+    """Rename a complete folder written at ``partial`` to ``path``; an existing ``path`` is moved
+    aside only now (``.NAME.old-PID``) and removed after, so a reader never sees a half-written one."""
+    partial, path = Path(partial), Path(path)
+    if path.exists():
         old = path.parent / f".{path.name}.old-{os.getpid()}"
         os.replace(path, old)
-        os.replace(partial_dir, path)
+        os.replace(partial, path)
         shutil.rmtree(old)
     else:
-        os.replace(partial_dir, path)
+        os.replace(partial, path)
     return path
 
 

@@ -49,7 +49,7 @@ from torchrl.envs import EnvBase, Transform
 from torchrl.envs.utils import make_composite_from_td
 
 from . import keys
-from .data import remove_stale_temporaries
+from .data import publish_folder, remove_stale_temporaries
 
 GAME_ID = "swb/BranchingSpritesGame-v0"
 NUM_ACTIONS = 9
@@ -293,14 +293,7 @@ def record_belief_cache(path, model=None, *, num_episodes: int, num_particles: i
             "num_particles": num_particles if model is not None else None, "belief": model is not None,
             "pixels": bool(pixels), "model": model_name}
     (partial / CACHE_META).write_text(json.dumps(meta, indent=2))
-    if path.exists():
-        old = path.parent / f".{path.name}.old-{os.getpid()}"
-        os.replace(path, old)
-        os.replace(partial, path)
-        shutil.rmtree(old)
-    else:
-        os.replace(partial, path)
-    return path
+    return publish_folder(partial, path)
 
 
 class _ConstantAction(TensorDictModuleBase):
