@@ -264,6 +264,41 @@ def publish_folder(partial, path) -> Path:
     return path
 
 
+def folder_meta(path, *, meta_file: str, version: int, what: str) -> dict:
+    """The json ``meta_file`` of a complete folder written by this package (a dataset, a belief cache).
+
+    Raises:
+        FileNotFoundError: when ``path`` holds no such folder.
+        ValueError: when it is incomplete (an interrupted recording) or of another version.
+    """
+    path = Path(path)
+    if not (path / meta_file).is_file():
+        hint = " (an interrupted recording?)" if path.exists() else ""
+        raise FileNotFoundError(f"path {str(path)!r} holds no complete {what}: no {meta_file}{hint}")
+    meta = json.loads((path / meta_file).read_text())
+    if not meta.get("complete"):
+        raise ValueError(f"{what} {str(path)!r} is incomplete")
+    if meta.get("version") != version:
+        raise ValueError(f"{what} {str(path)!r} has version {meta.get('version')}, expected {version}")
+    return meta
+
+
+def load_tensor_folder(path, expected_batch, *, what: str) -> TensorDict:
+    """A memory-mapped TensorDict folder, refusing any pickled entry (never unpickled: code could run)
+    and a batch other than ``expected_batch``."""
+    pickled = sorted(Path(path).rglob("other.pickle"))
+    if pickled:  # tensordict would unpickle it: a folder of this package holds tensors only
+        raise ValueError(f"{what} {str(path)!r} holds pickled entries ({str(pickled[0])!r}), which this code "
+                         "does not load (it holds tensors only)")
+    try:
+        td = TensorDict.load_memmap(path, allow_pickle=False)
+    except RuntimeError as err:  # a pickled entry under another name
+        raise ValueError(f"{what} {str(path)!r} cannot be loaded without unpickling: {err}") from None
+    if td.batch_size != torch.Size(expected_batch):
+        raise ValueError(f"{what} {str(path)!r} has batch {tuple(td.batch_size)}, its meta says {tuple(expected_batch)}")
+    return td
+
+
 def dataset_meta(path: str | os.PathLike) -> dict:
     """The ``dataset.json`` of a complete dataset folder.
 
@@ -271,19 +306,7 @@ def dataset_meta(path: str | os.PathLike) -> dict:
         FileNotFoundError: when ``path`` holds no dataset.
         ValueError: when the dataset is incomplete (an interrupted recording) or of another version.
     """
-    path = Path(path)
-    meta_file = path / META_FILE
-    if not meta_file.exists():
-        hint = " (an interrupted recording?)" if path.exists() else ""
-        raise FileNotFoundError(f"path {str(path)!r} holds no complete dataset: no {META_FILE}{hint}")
-    meta = json.loads(meta_file.read_text())
-    if not meta.get("complete"):
-        raise ValueError(f"dataset {str(path)!r} is incomplete")
-    if meta.get("version") != DATASET_VERSION:
-        raise ValueError(
-            f"dataset {str(path)!r} has version {meta.get('version')}, expected {DATASET_VERSION}"
-        )
-    return meta
+    return folder_meta(path, meta_file=META_FILE, version=DATASET_VERSION, what="dataset")
 
 
 def load_dataset(path: str | os.PathLike) -> TensorDict:
@@ -294,15 +317,4 @@ def load_dataset(path: str | os.PathLike) -> TensorDict:
             pickled entries (refused, never unpickled), or a batch other than ``dataset.json``'s.
     """
     meta = dataset_meta(path)
-    pickled = sorted(Path(path).rglob("other.pickle"))
-    if pickled:  # tensordict would unpickle it (code could run): a dataset of this package has none
-        raise ValueError(f"dataset {str(path)!r} holds pickled entries ({str(pickled[0])!r}), which this code "
-                         "does not load (a recorded dataset holds tensors only)")
-    try:
-        td = TensorDict.load_memmap(path, allow_pickle=False)
-    except RuntimeError as err:  # a pickled entry under another name
-        raise ValueError(f"dataset {str(path)!r} cannot be loaded without unpickling: {err}") from None
-    expected = torch.Size([meta["num_episodes"], meta["max_steps"]])
-    if td.batch_size != expected:
-        raise ValueError(f"dataset {str(path)!r} has batch {tuple(td.batch_size)}, meta says {tuple(expected)}")
-    return td
+    return load_tensor_folder(path, (meta["num_episodes"], meta["max_steps"]), what="dataset")

@@ -49,7 +49,7 @@ from torchrl.envs import EnvBase, Transform
 from torchrl.envs.utils import make_composite_from_td
 
 from . import keys
-from .data import publish_folder, remove_stale_temporaries
+from .data import folder_meta, load_tensor_folder, publish_folder, remove_stale_temporaries
 
 GAME_ID = "swb/BranchingSpritesGame-v0"
 NUM_ACTIONS = 9
@@ -312,28 +312,14 @@ def cache_meta(path) -> dict:
     Raises:
         FileNotFoundError: no cache at ``path``. ValueError: incomplete or of another version.
     """
-    path = Path(path)
-    meta_file = path / CACHE_META
-    if not meta_file.is_file():
-        hint = " (an interrupted recording?)" if path.exists() else ""
-        raise FileNotFoundError(f"path {str(path)!r} holds no complete belief cache: no {CACHE_META}{hint}")
-    meta = json.loads(meta_file.read_text())
-    if not meta.get("complete") or meta.get("version") != CACHE_VERSION:
-        raise ValueError(f"belief cache {str(path)!r} is incomplete or of version {meta.get('version')} "
-                         f"(expected {CACHE_VERSION})")
-    return meta
+    return folder_meta(path, meta_file=CACHE_META, version=CACHE_VERSION, what="belief cache")
 
 
 def load_belief_cache(path, *, in_memory: bool = False) -> TensorDict:
     """A cache as a TensorDict ``[E, T + 1]`` (memory-mapped; ``in_memory=True`` reads it into RAM).
     Never unpickles: a folder with pickled entries is refused."""
     meta = cache_meta(path)
-    if sorted(Path(path).rglob("other.pickle")):
-        raise ValueError(f"belief cache {str(path)!r} holds pickled entries, which this code does not load")
-    td = TensorDict.load_memmap(path, allow_pickle=False)
-    expected = torch.Size([meta["num_episodes"], meta["max_steps"] + 1])
-    if td.batch_size != expected:
-        raise ValueError(f"belief cache {str(path)!r} has batch {tuple(td.batch_size)}, cache.json says {tuple(expected)}")
+    td = load_tensor_folder(path, (meta["num_episodes"], meta["max_steps"] + 1), what="belief cache")
     return td.clone() if in_memory else td
 
 
