@@ -158,3 +158,38 @@ def ground_truth(
     if segments is not None:
         info["gt_segments"] = segments
     return info
+
+
+class Simulation:
+    """A copy of an env's world state that steps without drawing: the true simulator of a planner.
+
+    Made by an env's ``simulation(seed)``; :meth:`step` advances the copy by one action with the
+    env's own rule and returns ``(reward, terminated, truncated)``. The copy draws its randomness
+    from its own generator (seeded by ``seed``), so a future simulated in it is a sample of what may
+    happen, not a look at what the real env will draw. Nothing of the env is changed; no frame is
+    rendered (the planner needs only the rewards).
+    """
+
+    def __init__(self, env, shared: tuple[str, ...], seed: int | None):
+        import copy
+
+        core = env.unwrapped
+        world = object.__new__(type(core))
+        state = {}
+        for key, value in core.__dict__.items():
+            if key in shared or key == "_np_random":
+                state[key] = value  # read-only during a simulation (geometry, the renderer, the MuJoCo model)
+            else:
+                state[key] = copy.deepcopy(value)
+        world.__dict__.update(state)
+        world._np_random = np.random.default_rng(seed)
+        if getattr(world, "timer", None) is not None:
+            world.timer.rng = world._np_random
+        self._world = world
+        self.num_actions = int(core.action_space.n)
+
+    def step(self, action: int) -> tuple[float, bool, bool]:
+        """Advance the copy by ``action``: ``(reward, terminated, truncated)``."""
+        if isinstance(action, bool) or not 0 <= int(action) < self.num_actions:
+            raise ValueError(f"action must be an int in [0, {self.num_actions - 1}], got {action!r}")
+        return self._world._advance(int(action))

@@ -97,6 +97,7 @@ from gymnasium import spaces  # noqa: E402
 
 from ._common import (  # noqa: E402
     RENDER_MODES,
+    Simulation,
     VisibilityTimer,
     check_choice,
     check_image_size,
@@ -379,14 +380,24 @@ class FoodChase3DEnv(gym.Env):
     def step(self, action):
         if not self.action_space.contains(action):
             raise ValueError(f"action must be an int in [0, {self.action_space.n - 1}], got {action!r}")
-        self._move_agent(int(action))
+        reward, terminated, truncated = self._advance(int(action))
+        return self._observe(), reward, terminated, truncated, self._info()
+
+    def simulation(self, seed: int | None = None) -> Simulation:
+        """A copy of the current world that steps without drawing (:class:`~torchrl_swb.envs._common.Simulation`):
+        a planner's true simulator. Its movers, food respawns and visibility clocks draw from ``seed``."""
+        return Simulation(self, ("model", "data", "_renderer", "_last_obs", "_geom_ids"), seed)
+
+    def _advance(self, action: int) -> tuple[float, bool, bool]:
+        """The world's step (module docstring, "Step order", "Rewards"), without the observation."""
+        self._move_agent(action)
         for m in range(NUM_OBJECTS - 1):
             self._move_mover(m)
         self.timer.tick(np.ones(NUM_OBJECTS, dtype=bool))
         self.t += 1
         reward = self._reward()
         truncated = self.t >= self.max_steps
-        return self._observe(), reward, False, truncated, self._info()
+        return reward, False, truncated
 
     def _move_agent(self, action: int) -> None:
         accel = ACCEL * DIRECTIONS[action - 1] if action > 0 else np.zeros(2)

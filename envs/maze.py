@@ -88,6 +88,7 @@ from gymnasium import spaces
 
 from ._common import (
     RENDER_MODES,
+    Simulation,
     VisibilityTimer,
     check_choice,
     check_image_size,
@@ -320,6 +321,17 @@ class MazeEnv(gym.Env):
     def step(self, action):
         if not self.action_space.contains(action):
             raise ValueError(f"action must be an int in [0, {self.action_space.n - 1}], got {action!r}")
+        reward, terminated, truncated = self._advance(int(action))
+        return self._observe(), reward, terminated, truncated, self._info()
+
+    def simulation(self, seed: int | None = None) -> Simulation:
+        """A copy of the current world that steps without drawing (:class:`~torchrl_swb.envs._common.Simulation`):
+        a planner's true simulator. Its enemies and visibility clocks draw from ``seed``."""
+        return Simulation(self, ("tiles", "moves", "_neighbors", "goals", "cell_position", "_masks", "_background",
+                                 "_cell_corner", "_tile_px", "walkers", "_walker_mask", "color", "shape"), seed)
+
+    def _advance(self, action: int) -> tuple[float, bool, bool]:
+        """The world's step (module docstring, "Step order and rewards"), without the observation."""
         rng = self.np_random
         self.t += 1
         moved = hit = False
@@ -342,7 +354,7 @@ class MazeEnv(gym.Env):
             reward = REWARD_HIT if hit else REWARD_GOAL if goal else REWARD_MOVE if moved else 0.0
             terminated = goal or (hit and self.hit_terminates)
         truncated = self.t >= self.max_steps
-        return self._observe(), reward, terminated, truncated, self._info()
+        return reward, terminated, truncated
 
     def label(self) -> int:
         """Reasoning label: total :data:`VALUES` of the objects on goal cells (§6.3)."""

@@ -46,7 +46,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from torchrl_swb.config import FilterConfig, SWBConfig
-from torchrl_swb.data import load_dataset, record_dataset
+from torchrl_swb.data import load_dataset, previous_actions, record_dataset
 from torchrl_swb.evaluate import heldout_episodes, tracking_figures
 from torchrl_swb.model import SWBWorldModel
 from torchrl_swb.refit import refit_prior
@@ -118,7 +118,7 @@ def fit_aesmc_probe(model, dataset, cfg: DictConfig, out: Path) -> None:
     part = dataset[:E]
     actions = None
     if model.config.num_actions > 0:  # the dataset holds at step t the action taken after x_t; the model reads a_{t-1}
-        actions = torch.cat((torch.zeros_like(part["action"][:, :1]), part["action"][:, :-1]), 1)
+        actions = previous_actions(part["action"])
     t0 = time.time()
     fit = fit_probe(model, part["pixels"], part["gt_position"], part["gt_visible"], gt_present=part["gt_present"],
                     actions=actions,
@@ -228,7 +228,9 @@ def main(cfg: DictConfig) -> None:
     if kind == "swb" and refit.get("iterations", 0) > 0:
         t1 = time.time()
         E = min(int(refit.episodes), dataset.batch_size[0])
-        actions = dataset["action"][:E] if model.config.num_actions > 0 else None
+        # the filter reads a_{t-1} with x_t; the dataset stores a_t at step t (before 2026-12-18 the refit
+        # passed a_t here, one step early: docs/experiments/planning.md)
+        actions = previous_actions(dataset["action"][:E]) if model.config.num_actions > 0 else None
         report = refit_prior(model, dataset["pixels"][:E], actions, iterations=int(refit.iterations),
                              num_particles=int(refit.num_particles), seed=tcfg.seed, progress=cfg.progress)
         report["seconds"] = time.time() - t1

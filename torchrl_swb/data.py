@@ -318,3 +318,18 @@ def load_dataset(path: str | os.PathLike) -> TensorDict:
     """
     meta = dataset_meta(path)
     return load_tensor_folder(path, (meta["num_episodes"], meta["max_steps"]), what="dataset")
+
+
+def previous_actions(actions: torch.Tensor) -> torch.Tensor:
+    """The model's action input a_{t-1} ``[E, T]`` from a dataset's ``action [E, T]`` (a_t, taken after x_t).
+
+    A dataset stores at step t the action taken after seeing x_t; :meth:`filter_step
+    <torchrl_swb.model.SWBWorldModel.filter_step>` reads with x_t the action that led to it. The
+    first step gets action 0 (nothing led to the first frame).
+
+    >>> previous_actions(torch.tensor([[3, 1, 2]]))
+    tensor([[0, 3, 1]])
+    """
+    if not isinstance(actions, torch.Tensor) or actions.dim() < 2:
+        raise ValueError(f"actions must be a tensor [E, T, ...], got {getattr(actions, 'shape', actions)!r}")
+    return torch.cat((torch.zeros_like(actions[:, :1]), actions[:, :-1]), 1)

@@ -753,8 +753,9 @@ class BeliefFilter:
                                s.log_ratio_obj, s.log_ratio_vis, log_ratio_match, log_ratio_bg, log_q_files,
                                log_q_m, s.log_q_vis, vis_signal)
 
-    def prior_step(self, belief: TensorDict, action, generator) -> tuple[TensorDict, torch.Tensor]:
-        """One step of imagination for every file (no observation): ``(belief_t, rendered means)``."""
+    def prior_step(self, belief: TensorDict, action, generator, render: bool = True) -> tuple[TensorDict, torch.Tensor | None]:
+        """One step of imagination for every file (no observation): ``(belief_t, rendered means)``
+        (the frame ``None`` with ``render=False``: a planner needs the files, not the pixels)."""
         files = belief[keys.FILES]
         state, _ = self.model.file_vectors(files)
         bg = self.background(belief.get(keys.BACKGROUND, None), files, None, generator)
@@ -762,7 +763,7 @@ class BeliefFilter:
         prior, prior_vis = self.sample.priors(self.dynamics.prior(e, files), files)
         s = self.sample.draw(prior, None, files[keys.POSITION], generator=generator, prior_visible=prior_vis)
         new_files, next_id = self.sample.commit(files, s, belief[NEXT_ID])
-        frame = self.weigh.render(new_files, None if bg is None else bg.image)
+        frame = self.weigh.render(new_files, None if bg is None else bg.image) if render else None
         out = belief.clone(False)
         out[keys.FILES], out[NEXT_ID] = new_files, next_id
         if bg is not None:

@@ -411,7 +411,7 @@ class SWBWorldModel(nn.Module):
     # -------------------------------------------------------------------------- generation
     @torch.no_grad()
     def generate(self, belief: TensorDict, steps: int, actions=None, *, generator: torch.Generator | None = None,
-                 filter_config: FilterConfig | None = None) -> tuple[TensorDict, torch.Tensor]:
+                 filter_config: FilterConfig | None = None, render: bool = True) -> tuple[TensorDict, torch.Tensor | None]:
         """Roll the belief forward with the prior (imagination of every file), no observation.
 
         Paper §6.1 "generation" and appendix "Generation": files interact, z^vis and z^obj are
@@ -426,6 +426,7 @@ class SWBWorldModel(nn.Module):
         Keyword Args:
             generator: random generator (determinism by seed).
             filter_config: its imagination settings (default ``model.filter_config``).
+            render: draw the frames; ``False`` returns ``None`` for them (the same beliefs, faster).
 
         Returns:
             ``(beliefs [*B, steps, K], frames [*B, steps, K, 3, H, W])``: the imagined beliefs and
@@ -438,11 +439,11 @@ class SWBWorldModel(nn.Module):
         out_beliefs, frames = [], []
         for t in range(steps):  # a loop over time only
             a = None if actions is None else torch.as_tensor(actions).select(len(batch), t)
-            belief, frame = step.prior_step(belief, self._action(a, batch), generator)
+            belief, frame = step.prior_step(belief, self._action(a, batch), generator, render=render)
             out_beliefs.append(belief)
             frames.append(frame)
         d = len(batch)
-        return torch.stack(out_beliefs, d), torch.stack(frames, d)
+        return torch.stack(out_beliefs, d), (torch.stack(frames, d) if render else None)
 
     # ------------------------------------------------------------------------------- SPACE curriculum
     def space_loss(self, x: torch.Tensor, *, foreground: bool = True, target: torch.Tensor | None = None,

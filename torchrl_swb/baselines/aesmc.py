@@ -537,7 +537,7 @@ class AESMCWorldModel(nn.Module):
     # -------------------------------------------------------------------------- generation
     @torch.no_grad()
     def generate(self, belief: TensorDict, steps: int, actions=None, *,
-                 generator: torch.Generator | None = None) -> tuple[TensorDict, torch.Tensor]:
+                 generator: torch.Generator | None = None, render: bool = True) -> tuple[TensorDict, torch.Tensor | None]:
         """Roll every particle forward with the prior, no observation (paper §6.1 "generation").
 
         Per step: z_t ~ p(z_t | h_{t-1}, a_{t-1}), frame = decoder(z_t, h_{t-1}), h_t = GRU(...);
@@ -547,6 +547,7 @@ class AESMCWorldModel(nn.Module):
             belief: TensorDict ``[*B, K]``.
             steps: number of future steps.
             actions: ``[*B, steps]`` ints (or ``[*B, steps, A]`` one-hot), iff ``num_actions > 0``.
+            render: decode the frames; ``False`` returns ``None`` for them (the same beliefs, faster).
 
         Returns:
             ``(beliefs [*B, steps, K], frames [*B, steps, K, 3, H, W])``: the imagined beliefs and
@@ -569,13 +570,14 @@ class AESMCWorldModel(nn.Module):
             a = onehots[t]
             loc, std = self.prior(self._with_action(h, a))
             z = loc + std * torch.randn(loc.shape, generator=generator, dtype=loc.dtype, device=loc.device)
-            frames.append(self.decoder(torch.cat((z, h), -1)))
+            if render:
+                frames.append(self.decoder(torch.cat((z, h), -1)))
             h = self._transition(z, a, h)
             step = belief.clone(False)
             step[LATENT], step[HIDDEN] = z, h
             out_beliefs.append(step)
         d = len(batch)
-        return torch.stack(out_beliefs, d), torch.stack(frames, d)
+        return torch.stack(out_beliefs, d), (torch.stack(frames, d) if render else None)
 
     # ------------------------------------------------------------------------- checkpoints
     def save(self, path) -> Path:
