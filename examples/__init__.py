@@ -10,6 +10,7 @@ Each job is a hydra script and a console script (``--help`` says what it does an
     swb-a2c       examples/a2c.py        A2C on the belief
     swb-ppo       examples/ppo.py        PPO on the belief
     swb-dvrl      examples/dvrl.py       DVRL, the AESMC baseline trained with the agent
+    swb-plan      examples/plan.py       plan with a world model in its game (random shooting, MCTS-lite)
 
 ``python examples/NAME.py`` (from a checkout) and ``python -m torchrl_swb.examples.NAME`` run the
 same job; the RL scripts import their shared code (``rl_common``) relatively when imported as

@@ -12,7 +12,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 JOBS = {"swb-track": "track", "swb-pretrain": "pretrain", "swb-record": "record", "swb-a2c": "a2c",
-        "swb-ppo": "ppo", "swb-dvrl": "dvrl"}
+        "swb-ppo": "ppo", "swb-dvrl": "dvrl", "swb-plan": "plan"}
 
 
 def script(name: str) -> str:
@@ -30,7 +30,7 @@ def check_plain_help(name: str, text: str) -> None:
 
 
 def test_every_console_script_prints_plain_help(tmp_path):
-    """All six at once (each imports torch and torchrl: seconds apiece), outside the repository."""
+    """All seven at once (each imports torch and torchrl: seconds apiece), outside the repository."""
     procs = {name: subprocess.Popen([script(name), "--help"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                     text=True, cwd=tmp_path) for name in JOBS}
     deadline = time.time() + 240

@@ -206,3 +206,38 @@ def test_pretrain_refuses_a_test_override_that_is_not_a_filter_setting_before_an
         assert res.returncode != 0
         assert "test_overrides" in res.stderr and bad.split(".")[1].split("=")[0] in res.stderr, res.stderr[-2000:]
         assert not (tmp_path / "ds").exists()  # refused before recording
+
+
+def test_plan_example_plans_and_draws_the_imagined_futures(tmp_path):
+    """examples/plan.py with a tiny model and a reward head that pays for action 2: every step takes it,
+    the GIF shows the futures over the frames, the summary holds the returns."""
+    import imageio.v3 as iio
+
+    from torchrl_swb.reward import RewardHead, save_reward_head
+
+    torch.manual_seed(0)
+    model = SWBWorldModel(SWBConfig.tiny(num_actions=5))
+    model.save(tmp_path / "model.pt")
+    head = RewardHead.for_model(model, 5)
+    with torch.no_grad():  # r = 3 * [a == 2]: rho reads only the action one-hot (the last 5 of its input)
+        last = head.rho[-1]
+        last.weight.zero_()
+        last.bias.zero_()
+        head.rho[-3].weight.zero_()
+        head.rho[-3].bias.zero_()
+        head.rho[0].weight.zero_()
+        head.rho[0].bias.zero_()
+        head.rho[0].weight[0, -5 + 2] = 1.0  # unit 0 of the first layer = [a == 2]
+        head.rho[-3].weight[0, 0] = 1.0
+        last.weight[0, 0] = 3.0
+    save_reward_head(head, tmp_path / "head.pt")
+    out = run("plan.py", f"model.checkpoint={tmp_path}/model.pt", f"model.reward_head={tmp_path}/head.pt",
+              "env.episodes=1", "env.max_steps=4", "planner.num_futures=10", "planner.depth=2",
+              "planner.num_particles=2", f"out={tmp_path}/plan", "threads=1", cwd=tmp_path)
+    assert "mean return" in out
+    summary = json.loads((tmp_path / "plan" / "summary.json").read_text())
+    assert summary["episodes"][0]["steps"] == 4
+    assert summary["episodes"][0]["actions"] == [2, 2, 2, 2]  # the only paid action, every step
+    frames = iio.imread(tmp_path / "plan" / "episode0.gif", index=None)
+    assert frames.shape[0] == 4 and frames.shape[1:3] == (128, 128)  # 32 px frames drawn 4x
+    assert json.loads((tmp_path / "plan" / "summary.json").read_text())["planner"]["kind"] == "rs"

@@ -126,6 +126,15 @@ class _Planner(TensorDictModuleBase):
         self.generator = torch.Generator().manual_seed(0 if seed is None else int(seed))
         self.in_keys, self.out_keys = [keys.BELIEF], ["action"]
         self.last_scores = None  # per first action, of the last decision (for pictures and tests)
+        #: with ``record = True`` (a BeliefSimulator only), the last decision's imagined futures:
+        #: ``(first actions [F], file positions [F, depth, N, 2], active [F, depth, N])``
+        self.record, self.last_futures = False, None
+
+    def _record(self, first: torch.Tensor, states: list) -> None:
+        if self.record and isinstance(self.simulator, BeliefSimulator):
+            files = [st[keys.BELIEF, keys.FILES] for st in states]  # each [F, 1, N]
+            self.last_futures = (first.clone(), torch.stack([f[keys.POSITION][:, 0] for f in files], 1),
+                                 torch.stack([f[keys.ID][:, 0] > 0 for f in files], 1))
 
     def _rollout(self, belief, first: torch.Tensor) -> torch.Tensor:
         """Discounted returns ``[F]`` of futures taking ``first [F]``, then uniform random actions to ``depth``."""
@@ -135,11 +144,14 @@ class _Planner(TensorDictModuleBase):
         ret = torch.zeros(F)
         alive = torch.ones(F, dtype=torch.bool)
         a = first
+        states = []
         for d in range(self.depth):
             state, r, done = sim.step(state, a)
+            states.append(state)
             ret += alive.float() * (self.gamma ** d) * r
             alive &= ~done
             a = torch.randint(self.num_actions, (F,), generator=self.generator)
+        self._record(first, states)
         return ret
 
     def plan(self, belief: TensorDict) -> int:
@@ -275,9 +287,12 @@ class MCTSPlanner(_Planner):
         state = sim.start(belief, W, self.generator)
         out = torch.zeros(W, self.depth)
         alive = torch.ones(W, dtype=torch.bool)
+        states = []
         for d in range(self.depth):
             a = tree[:, d] if d < tree.shape[1] else torch.randint(self.num_actions, (W,), generator=self.generator)
             state, r, dn = sim.step(state, a)
+            states.append(state)
             out[:, d] = alive.float() * r
             alive &= ~dn
+        self._record(tree[:, 0], states)  # the last wave's futures
         return out

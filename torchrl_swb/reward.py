@@ -240,7 +240,8 @@ def fit_reward_head(head: RewardHead, data: TensorDict, *, iterations: int = 300
     if not 0 < holdout < 1:
         raise ValueError(f"holdout must be in (0, 1), got {holdout!r}")
     episodes = data["episode"].unique()
-    cut = episodes[int(math.ceil(len(episodes) * (1 - holdout))) - 1]
+    n_train = max(1, min(len(episodes) - 1, int(round(len(episodes) * (1 - holdout)))))
+    cut = episodes[n_train - 1]
     train, test = data[data["episode"] <= cut], data[data["episode"] > cut]
     if len(train) == 0 or len(test) == 0:
         raise ValueError(f"need transitions of at least 2 episodes to hold some out, got {len(episodes)}")

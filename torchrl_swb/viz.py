@@ -787,3 +787,46 @@ def log_belief(logger, model, episode, *, step: int, num_particles: int = 10, na
 
 if __name__ == "__main__":
     main()
+
+
+def futures_overlay(frame, positions, active, *, chosen=None, first=None, scale: int = 4, radius: int = 1) -> np.ndarray:
+    """A planner's imagined futures drawn over an observation (``examples/plan.py``'s GIF).
+
+    Args:
+        frame: uint8 observation ``[H, W, 3]``.
+        positions: imagined file positions ``[F, D, N, 2]`` (futures, depth, files; image
+            coordinates [-1, 1], x right, y down), e.g. ``planner.last_futures[1]``.
+        active: bool ``[F, D, N]``: files that exist in that future.
+
+    Keyword Args:
+        chosen, first: the chosen first action and each future's first action ``[F]``: futures that
+            start with ``chosen`` are drawn bright, the others faint.
+        scale: integer upscaling of the frame. radius: marker radius in upscaled pixels.
+
+    Returns:
+        uint8 ``[H * scale, W * scale, 3]``: file slot n of every future coloured by
+        :data:`ID_COLORS` ``[n]``, later steps of a future fainter.
+
+    Example:
+        >>> frame = np.zeros((8, 8, 3), np.uint8)
+        >>> pos = np.zeros((2, 3, 1, 2)); act = np.ones((2, 3, 1), bool)
+        >>> futures_overlay(frame, pos, act, scale=2).shape
+        (16, 16, 3)
+    """
+    frame, positions, active = _as_numpy(frame), _as_numpy(positions).astype(float), _as_numpy(active).astype(bool)
+    if frame.ndim != 3 or frame.shape[-1] != 3:
+        raise ValueError(f"frame must be uint8 [H, W, 3], got shape {frame.shape}")
+    if positions.ndim != 4 or positions.shape[-1] != 2 or active.shape != positions.shape[:-1]:
+        raise ValueError(f"positions must be [F, D, N, 2] and active [F, D, N], got {positions.shape} and {active.shape}")
+    H, W = frame.shape[:2]
+    img = np.kron(frame, np.ones((scale, scale, 1), dtype=np.uint8)).astype(np.float64)[None]  # [1, H s, W s, 3]
+    F, D, N = active.shape
+    bright = np.ones(F, bool) if chosen is None or first is None else (_as_numpy(first) == chosen)
+    f, d, n = np.nonzero(active)
+    cx = np.clip(((positions[f, d, n, 0] + 1) / 2 * W * scale).astype(int), 0, W * scale - 1)
+    cy = np.clip(((positions[f, d, n, 1] + 1) / 2 * H * scale).astype(int), 0, H * scale - 1)
+    alpha = np.where(bright[f], 0.9, 0.25) * (1 - 0.6 * d / max(D - 1, 1))
+    colour = ID_COLORS[n % len(ID_COLORS)].astype(np.float64)
+    _paint(img, np.zeros_like(f), cy, cx, colour, alpha, bright[f].astype(int) * D - d, np.full(len(f), radius),
+           np.ones(len(f), bool))
+    return np.clip(img[0], 0, 255).astype(np.uint8)
