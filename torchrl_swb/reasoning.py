@@ -1,0 +1,177 @@
+"""Supervised reasoning on the frozen belief (paper §6.3, Table 2): what is on the goal cells, seen or not?
+
+``swb/MazeReasoning-v0`` labels every step with the total value of the objects standing on goal
+cells, visible or hidden (13 classes). :class:`BeliefClassifier` reads a world model's belief with
+the paper's belief encoder (§5: a shared file MLP, mean over a particle's files, the particle's
+weight appended, a particle MLP, mean over particles, an MLP), plus the background state of each
+particle (the goal cells are background), and predicts the label. The world model is frozen: the
+classifier's inputs are :func:`~torchrl_swb.reward.belief_features` of the filtered beliefs,
+computed once under ``no_grad`` (:func:`belief_dataset`), so no gradient can reach it.
+
+An unstructured AESMC belief is read by the same classifier as one "file" per particle (its latent
+and RNN state), as the reward head does. The ceiling row reads the true state instead
+(:func:`truth_features`: each object's position, value and whether it stands on a goal cell).
+
+Example:
+    >>> import torch
+    >>> from torchrl_swb import SWBConfig, SWBWorldModel
+    >>> from torchrl_swb.reasoning import BeliefClassifier, belief_dataset
+    >>> model = SWBWorldModel(SWBConfig.tiny())
+    >>> pixels = torch.randint(0, 256, (2, 3, 32, 32, 3), dtype=torch.uint8)
+    >>> data = belief_dataset(model, pixels, num_particles=4, progress=False)   # [E, T]
+    >>> clf = BeliefClassifier.for_data(data, num_classes=13)
+    >>> clf(data[:, 0]).shape
+    torch.Size([2, 13])
+"""
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import torch
+from tensordict import TensorDict
+from torch import nn
+
+from .reward import belief_features
+
+__all__ = ["reasoning_episodes", "belief_dataset", "truth_features", "BeliefClassifier", "fit_classifier"]
+
+ENV_ID = "swb/MazeReasoning-v0"
+
+
+def reasoning_episodes(num_episodes: int, steps: int, *, seed: int, image_size: int = 64) -> TensorDict:
+    """Episodes ``[E, T]`` of ``swb/MazeReasoning-v0`` (reset seeds ``seed + e``): ``pixels``, ``label``
+    and the ground truth (``gt_position``, ``gt_color``, ``value``, ``on_goal``, ``gt_visible``)."""
+    from .envs.maze import VALUES
+
+    env = gym.make(ENV_ID, max_steps=steps + 1, image_size=image_size)
+    rows = []
+    try:
+        for e in range(num_episodes):
+            obs, info = env.reset(seed=seed + e)
+            core = env.unwrapped
+            frames, labels, pos, col, goal, vis = [], [], [], [], [], []
+            for t in range(steps):
+                if t:
+                    obs, _, _, _, info = env.step(0)
+                frames.append(obs)
+                labels.append(info["label"])
+                pos.append(info["gt_position"])
+                col.append(info["gt_color"])
+                goal.append(np.isin(core.cell, core.goals))
+                vis.append(info["gt_visible"])
+            rows.append((np.stack(frames), np.array(labels), np.stack(pos), np.stack(col), np.stack(goal), np.stack(vis)))
+    finally:
+        env.close()
+    px, lab, pos, col, goal, vis = (torch.as_tensor(np.stack(x)) for x in zip(*rows))
+    return TensorDict({"pixels": px, "label": lab.long(), "gt_position": pos, "gt_color": col.long(),
+                       "value": torch.as_tensor(VALUES)[col.long()], "on_goal": goal, "gt_visible": vis},
+                      batch_size=px.shape[:2])
+
+
+@torch.no_grad()
+def belief_dataset(model, pixels: torch.Tensor, *, num_particles: int, batch_episodes: int = 25, seed: int = 0,
+                   progress: bool = True) -> TensorDict:
+    """Filter ``pixels [E, T, H, W, 3]`` with the frozen ``model`` (no actions) and keep, per step, what
+    the classifier reads: ``x [E, T, K, N, D]``, ``mask``, ``context`` and ``log_weights [E, T, K]``."""
+    from tqdm.auto import tqdm
+
+    if not isinstance(pixels, torch.Tensor) or pixels.dim() != 5:
+        raise ValueError(f"pixels must be a uint8 tensor [E, T, H, W, 3], got {getattr(pixels, 'shape', pixels)!r}")
+    E, T = pixels.shape[:2]
+    g = torch.Generator().manual_seed(seed)
+    was = model.training
+    model.eval()
+    out = []
+    try:
+        for b0 in tqdm(range(0, E, batch_episodes), desc=f"filter K={num_particles}", disable=not progress):
+            px = pixels[b0:b0 + batch_episodes]
+            n = px.shape[0]
+            belief = model.init_belief((n,), num_particles)
+            steps = []
+            none = None if model.config.num_actions == 0 else torch.zeros(n, dtype=torch.long)
+            for t in range(T):
+                belief, _ = model.filter_step(belief, px[:, t], none, generator=g)
+                f = belief_features(model, belief)
+                steps.append(TensorDict({"x": f.x.half(), "mask": f.mask, "context": f.context.half(),
+                                         "log_weights": belief["log_weights"]}, batch_size=[n]))
+            out.append(torch.stack(steps, 1))
+    finally:
+        model.train(was)
+    return torch.cat(out)
+
+
+def truth_features(episodes: TensorDict) -> TensorDict:
+    """The ceiling's input: the true state as one particle of J "files" (position, value one-hot,
+    on a goal cell), in the layout :class:`BeliefClassifier` reads."""
+    v = torch.nn.functional.one_hot(episodes["value"].clamp_min(0), 4).float()
+    x = torch.cat((episodes["gt_position"].float(), v, episodes["on_goal"].float().unsqueeze(-1)), -1)  # [E, T, J, 7]
+    E, T, J = x.shape[:3]
+    return TensorDict({"x": x.unsqueeze(2), "mask": torch.ones(E, T, 1, J, dtype=torch.bool),
+                       "context": torch.zeros(E, T, 1, 0), "log_weights": torch.zeros(E, T, 1)},
+                      batch_size=[E, T])
+
+
+def _mlp(i: int, h: int, o: int) -> nn.Sequential:
+    return nn.Sequential(nn.Linear(i, h), nn.ReLU(), nn.Linear(h, o))
+
+
+class BeliefClassifier(nn.Module):
+    """The paper's belief encoder (§5) with the particle's context, and a linear classifier.
+
+    Args:
+        file_dim: D of a file vector; context_dim: C of a particle's context (0: none).
+        num_classes: the label's classes.
+
+    Keyword Args:
+        hidden: width of the MLPs (default 128); context_width: the context's projection (64).
+    """
+
+    def __init__(self, file_dim: int, context_dim: int, num_classes: int, *, hidden: int = 128,
+                 context_width: int = 64):
+        super().__init__()
+        for name, v, lo in (("file_dim", file_dim, 1), ("context_dim", context_dim, 0), ("num_classes", num_classes, 2)):
+            if isinstance(v, bool) or not isinstance(v, int) or v < lo:
+                raise ValueError(f"{name} must be an int >= {lo}, got {v!r}")
+        cw = context_width if context_dim else 0
+        self.context = nn.Sequential(nn.Linear(context_dim, cw), nn.ReLU()) if context_dim else None
+        self.file_mlp = _mlp(file_dim, hidden, hidden)
+        self.particle_mlp = _mlp(hidden + cw + 1, hidden, hidden)
+        self.out = _mlp(hidden, hidden, num_classes)
+
+    @classmethod
+    def for_data(cls, data: TensorDict, num_classes: int, **kwargs) -> "BeliefClassifier":
+        return cls(data["x"].shape[-1], data["context"].shape[-1], num_classes, **kwargs)
+
+    def forward(self, td: TensorDict) -> torch.Tensor:
+        """Logits ``[*B, num_classes]`` of a batch of :func:`belief_dataset` steps."""
+        x, m = td["x"].float(), td["mask"].unsqueeze(-1).float()  # [*B, K, N, D], [*B, K, N, 1]
+        h = (self.file_mlp(x) * m).sum(-2) / m.sum(-2).clamp_min(1.0)  # [*B, K, H]
+        parts = [h, td["log_weights"].softmax(-1).unsqueeze(-1)]
+        if self.context is not None:
+            parts.insert(1, self.context(td["context"].float()))
+        return self.out(self.particle_mlp(torch.cat(parts, -1)).mean(-2))
+
+
+def fit_classifier(clf: BeliefClassifier, train: TensorDict, labels: torch.Tensor, test: TensorDict,
+                   test_labels: torch.Tensor, *, iterations: int = 2000, batch_size: int = 256, lr: float = 1e-3,
+                   seed: int = 0, progress: bool = True) -> dict:
+    """Adam on cross-entropy over the steps of ``train [E, T]``; accuracy on ``test`` (all steps)."""
+    from tqdm.auto import tqdm
+
+    tr, y = train.reshape(-1), labels.reshape(-1)
+    te, yt = test.reshape(-1), test_labels.reshape(-1)
+    g = torch.Generator().manual_seed(seed)
+    opt = torch.optim.Adam(clf.parameters(), lr=lr)
+    clf.train()
+    for _ in tqdm(range(iterations), desc="classifier", disable=not progress):
+        i = torch.randint(len(tr), (min(batch_size, len(tr)),), generator=g)
+        loss = nn.functional.cross_entropy(clf(tr[i]), y[i])
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    clf.eval()
+    with torch.no_grad():
+        pred = torch.cat([clf(te[i:i + 2048]).argmax(-1) for i in range(0, len(te), 2048)])
+    majority = torch.bincount(y, minlength=int(max(y.max(), yt.max())) + 1).argmax()
+    return {"accuracy": float((pred == yt).float().mean()), "majority_accuracy": float((yt == majority).float().mean()),
+            "train_steps": len(tr), "test_steps": len(te)}
