@@ -181,3 +181,29 @@ def test_rl_probe_quick(tmp_path):
     assert set(rows) == {"oracle (partially observable)", "SWB K=2 (partially observable)"}
     for r in rows.values():
         assert r["argmax_reward"] <= r["greedy_ceiling"] + 1e-6 and r["test_episodes"] == 2
+
+
+def test_planning_benchmark_quick_runs_every_row_and_resumes(tmp_path):
+    """benchmarks/planning.py --quick: every row of Table 1 on the maze with tiny untrained models; a
+    rerun into the same folder runs nothing again (each episode is one line per row)."""
+    cmd = [sys.executable, str(ROOT / "benchmarks" / "planning.py"), "--quick", "--world", "maze",
+           "--out-dir", str(tmp_path / "runs"), "--out", str(tmp_path / "planning.json")]
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr[-3000:]
+    result = json.loads((tmp_path / "planning.json").read_text())
+    rows = result["worlds"]["maze"]["rows"]
+    assert len(rows) == 13 and {"random", "true_rs", "true_mcts", "swb_K30_mcts", "aesmc_K10_rs"} <= set(rows)
+    assert all(r["episodes"] == 2 and 1 <= r["steps"] <= 6 for r in rows.values())
+    assert result["worlds"]["maze"]["reward_heads"]["swb"]["test_transitions"] > 0
+    again = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert again.returncode == 0 and " seed " not in again.stdout  # nothing left to run
+    assert (tmp_path / "planning.png").exists()
+
+
+def test_reasoning_benchmark_quick(tmp_path):
+    res = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "reasoning.py"), "--quick", "--out",
+                          str(tmp_path / "reasoning.json")], capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr[-3000:]
+    rows = json.loads((tmp_path / "reasoning.json").read_text())["rows"]
+    assert set(rows) == {"truth", "swb_K1", "swb_K2", "aesmc_K1", "aesmc_K2"}
+    assert all(0 <= r["accuracy"] <= 1 for r in rows.values())
