@@ -39,7 +39,15 @@ def load(cfg: DictConfig):
         raise ValueError(f"model.kind must be one of {sorted(KINDS)}, got {cfg.model.kind!r}")
     path = cfg.model.checkpoint or checkpoint_path(f"{KINDS[cfg.model.kind]}{cfg.world}")
     model = (SWBWorldModel if cfg.model.kind == "swb" else AESMCWorldModel).load(path).eval()
-    head_path = cfg.model.reward_head or checkpoint_path(f"{cfg.world}_{cfg.model.kind}_reward")
+    head_path = cfg.model.reward_head
+    if not head_path:
+        name = f"{cfg.world}_{cfg.model.kind}_reward"
+        try:
+            head_path = checkpoint_path(name)
+        except ValueError:
+            raise ValueError(f"no shipped reward head {name!r}: fit one with `python benchmarks/planning.py --world "
+                             f"{cfg.world} --rows {cfg.model.kind}_K10_rs --episodes 0` and pass "
+                             f"model.reward_head=outputs/planning/heads/{name}.pt") from None
     head, _ = load_reward_head(head_path)
     return model, head
 

@@ -263,7 +263,7 @@ def test_reward_head_learns_a_closed_form_reward_far_better_than_a_constant(tmp_
     # the constant predictor's error is the reward's variance (0.23 here); measured 0.09 for the head (R2 0.61)
     assert report["mse"] < 0.6 * report["constant_mse"], report
     assert report["r2"] > 0.3
-    assert report["test_transitions"] + report["train_transitions"] == 12000
+    assert report["test_transitions"] + report["train_transitions"] + report["validation_transitions"] == 12000
     path = save_reward_head(head, tmp_path / "head.pt", world="synthetic")
     loaded, meta = load_reward_head(path)
     assert meta == {"world": "synthetic"}

@@ -41,6 +41,15 @@ _LAZY = {
     "colour_figures": "appearance",
     "QUALITY_BARS": "tracking",
     "meets_quality_bar": "tracking",
+    # planning and reasoning on the belief
+    "RewardHead": "reward",
+    "load_reward_head": "reward",
+    "ImaginationEnv": "imagination",
+    "BeliefSimulator": "planner",
+    "TrueSimulator": "planner",
+    "RandomShootingPlanner": "planner",
+    "MCTSPlanner": "planner",
+    "BeliefClassifier": "reasoning",
     # baselines
     "AESMCConfig": "baselines",
     "AESMCWorldModel": "baselines",

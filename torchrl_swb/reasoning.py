@@ -154,24 +154,50 @@ class BeliefClassifier(nn.Module):
 
 def fit_classifier(clf: BeliefClassifier, train: TensorDict, labels: torch.Tensor, test: TensorDict,
                    test_labels: torch.Tensor, *, iterations: int = 2000, batch_size: int = 256, lr: float = 1e-3,
-                   seed: int = 0, progress: bool = True) -> dict:
-    """Adam on cross-entropy over the steps of ``train [E, T]``; accuracy on ``test`` (all steps)."""
+                   weight_decay: float = 1e-4, validation: float = 0.1, eval_every: int = 100, seed: int = 0,
+                   progress: bool = True) -> dict:
+    """AdamW on cross-entropy over the steps of ``train [E, T]``; accuracy on every step of ``test``.
+
+    The last ``validation`` share of the training episodes (whole episodes) picks the iterate: every
+    ``eval_every`` steps the validation accuracy is measured and the classifier keeps the weights of
+    the best one (early stopping). Returns ``accuracy`` (test), ``majority_accuracy`` (the training
+    labels' commonest class on the test steps), ``best_iteration``, ``validation_accuracy``, sizes.
+    """
+    import copy
+
     from tqdm.auto import tqdm
 
-    tr, y = train.reshape(-1), labels.reshape(-1)
+    if train.batch_dims != 2 or tuple(labels.shape) != tuple(train.batch_size):
+        raise ValueError(f"train must be [E, T] with labels of the same shape, got {tuple(train.batch_size)} and "
+                         f"{tuple(labels.shape)}")
+    E = train.batch_size[0]
+    n_val = max(1, int(round(E * validation))) if E > 1 else 0
+    fit, y = train[: E - n_val].reshape(-1), labels[: E - n_val].reshape(-1)
+    val, yv = (train[E - n_val:].reshape(-1), labels[E - n_val:].reshape(-1)) if n_val else (fit, y)
     te, yt = test.reshape(-1), test_labels.reshape(-1)
     g = torch.Generator().manual_seed(seed)
-    opt = torch.optim.Adam(clf.parameters(), lr=lr)
-    clf.train()
-    for _ in tqdm(range(iterations), desc="classifier", disable=not progress):
-        i = torch.randint(len(tr), (min(batch_size, len(tr)),), generator=g)
-        loss = nn.functional.cross_entropy(clf(tr[i]), y[i])
+    opt = torch.optim.AdamW(clf.parameters(), lr=lr, weight_decay=weight_decay)
+
+    def accuracy(data, target) -> float:
+        clf.eval()
+        with torch.no_grad():
+            pred = torch.cat([clf(data[i:i + 2048]).argmax(-1) for i in range(0, len(data), 2048)])
+        return float((pred == target).float().mean())
+
+    best = (-1.0, 0, copy.deepcopy(clf.state_dict()))
+    for it in tqdm(range(iterations), desc="classifier", disable=not progress):
+        clf.train()
+        i = torch.randint(len(fit), (min(batch_size, len(fit)),), generator=g)
+        loss = nn.functional.cross_entropy(clf(fit[i]), y[i])
         opt.zero_grad()
         loss.backward()
         opt.step()
-    clf.eval()
-    with torch.no_grad():
-        pred = torch.cat([clf(te[i:i + 2048]).argmax(-1) for i in range(0, len(te), 2048)])
+        if (it + 1) % eval_every == 0 or it == iterations - 1:
+            a = accuracy(val, yv)
+            if a > best[0]:
+                best = (a, it + 1, copy.deepcopy(clf.state_dict()))
+    clf.load_state_dict(best[2])
     majority = torch.bincount(y, minlength=int(max(y.max(), yt.max())) + 1).argmax()
-    return {"accuracy": float((pred == yt).float().mean()), "majority_accuracy": float((yt == majority).float().mean()),
-            "train_steps": len(tr), "test_steps": len(te)}
+    return {"accuracy": accuracy(te, yt), "majority_accuracy": float((yt == majority).float().mean()),
+            "best_iteration": best[1], "validation_accuracy": best[0], "train_steps": len(fit),
+            "validation_steps": len(val), "test_steps": len(te)}

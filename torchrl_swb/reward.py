@@ -227,47 +227,68 @@ def _sets(td: TensorDict, which: str) -> FileSet:
     return FileSet(td[which, "x"], td[which, "mask"], td[which, "context"])
 
 
+def _predict(head: RewardHead, data: TensorDict, chunk: int = 4096) -> torch.Tensor:
+    with torch.no_grad():
+        return torch.cat([head(_sets(data[i:i + chunk], "now"), data[i:i + chunk]["action"],
+                               _sets(data[i:i + chunk], "next")) for i in range(0, len(data), chunk)])
+
+
+def _split(data: TensorDict, fraction: float) -> tuple[TensorDict, TensorDict]:
+    """``(first, last)``: the last ``fraction`` of the episodes (at least one, at most all but one)."""
+    episodes = data["episode"].unique()
+    if len(episodes) < 2:
+        raise ValueError(f"need transitions of at least 2 episodes to hold some out, got {len(episodes)}")
+    n_first = max(1, min(len(episodes) - 1, int(round(len(episodes) * (1 - fraction)))))
+    cut = episodes[n_first - 1]
+    return data[data["episode"] <= cut], data[data["episode"] > cut]
+
+
 def fit_reward_head(head: RewardHead, data: TensorDict, *, iterations: int = 3000, batch_size: int = 512,
-                    lr: float = 1e-3, holdout: float = 0.2, seed: int = 0, progress: bool = True) -> dict:
+                    lr: float = 1e-3, weight_decay: float = 1e-4, holdout: float = 0.2, validation: float = 0.1,
+                    eval_every: int = 100, seed: int = 0, progress: bool = True) -> dict:
     """Fit ``head`` (in place) by mean squared error on :func:`reward_transitions` data.
 
-    The last ``holdout`` of the episodes is held out (whole episodes, so no step of a held-out episode
-    is seen). Returns ``mse`` (held-out), ``constant_mse`` (the training mean as the prediction, on
-    the same held-out set), ``r2`` = 1 − mse / held-out variance, the sizes and the training curve.
+    The last ``holdout`` of the episodes is the test set (whole episodes: no step of a test episode
+    is seen); of the rest, the last ``validation`` share of the episodes picks the iterate: every
+    ``eval_every`` steps the validation error is measured and the head keeps the weights of the
+    best one (early stopping; AdamW with ``weight_decay``). Returns ``mse`` (test), ``constant_mse``
+    (the training mean as the prediction, on the test set), ``r2`` = 1 − mse / test variance,
+    ``best_iteration``, the sizes and the curve ``(iteration, train loss, validation mse)``.
     """
+    import copy
+
     from tqdm.auto import tqdm
 
-    if not 0 < holdout < 1:
-        raise ValueError(f"holdout must be in (0, 1), got {holdout!r}")
-    episodes = data["episode"].unique()
-    n_train = max(1, min(len(episodes) - 1, int(round(len(episodes) * (1 - holdout)))))
-    cut = episodes[n_train - 1]
-    train, test = data[data["episode"] <= cut], data[data["episode"] > cut]
-    if len(train) == 0 or len(test) == 0:
-        raise ValueError(f"need transitions of at least 2 episodes to hold some out, got {len(episodes)}")
+    if not 0 < holdout < 1 or not 0 < validation < 1:
+        raise ValueError(f"holdout and validation must be in (0, 1), got {holdout!r} and {validation!r}")
+    rest, test = _split(data, holdout)
+    train, val = _split(rest, validation) if len(rest["episode"].unique()) > 1 else (rest, rest)
     g = torch.Generator().manual_seed(seed)
-    opt = torch.optim.Adam(head.parameters(), lr=lr)
-    curve = []
-    head.train()
+    opt = torch.optim.AdamW(head.parameters(), lr=lr, weight_decay=weight_decay)
+    curve, best = [], (math.inf, 0, copy.deepcopy(head.state_dict()))
     for it in tqdm(range(iterations), desc="reward head: fit", disable=not progress):
+        head.train()
         idx = torch.randint(len(train), (min(batch_size, len(train)),), generator=g)
         b = train[idx]
         loss = ((head(_sets(b, "now"), b["action"], _sets(b, "next")) - b["reward"]) ** 2).mean()
         opt.zero_grad()
         loss.backward()
         opt.step()
-        if it % max(1, iterations // 20) == 0 or it == iterations - 1:
-            curve.append((it, float(loss.detach())))
+        if (it + 1) % eval_every == 0 or it == iterations - 1:
+            head.eval()
+            v = float(((_predict(head, val) - val["reward"]) ** 2).mean())
+            curve.append((it + 1, float(loss.detach()), v))
+            if v < best[0]:
+                best = (v, it + 1, copy.deepcopy(head.state_dict()))
+    head.load_state_dict(best[2])
     head.eval()
-    with torch.no_grad():
-        pred = torch.cat([head(_sets(test[i:i + 4096], "now"), test[i:i + 4096]["action"], _sets(test[i:i + 4096], "next"))
-                          for i in range(0, len(test), 4096)])
     y = test["reward"]
-    mse = float(((pred - y) ** 2).mean())
+    mse = float(((_predict(head, test) - y) ** 2).mean())
     const = float(((train["reward"].mean() - y) ** 2).mean())
     var = float(y.var(unbiased=False))
     return {"mse": mse, "constant_mse": const, "r2": 1 - mse / var if var > 0 else float("nan"),
-            "train_transitions": len(train), "test_transitions": len(test), "curve": curve}
+            "best_iteration": best[1], "validation_mse": best[0], "train_transitions": len(train),
+            "validation_transitions": len(val), "test_transitions": len(test), "curve": curve}
 
 
 def save_reward_head(head: RewardHead, path, **meta) -> Path:
