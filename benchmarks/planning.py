@@ -129,15 +129,25 @@ def reward_head(world: str, which: str, model, args, out: Path):
             head, meta = load_reward_head(path)
             return head, meta
     A = 5 if world == "maze" else 9
-    px, act, rew, valid = training_episodes(world, args)
     t0 = time.time()
-    data = reward_transitions(model, px, act, rew, valid, num_actions=A, num_particles=args.head_particles,
-                              seed=0, progress=not args.quick)
+    transitions = out / f"transitions_{world}_{which}_{args.head_episodes}"  # what benchmarks/diag/reward_head.py keeps
+    if not args.quick and (transitions / "meta.json").exists():
+        from tensordict import TensorDict
+
+        data = TensorDict.load_memmap(transitions).clone()
+    else:
+        px, act, rew, valid = training_episodes(world, args)
+        data = reward_transitions(model, px, act, rew, valid, num_actions=A, num_particles=args.head_particles,
+                                  seed=0, progress=not args.quick)
+        if not args.quick:
+            data.memmap(transitions)
     torch.manual_seed(0)
-    head = RewardHead.for_model(model, A)
-    report = fit_reward_head(head, data, iterations=20 if args.quick else args.head_iterations, progress=not args.quick)
+    head = RewardHead.for_model(model, A, width=args.head_width)
+    report = fit_reward_head(head, data, iterations=20 if args.quick else args.head_iterations,
+                             weight_decay=args.head_weight_decay, eval_every=5 if args.quick else 100,
+                             progress=not args.quick)
     report["seconds"] = time.time() - t0
-    report["episodes"] = int(px.shape[0])
+    report["episodes"] = int(data["episode"].unique().numel())
     report.pop("curve")
     print(f"{name}: held-out mse {report['mse']:.4f} (constant {report['constant_mse']:.4f}, R2 {report['r2']:.3f}) "
           f"on {report['test_transitions']} transitions; {report['seconds']:.0f} s")
@@ -287,9 +297,11 @@ def main(argv=None) -> None:
     p.add_argument("--tree-depth", type=int, default=2, help="MCTS-lite: action levels in the tree")
     p.add_argument("--wave", type=int, default=10, help="MCTS-lite: simulations run together")
     p.add_argument("--seed", type=int, default=20000, help="first reset seed (20000: the table; 25000: validation)")
-    p.add_argument("--head-episodes", type=int, default=150)
+    p.add_argument("--head-episodes", type=int, default=300, help="training episodes of the reward heads")
     p.add_argument("--head-particles", type=int, default=2)
-    p.add_argument("--head-iterations", type=int, default=3000)
+    p.add_argument("--head-iterations", type=int, default=1500)
+    p.add_argument("--head-width", type=int, default=128)
+    p.add_argument("--head-weight-decay", type=float, default=1e-4)
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--out-dir", default=str(ROOT / "outputs" / "planning"))
     p.add_argument("--gather", action="store_true", help="write the table from the runs there are")

@@ -17,6 +17,11 @@ for what it changes). A prior with a velocity mixture (``SWBConfig.prior_velocit
 is fitted the same way, by maximum likelihood of the mixture density of the velocity (weights,
 means and stds of every component; the other dims keep their Normal).
 
+``refit_prior(..., horizon=H)`` (H > 0; default 0, off) adds an open-loop term
+(:func:`open_loop_nll`): the prior rolled H steps from visible files exactly as the filter imagines
+a hidden one, scored against the filter's later visible states. It was built to learn the
+imagination of hidden files and has not met its bar yet (docs/experiments/imagination.md).
+
 Example:
     >>> import torch
     >>> from torchrl_swb import FilterConfig, SWBConfig, SWBWorldModel
@@ -39,9 +44,10 @@ from . import keys
 from .belief import gather_particles
 from .filter import logit as _logit
 from .model import SWBWorldModel
-from .nn.dynamics import mixture_log_prob, velocity_mixture
+from .nn.dynamics import mixture_log_prob, velocity_mixture, wrap_coordinate
 
-__all__ = ["collect_visible_transitions", "prior_nll", "refit_prior"]
+__all__ = ["collect_visible_transitions", "prior_nll", "refit_prior", "collect_file_runs", "open_loop_anchors",
+           "open_loop_nll"]
 
 #: a velocity step larger than this on an axis is a wrap or a re-binding, not motion
 MAX_STEP = 0.5
@@ -118,7 +124,11 @@ def prior_nll(model: SWBWorldModel, data: TensorDict) -> torch.Tensor:
 
 def refit_prior(model: SWBWorldModel, pixels, actions=None, *, iterations: int = 2000, batch_size: int = 2048,
                 lr: float = 1e-3, num_particles: int = 4, holdout: float = 0.1, seed: int = 0,
-                progress: bool = True) -> dict:
+                progress: bool = True, horizon: int = 0, horizon_weight: float = 1.0,
+                horizon_batch: int = 64, horizon_samples: int = 8, horizon_score: str = "step",
+                horizon_outlier: float = 0.0, horizon_through_rollout: bool = True,
+                horizon_rollout_noise: float = 1.0, horizon_branch: str = "prior",
+                horizon_kernel: float = 0.1) -> dict:
     """Fit ``model.prior`` (in place) to the visible transitions of ``pixels [E, T, ...]``.
 
     Keyword Args:
@@ -127,13 +137,25 @@ def refit_prior(model: SWBWorldModel, pixels, actions=None, *, iterations: int =
         num_particles: K of the filtering that produces the transitions.
         holdout: fraction of transitions kept out of the fit, on which ``before`` / ``after`` are measured.
         seed: seeds the filtering, the split and the minibatches.
+        horizon: H > 0 (not in the paper; default 0, off): also fit the prior rolled open-loop for
+            up to H steps from visible files, as the filter imagines a hidden one
+            (:func:`open_loop_nll`, on one-particle runs of the same episodes,
+            :func:`collect_file_runs`); the loss is the one-step nll + ``horizon_weight`` x the
+            open-loop nll of ``horizon_batch`` anchors per step, ``horizon_samples`` rollouts each,
+            scored per step or per run (``horizon_score``, :func:`open_loop_nll`'s ``score``), with
+            an outlier floor ``horizon_outlier`` (its ``outlier``), gradients through the
+            rollout or not (``horizon_through_rollout``, its ``through_rollout``), the rollout's
+            noise scale and branch choice (``horizon_rollout_noise``, ``horizon_branch``) and the
+            kernel width of ``horizon_score="kernel"`` (``horizon_kernel``).
 
     Returns:
         ``{"transitions": P, "iterations": n, "before": nll, "after": nll}`` (held-out nats per
-        transition, :func:`prior_nll`).
+        transition, :func:`prior_nll`); with ``horizon`` > 0 also ``"anchors"``,
+        ``"open_loop_before"`` and ``"open_loop_after"`` (held-out anchors, nats per scored step).
 
     Raises:
-        ValueError: for ``iterations`` < 0, ``batch_size`` < 1 or ``holdout`` outside [0, 1).
+        ValueError: for ``iterations`` < 0, ``batch_size`` < 1, ``holdout`` outside [0, 1) or
+            ``horizon`` < 0.
     """
     from tqdm.auto import tqdm
 
@@ -143,6 +165,8 @@ def refit_prior(model: SWBWorldModel, pixels, actions=None, *, iterations: int =
         raise ValueError(f"batch_size must be a positive int, got {batch_size!r}")
     if not 0 <= holdout < 1:
         raise ValueError(f"holdout must be in [0, 1), got {holdout!r}")
+    if not isinstance(horizon, int) or horizon < 0:
+        raise ValueError(f"horizon must be an int >= 0, got {horizon!r}")
     g = torch.Generator().manual_seed(seed)
     data = collect_visible_transitions(model, pixels, actions, num_particles=num_particles, generator=g,
                                        progress=progress)
@@ -151,8 +175,31 @@ def refit_prior(model: SWBWorldModel, pixels, actions=None, *, iterations: int =
     n_val = int(holdout * P)
     val, fit = data[perm[:n_val]], data[perm[n_val:]]
     check = val if n_val > 0 else fit
+    report = {"transitions": P, "iterations": iterations}
+    ol = None
+    if horizon > 0:
+        runs = collect_file_runs(model, pixels, actions, generator=g, progress=progress)
+        anchors = open_loop_anchors(runs)
+        if len(anchors) == 0:
+            raise ValueError("no anchors for the open-loop refit: no file is visible on two steps running")
+        order = torch.randperm(len(anchors), generator=g)
+        n_ol = int(holdout * len(anchors))
+        ol_val, ol_fit = anchors[order[:n_ol]], anchors[order[n_ol:]]
+        ol_check = (ol_val if n_ol > 0 else ol_fit)[:4 * horizon_batch]
+        ol = (runs, ol_fit, ol_check)
+        report["anchors"] = len(anchors)
+
+    def open_loop(batch, gen):
+        model.eval()  # the filter's inference path (eval-mode stages), with gradients
+        return open_loop_nll(model, ol[0], batch, horizon, samples=horizon_samples, actions=actions,
+                             generator=gen, score=horizon_score, outlier=horizon_outlier,
+                             through_rollout=horizon_through_rollout, rollout_noise=horizon_rollout_noise,
+                             branch=horizon_branch, kernel=horizon_kernel)
+
     with torch.no_grad():
-        before = prior_nll(model, check).item()
+        report["before"] = prior_nll(model, check).item()
+        if ol is not None:
+            report["open_loop_before"] = open_loop(ol[2], torch.Generator().manual_seed(seed)).item()
     optimizer = torch.optim.Adam(model.prior.parameters(), lr=lr)
     was_training = model.training
     model.train()
@@ -160,11 +207,222 @@ def refit_prior(model: SWBWorldModel, pixels, actions=None, *, iterations: int =
         for _ in tqdm(range(iterations), desc="refit: prior", disable=not progress, unit="it"):
             idx = torch.randint(fit.batch_size[0], (min(batch_size, fit.batch_size[0]),), generator=g)
             loss = prior_nll(model, fit[idx])
+            if ol is not None:
+                pick = torch.randint(len(ol[1]), (min(horizon_batch, len(ol[1])),), generator=g)
+                loss = loss + horizon_weight * open_loop(ol[1][pick], g)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
     finally:
         model.train(was_training)
     with torch.no_grad():
-        after = prior_nll(model, check).item()
-    return {"transitions": P, "iterations": iterations, "before": before, "after": after}
+        report["after"] = prior_nll(model, check).item()
+        if ol is not None:
+            report["open_loop_after"] = open_loop(ol[2], torch.Generator().manual_seed(seed)).item()
+            model.train(was_training)
+    return report
+
+
+# ------------------------------------------------------------------ the open-loop (multi-step) refit
+@torch.no_grad()
+def collect_file_runs(model: SWBWorldModel, pixels, actions=None, *, batch_episodes: int = 20,
+                      generator: torch.Generator | None = None, progress: bool = True) -> TensorDict:
+    """Filter ``pixels [E, T, ...]`` with one particle (eval mode) and keep every step's files:
+    a TensorDict ``[E, T, N]`` (the files after step t). One particle has no resampling, so each
+    episode's files form one chain: a file's later states are its own (the open-loop refit's
+    targets). ``actions [E, T]`` (a_{t-1} with x_t, as the filter reads them) are not stored."""
+    from tqdm.auto import tqdm
+
+    if not isinstance(pixels, torch.Tensor) or pixels.dim() < 5:
+        raise ValueError(f"pixels must be a tensor [E, T, ...] of episodes, got {getattr(pixels, 'shape', pixels)!r}")
+    if model.background is not None:
+        raise NotImplementedError("the open-loop refit does not roll a background state (a model with background=True)")
+    was_training = model.training
+    model.eval()
+    out = []
+    E, T = pixels.shape[:2]
+    try:
+        for b0 in tqdm(range(0, E, batch_episodes), desc="refit: filter (K = 1)", disable=not progress, unit="batch"):
+            px = pixels[b0:b0 + batch_episodes]
+            belief = model.init_belief((px.shape[0],), 1)
+            steps = []
+            for t in range(T):
+                a = None if actions is None else actions[b0:b0 + batch_episodes, t]
+                belief, _ = model.filter_step(belief, px[:, t], a, generator=generator)
+                steps.append(belief[keys.FILES][:, 0])  # [E_b, N]
+            out.append(torch.stack(steps, 1))  # [E_b, T, N]
+    finally:
+        model.train(was_training)
+    return torch.cat(out)
+
+
+def open_loop_anchors(runs: TensorDict) -> torch.Tensor:
+    """``[A, 3]`` long rows (episode, t0, file) of :func:`collect_file_runs`' ``runs [E, T, N]``
+    where the file is visible at t0 and at t0 + 1 with the same id (a run it can be rolled on from)."""
+    vis, ids = runs[keys.VISIBLE], runs[keys.ID]
+    ok = vis[:, :-1] & vis[:, 1:] & (ids[:, :-1] > 0) & (ids[:, 1:] == ids[:, :-1])  # [E, T-1, N]
+    return ok.nonzero()
+
+
+def _velocity_components(stats) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The prior's velocity as a mixture ``(logits [.., M], loc [.., M, 2], scale [.., M, 2])`` (M = 1 for a FileStats)."""
+    mix = velocity_mixture(stats)
+    if mix is not None:
+        return mix
+    loc, scale = stats.loc[..., 3:5].unsqueeze(-2), stats.scale[..., 3:5].unsqueeze(-2)
+    return torch.zeros_like(loc[..., 0]), loc, scale
+
+
+def open_loop_nll(model: SWBWorldModel, runs: TensorDict, anchors: torch.Tensor, horizon: int, *,
+                  samples: int = 8, actions: torch.Tensor | None = None, generator: torch.Generator | None = None,
+                  filter_config=None, score: str = "step", outlier: float = 0.0,
+                  through_rollout: bool = True, rollout_noise: float = 1.0, branch: str = "prior",
+                  kernel: float = 0.1) -> torch.Tensor:
+    """Mean negative log predictive density (nats per scored step) of a file's later positions
+    under the prior rolled open-loop from ``anchors`` (:func:`open_loop_anchors`) as the filter
+    imagines a hidden file.
+
+    From the file n visible at t0 (its state in ``runs``), ``samples`` S rollouts: for k = 1..
+    ``horizon`` each computes the prior p(z_{t0+k} | s_{t0+k-1}) from its *imagined* state (the
+    filter's own stages under ``filter_config``: the interaction, the prior head with its residuals
+    and transforms, ``imagination_keeps_appearance``), draws z from it (the mixture component
+    from π, as the filter does) with z^vis = 0, and moves on (position = previous + velocity,
+    wrapped / clamped as the filter does; an RNN state fed the imagined inputs). So from k = 2 on
+    the prior reads what a hidden file's prior reads: visible = 0, no glimpse. The other files of
+    the particle are teacher-forced to their filtered states of t0 + k.
+
+    Step k's position p*_{t0+k} (the file still visible in ``runs`` with the same id, its own step
+    at most 0.5 per axis; the run ends at the first other step) is scored by the k-step predictive
+    density, the mean over the S rollouts of the density the rollout's prior gives it:
+    log (1/S) Σ_s p_s(v = p*_{t0+k} − p^s_{t0+k-1}) (the velocity that reaches it from the
+    imagined position; the x difference the short way round with ``wrap_x``), the mixture's
+    log Σ_m π_m N(v; μ_m, σ_m). A rollout that drifted pays for it at every later step; one on
+    the wrong branch adds ~0 to the mean, so at a split the prior is asked to put weight on every
+    branch the objects take. Gradients pass through the reparameterised draws, back through the
+    rollout (the component choice passes none). At k = 1 this is the one-step density of the
+    velocity.
+
+    ``score="path"`` scores each anchor's whole run instead: log (1/S) Σ_s Π_k p_s(·) (an
+    importance-weighted bound on the run's likelihood with the prior as proposal, divided by the
+    number of scored steps), so a rollout that drifted or took the wrong branch at any step gets
+    ~0 weight and its gradients with it (a per-step score lets the far rollouts ask for a broad
+    prior).
+
+    ``outlier`` ε in [0, 1): each target is scored by (1 − ε) p + ε u, u = 1 the uniform density on
+    [-0.5, 0.5]² (the velocities a step may take): the filter's visible states hold a few per cent
+    of jumps (a box on another object, a re-binding), which the prior should not have to cover
+    with a broad component that a hidden file then samples.
+
+    ``through_rollout=False`` detaches each imagined state: the rollout only generates the
+    inputs a hidden file's prior meets, and each step's density is fitted at them (a
+    "data as demonstrator"-style fit, Venkatraman et al. 2015, with the targets taken from the
+    filter's visible states). With the per-step score the rollouts nearest a target carry its
+    gradient (their share of the mean density), so the prior learns to predict the next position
+    from imagined states that are still on the object's path.
+
+    ``rollout_noise`` scales the draws' standard-normal noise (1: the filter's draws; 0: each
+    rollout moves at its component's mean). ``branch="target"`` picks each draw's component by
+    its responsibility for the step's target, r_m ∝ π_m N(need; μ_m, σ_m) (detached, an E-step),
+    instead of from π ("prior", as the filter does).
+
+    ``score="kernel"``: step k's target is scored by a kernel density of the rollouts' imagined
+    positions instead of the prior's own density, log (1/S) Σ_s N(p*_{t0+k}; p^s_{t0+k}, τ² I)
+    with τ = ``kernel`` (the soft form of the imagination hit rate: is some rollout near the
+    object?). The prior's spread then earns nothing by itself: it pays where it scatters the
+    rollouts off the object and gains where it covers branches the objects take. Its gradients
+    reach the components' means and stds through the rollout (the weights get none: the
+    component choice is discrete). Not in the paper (a multi-step, overshooting-style fit of the prior at hidden steps;
+    docs/experiments/imagination.md).
+    """
+    if not isinstance(horizon, int) or horizon < 1:
+        raise ValueError(f"horizon must be an int >= 1, got {horizon!r}")
+    if not isinstance(samples, int) or samples < 1:
+        raise ValueError(f"samples must be an int >= 1, got {samples!r}")
+    if not 0.0 <= outlier < 1.0:
+        raise ValueError(f"outlier must be in [0, 1), got {outlier!r}")
+    robust = (lambda lp: torch.logaddexp(lp + math.log1p(-outlier), torch.full_like(lp, math.log(outlier)))) \
+        if outlier > 0 else (lambda lp: lp)  # noqa: E731
+    if branch not in ("prior", "target"):
+        raise ValueError(f"branch must be 'prior' or 'target', got {branch!r}")
+    if score not in ("step", "path", "kernel"):
+        raise ValueError(f"score must be 'step', 'path' or 'kernel', got {score!r}")
+    if score == "kernel" and not kernel > 0:
+        raise ValueError(f"kernel must be > 0, got {kernel!r}")
+    bf = model.belief_filter(filter_config)
+    dyn, smp = bf.dynamics, bf.sample
+    wrap = bf.filter_config.wrap_x
+    S = samples
+    A = anchors.shape[0]
+    e_idx, t_idx, n_idx = anchors.repeat_interleave(S, 0).unbind(-1)  # [B = A S]
+    T = runs.batch_size[1]
+    files = runs[e_idx, t_idx].unsqueeze(1)  # [B, 1, N]
+    B, _, N = files.batch_size
+    me = torch.nn.functional.one_hot(n_idx, N).bool().unsqueeze(1)  # [B, 1, N]
+    rows = torch.arange(B)
+    id0 = runs[keys.ID][e_idx, t_idx, n_idx]
+    next_id = files[keys.ID].amax(-1) + 1  # [B, 1]; no file is born here (z^vis = 0 or teacher-forced)
+    valid = torch.ones(B, dtype=torch.bool)
+    total = files[keys.POSITION].new_zeros(())
+    path = files[keys.POSITION].new_zeros(B)  # score="path": each rollout's log-likelihood of its run
+    count = 0
+    for k in range(1, horizon + 1):
+        t = t_idx + k
+        tc = t.clamp(max=T - 1)
+        target = runs[e_idx, tc]  # [B, N]
+        valid = valid & (t <= T - 1) & target[keys.VISIBLE][rows, n_idx] & (target[keys.ID][rows, n_idx] == id0) \
+            & (target[keys.VELOCITY][rows, n_idx].abs() <= MAX_STEP).all(-1)
+        if not valid.any():
+            break
+        state, _ = model.file_vectors(files)
+        a = None if actions is None else model._action(actions[e_idx, tc], (B,))
+        prior = dyn.prior(dyn.embed(state, files, None, a), files)
+        prior, _ = smp.priors(prior, files)
+        logits, loc, scale = _velocity_components(prior)  # [B, 1, N, M], [B, 1, N, M, 2]
+        need = target[keys.POSITION][rows, n_idx] - files[keys.POSITION][rows, 0, n_idx]  # [B, 2]
+        if wrap:
+            need = torch.cat((wrap_coordinate(need[..., :1]), need[..., 1:]), -1)
+        lp = mixture_log_prob(need, logits[rows, 0, n_idx], loc[rows, 0, n_idx], scale[rows, 0, n_idx])  # [B]
+        ok = valid.view(A, S)[:, 0]
+        count += int(ok.sum())
+        if score == "path":
+            path = path + torch.where(valid, robust(lp), torch.zeros_like(lp))
+        elif score == "kernel":
+            pass  # scored after the draw, below
+        else:
+            lp = robust(torch.logsumexp(lp.view(A, S), -1) - math.log(S))  # [A]: the mean density over the rollouts
+            total = total + torch.where(ok, lp, torch.zeros_like(lp)).sum()
+        uniform = torch.ones(B, 1, N, dtype=need.dtype)  # z^vis = 0 for every drawn file
+        eps = rollout_noise * torch.randn(prior.loc.shape, generator=generator, dtype=need.dtype)
+        mix_u = None
+        if velocity_mixture(prior) is not None:
+            mix_u = torch.rand(B, 1, N, generator=generator, dtype=need.dtype)
+            if branch == "target":  # the component's responsibility for the target (from π where none)
+                with torch.no_grad():
+                    lg, mu, sd = logits[rows, 0, n_idx], loc[rows, 0, n_idx], scale[rows, 0, n_idx]
+                    comp = lg.log_softmax(-1) + torch.distributions.Normal(mu, sd).log_prob(need.unsqueeze(-2)).sum(-1)
+                    comp = torch.where(valid.unsqueeze(-1), comp, lg.log_softmax(-1))
+                    c = torch.multinomial(comp.softmax(-1), 1, generator=generator).squeeze(-1)  # [B]
+                    cdf = lg.softmax(-1).cumsum(-1)
+                    hi = cdf.gather(-1, c.unsqueeze(-1)).squeeze(-1)
+                    lo_ = torch.where(c > 0, cdf.gather(-1, (c - 1).clamp(min=0).unsqueeze(-1)).squeeze(-1),
+                                      torch.zeros_like(hi))
+                    mix_u = torch.where(me, ((lo_ + hi) / 2)[:, None, None], mix_u)
+        s = smp.draw(prior, None, files[keys.POSITION], eps=eps, uniform=uniform, mix_uniform=mix_u)
+        new, next_id = smp.commit(files, s, next_id)
+        if score == "kernel":  # the target against the rollouts' imagined positions
+            off = target[keys.POSITION][rows, n_idx] - new[keys.POSITION][rows, 0, n_idx]  # [B, 2]
+            if wrap:
+                off = torch.cat((wrap_coordinate(off[..., :1]), off[..., 1:]), -1)
+            lk = -0.5 * (off / kernel).pow(2).sum(-1) - math.log(2 * math.pi * kernel**2)
+            lk = robust(torch.logsumexp(lk.view(A, S), -1) - math.log(S))
+            total = total + torch.where(ok, lk, torch.zeros_like(lk)).sum()
+        forced = target.unsqueeze(1)  # [B, 1, N]
+        files = TensorDict({key: torch.where(me.reshape(me.shape + (1,) * (new[key].dim() - 3)), new[key], forced[key])
+                            for key in new.keys()}, batch_size=new.batch_size)
+        if not through_rollout:
+            files = files.detach()
+    if score == "path":
+        total = (torch.logsumexp(path.view(A, S), -1) - math.log(S)).sum()
+    if count == 0:
+        return total
+    return -total / count
