@@ -68,7 +68,8 @@ def test_import_is_light():
 def test_the_registry_names_every_shipped_file_and_its_kind():
     files = sorted(p.stem for p in (ROOT / "checkpoints").glob("*.pt"))
     assert sorted(pretrained.PRETRAINED) == files
-    formats = {"SWB": "torchrl_swb.SWBWorldModel", "AESMC": "torchrl_swb.AESMCWorldModel", "probe": "torchrl_swb.PositionProbe"}
+    formats = {"SWB": "torchrl_swb.SWBWorldModel", "AESMC": "torchrl_swb.AESMCWorldModel", "probe": "torchrl_swb.PositionProbe",
+               "reward": "torchrl_swb.RewardHead"}
     for name, entry in pretrained.PRETRAINED.items():
         path = pretrained.checkpoint_path(name)
         assert path.name == f"{name}.pt" and path.is_file()

@@ -287,3 +287,9 @@ def test_reward_transitions_pair_each_step_with_its_action_and_reward(tiny):
     assert got == want
     with pytest.raises(ValueError, match="actions"):
         reward_transitions(tiny, px, act[:, :2], rew, num_actions=A, progress=False)
+
+
+def test_load_reward_head_refuses_another_file(tiny, tmp_path):
+    tiny.save(tmp_path / "model.pt")
+    with pytest.raises(ValueError, match="not a reward head file"):
+        load_reward_head(tmp_path / "model.pt")

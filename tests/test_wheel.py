@@ -58,6 +58,9 @@ for name, p in PRETRAINED.items():  # the baselines and their probes
         loaded[name] = [inside(checkpoint_path(name)), AESMCWorldModel.load(checkpoint_path(name)).config.latent_dim]
     elif p.kind == "probe":
         loaded[name] = [inside(checkpoint_path(name)), load_probe(checkpoint_path(name)).num_objects]
+    elif p.kind == "reward":
+        from torchrl_swb.reward import load_reward_head
+        loaded[name] = [inside(checkpoint_path(name)), load_reward_head(checkpoint_path(name))[0].num_actions]
 obs, _ = gymnasium.make("swb/BranchingSprites-NoSpawn2-v0").reset(seed=0)
 print(json.dumps({"file": torchrl_swb.__file__, "inside": inside(torchrl_swb.__file__), "editable": editable,
                   "loaded": loaded, "kinds": sorted({p.kind for p in PRETRAINED.values()}),
@@ -118,6 +121,7 @@ def test_the_installed_wheel_loads_every_pretrained_model(installed):
     assert {"aesmc_sprites", "aesmc_maze_probe", "aesmc_foodchase"} <= set(out["loaded"])
     assert all(inside for inside, _ in out["loaded"].values()), out["loaded"]  # every file from the venv
     assert out["loaded"]["branching_sprites"][1] == 4 and out["loaded"]["aesmc_sprites_probe"][1] == 2
-    assert out["kinds"] == ["AESMC", "SWB", "probe"] and out["obs"] == [64, 64, 3]
+    assert out["kinds"] == ["AESMC", "SWB", "probe", "reward"] and out["obs"] == [64, 64, 3]
+    assert out["loaded"]["maze_swb_reward"][1] == 5  # the maze's actions
     table = _run([venv / "bin" / "python", "-m", "torchrl_swb.pretrained"], timeout=300, cwd=cwd)
     assert len(table.strip().split("\n")) == 2 + len(PRETRAINED) and "| maze | SWB | maze | 64 x 64 | 8 | 5 |" in table

@@ -31,7 +31,7 @@ class Pretrained:
     """One shipped checkpoint."""
 
     name: str  #: the file is ``checkpoints/{name}.pt``
-    kind: str  #: ``"SWB"`` (an SWBWorldModel), ``"AESMC"`` (an AESMCWorldModel) or ``"probe"`` (a PositionProbe)
+    kind: str  #: ``"SWB"`` (an SWBWorldModel), ``"AESMC"`` (an AESMCWorldModel), ``"probe"`` (a PositionProbe) or ``"reward"`` (a RewardHead)
     world: str  #: ``"sprites"``, ``"maze"`` or ``"foodchase"`` (as ``benchmarks/tracking_quick.py --world``)
     env_id: str  #: the gymnasium id it was trained on and is evaluated on
     about: str  #: one line
@@ -59,6 +59,9 @@ PRETRAINED: dict[str, Pretrained] = {p.name: p for p in (
                "baseline: AESMC on Food Chase (same data and budget as foodchase)"),
     Pretrained("aesmc_foodchase_probe", "probe", "foodchase", "swb/FoodChase3D-v0",
                "the position probe read out of aesmc_foodchase's frozen belief"),
+    Pretrained("maze_swb_reward", "reward", "maze", "swb/Maze-v0",
+               "the reward head of maze (planning: torchrl_swb.reward, examples/plan.py)"),
+    Pretrained("maze_aesmc_reward", "reward", "maze", "swb/Maze-v0", "the reward head of aesmc_maze"),
 )}
 
 
@@ -98,7 +101,7 @@ def _row(p: Pretrained) -> list[str]:
 
     path = checkpoint_path(p.name)
     ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    cfg = ckpt.get("config") or {}
+    cfg = ckpt.get("config") or ckpt.get("hparams") or {}
     size = cfg.get("image_size")
     return [p.name, p.kind, p.world, f"{size} x {size}" if size else "—", str(cfg.get("num_files") or "—"),
             str(cfg["num_actions"]) if "num_actions" in cfg else "—", p.env_id,

@@ -46,7 +46,8 @@ from . import keys
 __all__ = ["FileSet", "belief_features", "feature_dims", "RewardHead", "reward_transitions", "fit_reward_head",
            "save_reward_head", "load_reward_head"]
 
-_FORMAT = 1
+_FORMAT = "torchrl_swb.RewardHead"  #: the ``format`` entry of a reward head file (as the world models' files)
+_VERSION = 1
 
 
 class FileSet(NamedTuple):
@@ -296,7 +297,7 @@ def save_reward_head(head: RewardHead, path, **meta) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.partial")
-    torch.save({"format": _FORMAT, "kind": "reward_head", "hparams": head.hparams, "meta": dict(meta),
+    torch.save({"format": _FORMAT, "version": _VERSION, "hparams": head.hparams, "meta": dict(meta),
                 "state_dict": head.state_dict()}, tmp)
     tmp.replace(path)
     return path
@@ -305,8 +306,9 @@ def save_reward_head(head: RewardHead, path, **meta) -> Path:
 def load_reward_head(path) -> tuple[RewardHead, dict]:
     """``(head, meta)`` of a file :func:`save_reward_head` wrote (``weights_only`` load)."""
     blob = torch.load(Path(path), map_location="cpu", weights_only=True)
-    if not isinstance(blob, dict) or blob.get("kind") != "reward_head" or blob.get("format") != _FORMAT:
-        raise ValueError(f"{str(path)!r} is not a reward head file of format {_FORMAT}")
+    if not isinstance(blob, dict) or blob.get("format") != _FORMAT or blob.get("version") != _VERSION:
+        raise ValueError(f"{str(path)!r} is not a reward head file ({_FORMAT}, version {_VERSION}) of "
+                         f"torchrl_swb.reward.save_reward_head")
     head = RewardHead(**blob["hparams"])
     head.load_state_dict(blob["state_dict"])
     head.eval()
