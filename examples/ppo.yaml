@@ -11,6 +11,8 @@ env:
   seed: 0
   cache: null                    # a belief cache folder (torchrl_swb.game.record_belief_cache; benchmarks/rl.py writes
                                  # them): training replays it (the game's actions change nothing), evaluation stays live
+  external: null                 # an env that is not the package's: its options (README "Your own env"), e.g.
+                                 # examples/a2c_minigrid.yaml
   cache_episodes: null           # train on the cache's first this many episodes (null: all)
 agent:
   input: belief                  # belief (the world model's, through a BeliefEncoder) | oracle (the game's true state:

@@ -47,7 +47,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from torchrl_swb.config import FilterConfig, SWBConfig
 from torchrl_swb.data import load_dataset, previous_actions, record_dataset
-from torchrl_swb.evaluate import heldout_episodes, tracking_figures
+from torchrl_swb.evaluate import fit_figures, heldout_episodes, tracking_figures
 from torchrl_swb.model import SWBWorldModel
 from torchrl_swb.refit import refit_prior
 from torchrl_swb.train import TrainConfig, check_resume, load_training_state, set_aside_logs, train
@@ -67,6 +67,34 @@ def make_logger(kind: str, out: Path, resume: bool = False):
 
 
 FIGURES = ("visible_position_error", "reattachment_rate", "false_files_per_step", "imagination_hit_rate")
+FIT_FIGURES = ("elbo_per_frame", "reconstruction_mse")  # an env without ground truth
+
+
+def external_kwargs(cfg: DictConfig) -> dict:
+    """``data.external`` (the options of an env that is not the package's: pixels, crop, flicker,
+    wrappers, ground_truth, make_kwargs; torchrl_swb.external.make_pixel_gym) as plain containers."""
+    ext = cfg.data.get("external")
+    return OmegaConf.to_container(ext, resolve=True) if ext else {}
+
+
+def data_env_id(cfg: DictConfig):
+    env_id = cfg.data.env_id
+    return OmegaConf.to_container(env_id, resolve=True) if OmegaConf.is_config(env_id) else env_id
+
+
+def make_heldout(cfg: DictConfig, num_episodes: int, image_size: int):
+    """Held-out episodes of the data's env (reset seeds 10000+), ground truth when it has one."""
+    probs = cfg.data.get("action_probs")
+    return heldout_episodes(data_env_id(cfg), num_episodes=num_episodes, steps=cfg.eval.steps,
+                            min_steps=cfg.eval.get("min_steps"), image_size=image_size,
+                            action_probs=None if probs is None else list(probs), **external_kwargs(cfg))
+
+
+def heldout_figures(model, episodes, num_particles: int = 10) -> tuple[dict, tuple]:
+    """The quick tracking figures with ground truth, else the fit figures; and the names to print."""
+    if "gt_position" in episodes.keys():
+        return tracking_figures(model, episodes, num_particles=num_particles), FIGURES
+    return fit_figures(model, episodes, num_particles=num_particles), FIT_FIGURES
 
 
 def heldout_progress(model, cfg: DictConfig, out: Path, logger, space_iterations: int):
@@ -81,8 +109,7 @@ def heldout_progress(model, cfg: DictConfig, out: Path, logger, space_iterations
     every = cfg.eval.get("every_minutes")
     if not every or cfg.eval.get("progress_episodes", 0) <= 0:
         return None
-    episodes = heldout_episodes(cfg.data.env_id, num_episodes=cfg.eval.progress_episodes, steps=cfg.eval.steps,
-                                image_size=model.config.image_size)
+    episodes = make_heldout(cfg, cfg.eval.progress_episodes, model.config.image_size)
     last = {"wall": None}
     pictures = logger is not None and cfg.eval.get("pictures", True)
 
@@ -93,17 +120,17 @@ def heldout_progress(model, cfg: DictConfig, out: Path, logger, space_iterations
             return
         last["wall"] = row["wall_s"]
         t0 = time.time()
-        figures = tracking_figures(model, episodes, num_particles=10)  # with model.filter_config = test_overrides
+        figures, names = heldout_figures(model, episodes)  # with model.filter_config = test_overrides
         if pictures:
             log_belief(logger, model, episodes[0], step=row["iteration"], num_particles=10, name="heldout/belief")
-        row["heldout"] = {k: float(figures[k]) for k in FIGURES}  # plain floats: train_state.pt holds the rows
+        row["heldout"] = {k: float(figures[k]) for k in names}  # plain floats: train_state.pt holds the rows
         row["heldout"]["eval_s"] = time.time() - t0
         if logger is not None:
-            for k in FIGURES:
+            for k in names:
                 logger.log_scalar(f"heldout/{k}", figures[k], step=row["iteration"])
         model.save(out / "model_latest.pt")
         print(f"[it {row['iteration']}, {row['wall_s'] / 60:.1f} min] held-out: "
-              + ", ".join(f"{k} {figures[k]:.3f}" for k in FIGURES), flush=True)
+              + ", ".join(f"{k} {figures[k]:.3f}" for k in names), flush=True)
 
     return on_log
 
@@ -127,8 +154,10 @@ def fit_aesmc_probe(model, dataset, cfg: DictConfig, out: Path) -> None:
     path = save_probe(fit.probe, out / "model_probe.pt")
     print(f"probe fitted on {E} episodes in {time.time() - t0:.0f} s (final loss {float(fit.loss[-1]):.4f}); wrote {path}")
     if cfg.eval.episodes > 0:
-        episodes = heldout_episodes(cfg.data.env_id, num_episodes=cfg.eval.episodes, steps=cfg.eval.steps,
-                                    image_size=model.config.image_size)
+        episodes = make_heldout(cfg, cfg.eval.episodes, model.config.image_size)
+        if "gt_position" not in episodes.keys():
+            print("held-out: the env has no ground truth (data.external.ground_truth): no position figures")
+            return
         m = belief_metrics(model, episodes, num_particles=10, files_of=fit.probe.as_files)
         figures = {k: m[k] for k in ("position_log_lik", "position_log_lik_visible", "position_log_lik_invisible")}
         (out / "eval.json").write_text(json.dumps(figures, indent=2, default=float))
@@ -196,9 +225,11 @@ def main(cfg: DictConfig) -> None:
     # --- data ---------------------------------------------------------------------------------
     path = Path(cfg.data.path)
     if not path.exists():
-        record_dataset(cfg.data.env_id, path, num_episodes=cfg.data.num_episodes, max_steps=cfg.data.max_steps,
-                       num_envs=cfg.data.num_envs, seed=cfg.data.seed, env_kwargs={"image_size": config.image_size},
-                       progress=cfg.progress)
+        probs = cfg.data.get("action_probs")
+        record_dataset(data_env_id(cfg), path, num_episodes=cfg.data.num_episodes, max_steps=cfg.data.max_steps,
+                       num_envs=cfg.data.num_envs, seed=cfg.data.seed,
+                       env_kwargs={"image_size": config.image_size, **external_kwargs(cfg)},
+                       action_probs=None if probs is None else list(probs), progress=cfg.progress)
     dataset = load_dataset(path)
     if dataset["pixels"].shape[-2] != config.image_size:
         raise ValueError(f"data.path holds {dataset['pixels'].shape[-2]}-pixel frames but the model expects "
@@ -244,11 +275,10 @@ def main(cfg: DictConfig) -> None:
         return
     # --- held-out tracking figures --------------------------------------------------------------
     if cfg.eval.episodes > 0:
-        episodes = heldout_episodes(cfg.data.env_id, num_episodes=cfg.eval.episodes, steps=cfg.eval.steps,
-                                    image_size=config.image_size)
-        figures = tracking_figures(model, episodes, num_particles=10)
+        episodes = make_heldout(cfg, cfg.eval.episodes, config.image_size)
+        figures, names = heldout_figures(model, episodes)
         (out / "eval.json").write_text(json.dumps(figures, indent=2, default=float))
-        print("held-out: " + ", ".join(f"{k} {figures[k]:.3f}" for k in FIGURES))
+        print("held-out: " + ", ".join(f"{k} {figures[k]:.3f}" for k in names))
         if logger is not None and cfg.eval.get("pictures", True):  # the finished model's belief, after the refit
             step = history[-1]["iteration"] if history else 0
             log_belief(logger, model, episodes[0], step=step, num_particles=10, name="final/belief")

@@ -6,6 +6,9 @@ data:
   max_steps: 50
   num_envs: 2
   seed: 1000                     # held-out evaluation uses reset seeds 10000+ (never these)
+  action_probs: null             # the random policy's action probabilities (null: uniform), recording and held-out
+  external: null                 # an env that is not the package's (env_id a gymnasium id / module:id / {_target_: ...}):
+                                 # {pixels, crop, flicker, wrappers, ground_truth, make_kwargs} (torchrl_swb.external.make_pixel_gym)
 model:
   kind: swb                      # swb | aesmc (the unstructured baseline, capacity matched to the preset)
   preset: sprites                # sprites | maze | foodchase | tiny
@@ -64,6 +67,7 @@ probe:                           # model.kind=aesmc only: the supervised positio
 eval:
   episodes: 50                   # held-out tracking figures at the end (K = 10): the 50 episodes of benchmarks/tracking_quick.py
   steps: 50
+  min_steps: null                # keep held-out episodes that end after >= this many steps (null: only full ones)
   every_minutes: 5               # ... and during training on progress_episodes (time-to-quality curve)
   progress_episodes: 10
   pictures: true                 # ... and the belief picture of held-out episode 0 to the logger (animation + strip)

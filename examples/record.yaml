@@ -5,10 +5,13 @@ env:
   image_size: 64
   segments: false        # also store gt_segments [J, S, S, 3] (large)
   num_envs: 2            # ParallelEnv workers
+  external: null         # an env that is not the package's (env.id a gymnasium id / module:id / {_target_: ...}):
+                         # {pixels, crop, flicker, wrappers, ground_truth, make_kwargs} (torchrl_swb.external.make_pixel_gym)
 record:
   num_episodes: 8
   out: outputs/demo/dataset
   seed: 0
+  action_probs: null     # the random policy's action probabilities (null: uniform)
   overwrite: true
   progress: true
 viz:
@@ -35,6 +38,7 @@ hydra:
         env.max_steps=T        steps per episode [${env.max_steps}]
         env.image_size=S       frame size [${env.image_size}]
         env.num_envs=N         ParallelEnv workers [${env.num_envs}]
+        env.external.KEY=V     options of an env that is not the package's (README "Your own env")
         record.num_episodes=E  episodes [${record.num_episodes}]
         record.out=DIR         the dataset folder [${record.out}]
         record.seed=S          seed of the envs [${record.seed}]

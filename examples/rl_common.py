@@ -37,6 +37,7 @@ import warnings
 from pathlib import Path
 
 import torch
+from omegaconf import OmegaConf
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule, TensorDictSequential
 from torch import nn
@@ -47,7 +48,9 @@ from torchrl.modules import MLP, ProbabilisticActor, ValueOperator
 
 from torchrl_swb.agent import BeliefEncoder
 from torchrl_swb.config import SWBConfig
+from torchrl_swb.data import is_package_env
 from torchrl_swb.envs import make_torchrl_env
+from torchrl_swb.external import make_pixel_env
 from torchrl_swb.model import SWBWorldModel
 from torchrl_swb.transform import SWBTransform
 from torchrl_swb.viz import episode_from_rollout, log_belief
@@ -101,8 +104,12 @@ def load_world_model(*, checkpoint: str | None = None, pretrained: str | None = 
 
 # ------------------------------------------------------------------------------------------ envs
 def make_belief_env(env_id: str, transform, *, image_size: int, num_envs: int = 4, batched: str = "parallel",
-                    seed: int = 0, max_steps: int = 100, observable: bool = False, transforms=()) -> TransformedEnv:
+                    seed: int = 0, max_steps: int = 100, observable: bool = False, transforms=(),
+                    external: dict | None = None) -> TransformedEnv:
     """``TransformedEnv(ParallelEnv(num_envs, gym env), Compose(transform, RewardSum, StepCounter))``.
+
+    ``env_id`` is a package id, or any other env (``env.external``: its options, as
+    :func:`torchrl_swb.external.make_pixel_env` takes them; README "Your own env").
 
     ``transform`` is the belief transform (``SWBTransform``, or ``DVRLTransform`` for the DVRL
     baseline; ``None``: none, the agent reads the frames), ``transforms`` more after it; it sits outside the batched env, so its model runs once per step for all envs in
@@ -115,8 +122,16 @@ def make_belief_env(env_id: str, transform, *, image_size: int, num_envs: int = 
         raise ValueError(f"env.batched must be one of {sorted(BATCHED_ENVS)}, got {batched!r}")
     if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
         raise ValueError(f"env.num_envs must be a positive int, got {num_envs!r}")
-    factory = functools.partial(make_torchrl_env, env_id, ground_truth=False, image_size=image_size,
-                                max_steps=max_steps, observable=observable)  # picklable for spawn
+    if is_package_env(env_id) and not external:
+        factory = functools.partial(make_torchrl_env, env_id, ground_truth=False, image_size=image_size,
+                                    max_steps=max_steps, observable=observable)  # picklable for spawn
+    else:
+        if is_package_env(env_id):
+            raise ValueError(f"env.external is for an env that is not the package's; {env_id!r} is one of its own")
+        if observable:
+            raise ValueError("env.observable is the Branching Sprites Game's option; the env is another one")
+        external = {k: v for k, v in (external or {}).items() if k != "ground_truth"}  # the agent reads no truth
+        factory = functools.partial(make_pixel_env, env_id, image_size=image_size, max_steps=max_steps, **external)
     belief = [] if transform is None else [transform]
     env = TransformedEnv(BATCHED_ENVS[batched](num_envs, factory),
                          Compose(*belief, *transforms, RewardSum(), StepCounter()))
@@ -143,7 +158,7 @@ def model_image_size(model, image_size: int | None) -> int:
 
 def make_env(env_id: str, model: SWBWorldModel, *, num_envs: int = 4, batched: str = "parallel",
              num_particles: int = 10, num_files: int | None = None, seed: int = 0, max_steps: int = 100,
-             image_size: int | None = None, observable: bool = False) -> TransformedEnv:
+             image_size: int | None = None, observable: bool = False, external: dict | None = None) -> TransformedEnv:
     """:func:`make_belief_env` with an ``SWBTransform`` of ``model``. ``image_size=None`` takes the model's.
 
     Raises:
@@ -153,7 +168,20 @@ def make_env(env_id: str, model: SWBWorldModel, *, num_envs: int = 4, batched: s
     size = model_image_size(model, image_size)
     transform = SWBTransform(model, num_particles=num_particles, num_files=num_files, seed=seed)
     return make_belief_env(env_id, transform, image_size=size, num_envs=num_envs, batched=batched, seed=seed,
-                           max_steps=max_steps, observable=observable)
+                           max_steps=max_steps, observable=observable, external=external)
+
+
+def num_actions_of(env_id, external: dict | None) -> int:
+    """The number of discrete actions of the run's env (the game's 9 for a package id without options)."""
+    if is_package_env(env_id) and not external:
+        return NUM_GAME_ACTIONS if "Game" in env_id else make_torchrl_env(env_id).action_spec.space.n
+    from torchrl_swb.external import make_pixel_gym
+
+    env = make_pixel_gym(env_id, **{k: v for k, v in (external or {}).items() if k != "ground_truth"})
+    try:
+        return int(env.action_space.n)
+    finally:
+        env.close()
 
 
 # ---------------------------------------------------------------------------------------- agent
@@ -223,8 +251,10 @@ def build_run(cfg) -> tuple:
     if agent_input == "belief":
         model = load_world_model(checkpoint=wm.checkpoint, pretrained=wm.pretrained, random_init=wm.random_init,
                                  random_init_preset=wm.random_init_preset)
+    ext = cfg.env.get("external")
+    external = OmegaConf.to_container(ext, resolve=True) if ext else None
     env_kwargs = dict(num_particles=wm.num_particles, num_files=wm.num_files, max_steps=cfg.env.max_steps,
-                      image_size=cfg.env.image_size, observable=cfg.env.observable)
+                      image_size=cfg.env.image_size, observable=cfg.env.observable, external=external)
 
     lstm = None
     if agent_input == "lstm":  # the networks first: every env gets its own InitTracker and primer
@@ -233,8 +263,9 @@ def build_run(cfg) -> tuple:
         from torchrl_swb.baselines.pixel_lstm import PixelLSTMConfig, lstm_transforms, make_lstm_actor_critic
 
         image_size = cfg.env.image_size or 64
+        n_actions = num_actions_of(cfg.env.id, external)
         actor, critic, _ = make_lstm_actor_critic(
-            NUM_GAME_ACTIONS, Categorical(NUM_GAME_ACTIONS, dtype=torch.int64),
+            n_actions, Categorical(n_actions, dtype=torch.int64),
             PixelLSTMConfig(image_size=image_size, embedding_dim=cfg.model.embedding_dim,
                             lstm_hidden=cfg.model.hidden_dim, head_hidden=cfg.model.hidden_dim))
         lstm = functools.partial(lstm_transforms, actor)
@@ -246,7 +277,7 @@ def build_run(cfg) -> tuple:
         if agent_input == "lstm":
             return make_belief_env(cfg.env.id, None, image_size=image_size, num_envs=num_envs, batched=batched,
                                    seed=seed, max_steps=cfg.env.max_steps, observable=cfg.env.observable,
-                                   transforms=lstm())
+                                   transforms=lstm(), external=external)
         return make_env(cfg.env.id, model, num_envs=num_envs, batched=batched, seed=seed, **env_kwargs)
 
     if cache:

@@ -33,6 +33,7 @@ import json
 import os
 import re
 import shutil
+from collections.abc import Mapping
 from pathlib import Path
 
 import torch
@@ -100,15 +101,65 @@ def remove_stale_temporaries(folder, names=None) -> list[Path]:
     return removed
 
 
-def _make_env(env_id: str, num_envs: int, seed: int, env_kwargs: dict):
+def is_package_env(env_id) -> bool:
+    """Whether ``env_id`` names one of the package's own envs (bare or ``"torchrl_swb.envs:"`` form)."""
+    from .envs.registration import ENV_IDS
+
+    return isinstance(env_id, str) and env_id.split(":", 1)[-1] in ENV_IDS
+
+
+def env_factory(env_id, env_kwargs: dict):
+    """A picklable factory of the TorchRL env of ``env_id``: a package id through
+    :func:`~torchrl_swb.envs.make_torchrl_env`, anything else (a gymnasium id, ``"module:id"``, a
+    ``{"_target_": ...}`` spec) through :func:`torchrl_swb.external.make_pixel_env`."""
+    if is_package_env(env_id):
+        from .envs import make_torchrl_env
+
+        return functools.partial(make_torchrl_env, env_id, **env_kwargs)
+    from .external import make_pixel_env
+
+    return functools.partial(make_pixel_env, env_id, **env_kwargs)
+
+
+def _make_env(env_id, num_envs: int, seed: int, env_kwargs: dict):
     from torchrl.envs import ParallelEnv
 
-    from .envs import make_torchrl_env
-
-    factory = functools.partial(make_torchrl_env, env_id, **env_kwargs)
+    factory = env_factory(env_id, env_kwargs)
     env = factory() if num_envs == 1 else ParallelEnv(num_envs, factory)
     env.set_seed(seed)
     return env
+
+
+class CategoricalPolicy(torch.nn.Module):
+    """A random policy with fixed action probabilities (a recording policy): writes ``action``
+    (int64 indices) drawn from ``probs`` with its own generator."""
+
+    def __init__(self, probs, batch_size, seed: int = 0):
+        super().__init__()
+        self.probs = torch.as_tensor(probs, dtype=torch.float64)
+        self.batch_size = tuple(batch_size)
+        self.generator = torch.Generator().manual_seed(seed)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        n = max(1, int(torch.Size(self.batch_size).numel()))
+        a = torch.multinomial(self.probs.expand(n, -1), 1, generator=self.generator).reshape(self.batch_size)
+        tensordict.set("action", a.to(torch.int64))
+        return tensordict
+
+
+def check_action_probs(action_probs, n: int | None):
+    """``action_probs`` as a list of n non-negative floats summing to 1 (within 1e-6), or ``None``."""
+    if action_probs is None:
+        return None
+    try:
+        probs = [float(p) for p in action_probs]
+    except (TypeError, ValueError):
+        raise ValueError(f"action_probs must be a list of probabilities, got {action_probs!r}") from None
+    if n is not None and len(probs) != n:
+        raise ValueError(f"action_probs has {len(probs)} entries but the env has {n} actions")
+    if min(probs) < 0 or abs(sum(probs) - 1) > 1e-6:
+        raise ValueError(f"action_probs must be non-negative and sum to 1, got {probs}")
+    return probs
 
 
 def _episode_template(step: TensorDictBase, T: int) -> TensorDict:
@@ -149,16 +200,22 @@ def record_dataset(
     env_kwargs: dict | None = None,
     overwrite: bool = False,
     progress: bool = True,
+    action_probs=None,
     _on_episode=None,
 ) -> Path:
-    """Record ``num_episodes`` random-policy episodes of a package env into a dataset folder.
+    """Record ``num_episodes`` random-policy episodes of an env into a dataset folder.
 
     Runs a stock TorchRL :class:`~torchrl.collectors.Collector` (random policy from the action
     spec) over a :class:`~torchrl.envs.ParallelEnv` of ``num_envs`` workers (one plain env when
     ``num_envs == 1``). Deterministic given ``seed``.
 
     Args:
-        env_id: a package id, e.g. ``"swb/BranchingSprites-NoSpawn2-v0"``.
+        env_id: a package id, e.g. ``"swb/BranchingSprites-NoSpawn2-v0"``; or any other env
+            (a gymnasium id, ``"module:id"``, a ``{"_target_": ...}`` spec), which goes through
+            :func:`torchrl_swb.external.make_pixel_env` with ``env_kwargs`` (``image_size``,
+            ``pixels``, ``crop``, ``flicker``, ``wrappers``, ``ground_truth``, ``make_kwargs``).
+            Its ground truth is stored when a reader gives one; without, only pixels, actions,
+            rewards and flags.
         path: target folder; must not exist unless ``overwrite=True``.
 
     Keyword Args:
@@ -169,6 +226,9 @@ def record_dataset(
         env_kwargs: extra keyword arguments of the gymnasium env (``image_size``, ...).
         overwrite: replace an existing dataset, only once the new one is complete.
         progress: show a tqdm bar.
+        action_probs: the random policy's probabilities of the env's discrete actions (``None``:
+            uniform over the action spec). E.g. an env that ends an episode on a bad move
+            records longer episodes when that move is rarer.
 
     Returns:
         the dataset folder.
@@ -193,12 +253,22 @@ def record_dataset(
         shutil.rmtree(partial_dir)
     partial_dir.parent.mkdir(parents=True, exist_ok=True)
 
+    if not isinstance(env_id, (str, Mapping)):
+        raise ValueError(f"env_id must be an env id (str) or a {{'_target_': ...}} spec, got {env_id!r}")
+    check_action_probs(action_probs, None)  # refused now, before any env starts
     torch.manual_seed(seed)
     env = _make_env(env_id, num_envs, seed, {"max_steps": T, **env_kwargs})
     try:
+        policy = None
+        if action_probs is not None:
+            spec = env.full_action_spec["action"]
+            n = getattr(getattr(spec, "space", None), "n", None)
+            if n is None:
+                raise ValueError(f"action_probs needs a discrete action space, the env's is {type(spec).__name__}")
+            policy = CategoricalPolicy(check_action_probs(action_probs, n), env.batch_size, seed)
         collector = Collector(
             env,
-            policy=None,
+            policy=policy,
             frames_per_batch=num_envs * T,
             total_frames=-1,
             auto_register_policy_transforms=False,
@@ -245,8 +315,9 @@ def record_dataset(
         "num_envs": num_envs,
         "seed": seed,
         "policy": "random",
+        "action_probs": None if action_probs is None else [float(p) for p in action_probs],
     }
-    (partial_dir / META_FILE).write_text(json.dumps(meta, indent=2))
+    (partial_dir / META_FILE).write_text(json.dumps(meta, indent=2, default=repr))  # a callable _target_: its repr
     return publish_folder(partial_dir, path)
 
 

@@ -33,38 +33,69 @@ from .tracking import aggregate, quick_tracking_metrics
 HELDOUT_SEED = 10_000  #: first seed of held-out episodes (training data never resets with these)
 
 
-def heldout_episodes(env_id: str, *, num_episodes: int, steps: int, seed: int = HELDOUT_SEED, **env_kwargs) -> TensorDict:
+def heldout_episodes(env_id, *, num_episodes: int, steps: int, seed: int = HELDOUT_SEED,
+                     min_steps: int | None = None, action_probs=None, **env_kwargs) -> TensorDict:
     """Fresh episodes ``[E, T]`` (random actions) with pixels and ground truth, seeds ``seed + e``.
 
     Entries: ``pixels`` uint8 ``[E, T, S, S, 3]``, ``action`` ``[E, T]`` (a_{t-1}; 0 at t = 0),
     ``gt_position`` ``[E, T, J, 2]``, ``gt_visible`` / ``gt_present`` ``[E, T, J]``, ``gt_color``
     int64 ``[E, T, J]`` (an index into the env module's ``PALETTE``, -1 while absent; when the
     env's ``info`` has it, as every env of the package does) and, with the env kwarg
-    ``segments=True``, ``gt_segments`` uint8 ``[E, T, J, S, S, 3]``.
+    ``segments=True``, ``gt_segments`` uint8 ``[E, T, J, S, S, 3]``; ``valid`` bool ``[E, T]``.
+
+    Args:
+        env_id: a package id (``gym.make(env_id, **env_kwargs)``), or any other env, made by
+            :func:`torchrl_swb.external.make_pixel_gym` with ``env_kwargs`` (its ``pixels`` are the
+            frames; ground truth only when it has a reader: else the episodes hold ``pixels``,
+            ``action`` and ``valid`` alone).
+
+    Keyword Args:
+        min_steps: keep episodes that ended (terminated) after at least this many frames, padded
+            to T by repeating their last frame and ground truth, with ``valid`` False on the
+            padding. Default ``steps``: only episodes that lasted T frames.
+        action_probs: the random actions' probabilities (default uniform).
     """
-    env = gym.make(env_id, max_steps=steps + 1, **env_kwargs)
+    from .data import check_action_probs, is_package_env
+
+    min_steps = steps if min_steps is None else int(min_steps)
+    if not 1 <= min_steps <= steps:
+        raise ValueError(f"min_steps must be in [1, steps = {steps}], got {min_steps}")
+    package = is_package_env(env_id)
+    if package:
+        env = gym.make(env_id, max_steps=steps + 1, **env_kwargs)
+    else:
+        from .external import make_pixel_gym
+
+        env = make_pixel_gym(env_id, max_steps=steps + 1, **env_kwargs)
     try:  # the env holds a renderer (MuJoCo for Food Chase): closed whatever happens
+        n = env.action_space.n
+        probs = check_action_probs(action_probs, n)
         rng = np.random.default_rng(seed)
         rows = []
         for e in range(num_episodes):
             obs, info = env.reset(seed=seed + e)
             frames, infos, actions = [obs], [info], []
             for _ in range(steps - 1):
-                a = int(rng.integers(env.action_space.n))
+                a = int(rng.choice(n, p=probs)) if probs is not None else int(rng.integers(n))
                 obs, _, term, trunc, info = env.step(a)
                 frames.append(obs), infos.append(info), actions.append(a)
                 if term:
                     break
-            if len(frames) < steps:
+            L = len(frames)
+            if L < min_steps:
                 continue  # an episode that ended early is skipped (none does in Branching Sprites)
-            gt_keys = ("gt_position", "gt_visible", "gt_present") + tuple(
-                k for k in ("gt_color", "gt_segments") if k in info)
-            rows.append({"pixels": np.stack(frames), "action": np.array([0] + actions),
-                         **{k: np.stack([i[k] for i in infos]) for k in gt_keys}})
+            if not package:
+                frames = [f["pixels"] for f in frames]
+            pad = steps - L
+            frames, infos, actions = frames + [frames[-1]] * pad, infos + [infos[-1]] * pad, actions + [0] * pad
+            gt_keys = tuple(k for k in ("gt_position", "gt_visible", "gt_present", "gt_color", "gt_segments")
+                            if k in info)
+            rows.append({"pixels": np.stack(frames), "action": np.array([0] + actions[:steps - 1]),
+                         "valid": np.arange(steps) < L, **{k: np.stack([i[k] for i in infos]) for k in gt_keys}})
     finally:
         env.close()
     if not rows:
-        raise ValueError(f"no episode of {env_id!r} lasted {steps} steps")
+        raise ValueError(f"no episode of {env_id!r} lasted {min_steps} steps")
     data = {k: torch.as_tensor(np.stack([r[k] for r in rows])) for k in rows[0]}
     return TensorDict(data, batch_size=data["pixels"].shape[:2])
 
@@ -116,7 +147,7 @@ def file_colours(model, files: TensorDict) -> torch.Tensor:
 @torch.no_grad()
 def filter_episodes(model, pixels, actions=None, *, num_particles: int = 10, num_files: int | None = None,
                     seed: int = 0, generate_from: int | None = None, segments: bool = False,
-                    files_of=None, colours: bool = False) -> dict:
+                    files_of=None, colours: bool = False, reconstruction: bool = False) -> dict:
     """Filter ``pixels [E, T, ...]`` with K particles (eval mode, plain resampling).
 
     ``model`` is any world model with SWB's ``init_belief`` / ``filter_step`` / ``generate``
@@ -134,6 +165,9 @@ def filter_episodes(model, pixels, actions=None, *, num_particles: int = 10, num
             read-out, e.g. AESMC's ``PositionProbe.as_files``.
         colours: also return ``colour`` float ``[E, T, K, N, 3]``: every file's alpha-weighted
             mean glimpse RGB (:func:`file_colours`), hidden files included.
+        reconstruction: also return ``reconstruction_error [E, T]``: the mean squared error per
+            pixel value (in [0, 1]) between x_t and the weight-averaged rendered mean of the
+            particles just filtered with it (filtered steps only).
 
     Returns:
         numpy-able tensors: ``log_weights [E, T, K]``, ``ids``/``visible [E, T, K, N]``,
@@ -161,6 +195,8 @@ def filter_episodes(model, pixels, actions=None, *, num_particles: int = 10, num
         out["file_segments"] = []
     if colours:
         out["colour"] = []
+    if reconstruction:
+        out["reconstruction_error"] = []
     identity = torch.arange(num_particles).expand(E, num_particles)
 
     def record(b, ancestors, elbo_term):
@@ -181,6 +217,13 @@ def filter_episodes(model, pixels, actions=None, *, num_particles: int = 10, num
         a = None if actions is None or model.config.num_actions == 0 else actions[:, t]
         belief, step = model.filter_step(belief, pixels[:, t], a, generator=g)
         record(belief, step.ancestors if t else identity, step.elbo_term)
+        if reconstruction:
+            w = belief[keys.LOG_WEIGHTS].exp()[..., None, None, None]  # [E, K, 1, 1, 1]
+            mean = (w * step.rendered).sum(-4).clamp(0, 1)  # [E, 3, S, S]
+            from .model import as_image
+
+            x = as_image(torch.as_tensor(pixels[:, t]), model.config.image_size)
+            out["reconstruction_error"].append((mean - x).pow(2).mean((-1, -2, -3)))
     if t_obs < T:
         future = None if actions is None or model.config.num_actions == 0 else actions[:, t_obs:]
         rolled, _ = model.generate(belief, T - t_obs, future, generator=g)  # [E, T - t0, K]
@@ -188,7 +231,7 @@ def filter_episodes(model, pixels, actions=None, *, num_particles: int = 10, num
             b = rolled[:, t]
             record(b, identity, torch.zeros(E))
     model.train(was_training)
-    return {k: torch.stack(v, 1) for k, v in out.items()}
+    return {k: torch.stack(v, 1) for k, v in out.items() if v}
 
 
 def belief_metrics(model, episodes: TensorDict, *, num_particles: int = 10, num_files: int | None = None,
@@ -249,10 +292,34 @@ def tracking_figures(model, episodes: TensorDict, *, num_particles: int = 10, nu
     traj = filter_episodes(model, episodes["pixels"], episodes.get("action", None), num_particles=num_particles,
                            num_files=num_files, seed=seed)
     per_episode = []
+    if "gt_position" not in episodes.keys():
+        raise ValueError("tracking_figures needs ground truth (gt_position, gt_visible, gt_present) in the "
+                         "episodes; without it use fit_figures")
+    valid = episodes.get("valid", None)
     for e in range(episodes.shape[0]):
-        belief = {k: traj[k][e].numpy() for k in ("log_weights", "ids", "visible", "position", "ancestors")}
-        gt = {k: episodes[k][e].numpy() for k in ("gt_position", "gt_visible", "gt_present")}
+        L = int(valid[e].sum()) if valid is not None else episodes.shape[1]  # padding after an early end: cut
+        belief = {k: traj[k][e][:L].numpy() for k in ("log_weights", "ids", "visible", "position", "ancestors")}
+        gt = {k: episodes[k][e][:L].numpy() for k in ("gt_position", "gt_visible", "gt_present")}
         per_episode.append(quick_tracking_metrics(belief, gt))
     figures = aggregate(per_episode)
-    figures["elbo_per_step"] = float(traj["elbo_terms"].mean())
+    mask = valid.bool() if valid is not None else torch.ones(episodes.shape, dtype=torch.bool)
+    figures["elbo_per_step"] = float(traj["elbo_terms"][mask].mean())
     return figures
+
+
+def fit_figures(model, episodes: TensorDict, *, num_particles: int = 10, seed: int = 0) -> dict:
+    """How well the model explains held-out frames, for an env without ground truth.
+
+    Returns ``elbo_per_frame`` (the filter's ELBO term log (1/K) Σ_k w_t^k per frame, nats,
+    higher is better), ``reconstruction_mse`` (mean squared error per pixel value in [0, 1] of
+    the weight-averaged rendered particles against the frame) and ``num_frames``, over the
+    ``valid`` steps of ``episodes`` (all when absent).
+    """
+    with torch.no_grad():
+        traj = filter_episodes(model, episodes["pixels"], episodes.get("action", None), num_particles=num_particles,
+                               seed=seed, reconstruction=True)
+    valid = episodes.get("valid", None)
+    mask = valid.bool() if valid is not None else torch.ones(episodes.shape, dtype=torch.bool)
+    return {"elbo_per_frame": float(traj["elbo_terms"][mask].mean()),
+            "reconstruction_mse": float(traj["reconstruction_error"][mask].mean()),
+            "num_frames": int(mask.sum())}

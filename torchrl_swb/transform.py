@@ -105,6 +105,14 @@ class SWBTransform(Transform):
         filter_config: the filter's inference settings, a :class:`~torchrl_swb.config.FilterConfig`
             (default: the model's own, ``model.filter_config``: a shipped model's are the ones
             chosen for its world). SWB models only.
+        resize: read frames of any size (default False: the model's ``[S, S, 3]`` uint8 only, refused
+            otherwise): each frame is cropped (``crop``) and area-resized to the model's S by
+            :func:`torchrl_swb.external.model_frames` before the filter reads it, as the
+            recording of a foreign env did (the env's own pixels are left as they are).
+        layout: ``"hwc"`` (default, ``[*B, H, W, C]``) or ``"chw"`` (``[*B, C, H, W]``); with
+            ``"chw"`` or ``resize=True`` the frames may be uint8 (0-255) or float (0-1), with 1,
+            3 or 4 channels.
+        crop: ``(top, left, height, width)`` taken before resizing, or ``None``.
         isolated: each env of a batch draws from its own generator (default; see "Isolation").
             ``False``: one batched ``filter_step`` per step with one shared generator, about 2-3x
             less filter time on CPU, but env i's draws then depend on the batch around it (its
@@ -149,7 +157,7 @@ class SWBTransform(Transform):
     def __init__(self, model: SWBWorldModel, *, num_particles: int = 10, num_files: int | None = None,
                  in_keys: Sequence = ("pixels",), out_key=keys.BELIEF, action_key="action", alpha: float = 1.0,
                  seed: int | None = None, frozen: bool = True, filter_config: FilterConfig | None = None,
-                 isolated: bool = True):
+                 isolated: bool = True, resize: bool = False, layout: str = "hwc", crop=None):
         from .baselines.aesmc import AESMCWorldModel
 
         if not isinstance(model, (SWBWorldModel, AESMCWorldModel)):
@@ -167,7 +175,15 @@ class SWBTransform(Transform):
             raise ValueError(f"seed must be an int or None, got {seed!r}")
         if not isinstance(isolated, bool):
             raise ValueError(f"isolated must be True or False, got {isolated!r}")
+        if not isinstance(resize, bool):
+            raise ValueError(f"resize must be True or False, got {resize!r}")
+        if layout not in ("hwc", "chw"):
+            raise ValueError(f"layout must be 'hwc' or 'chw', got {layout!r}")
+        if crop is not None and not resize:
+            raise ValueError("crop needs resize=True (a cropped frame is resized to the model's size)")
         super().__init__(in_keys=in_keys, out_keys=[out_key])
+        self.resize, self.layout, self.crop = resize, layout, crop
+        self._converts = resize or layout != "hwc"
         self.model = model
         self.num_particles, self.num_files = num_particles, num_files
         self.action_key, self.alpha, self.frozen = action_key, alpha, frozen
@@ -254,9 +270,27 @@ class SWBTransform(Transform):
         pix = observation_spec[pixel_key]
         S = self.model.config.image_size
         batch = tuple(observation_spec.shape)
+        if self._converts:
+            shape = tuple(pix.shape[len(batch):])
+            C = shape[-1] if self.layout == "hwc" else (shape[0] if shape else None)
+            ok_dtype = pix.dtype == torch.uint8 or pix.dtype.is_floating_point
+            want = "[H, W, C]" if self.layout == "hwc" else "[C, H, W]"
+            if len(shape) != 3 or C not in (1, 3, 4) or not ok_dtype:
+                raise ValueError(f"SWBTransform: {pixel_key!r} is {pix.dtype} {shape} but with layout={self.layout!r} "
+                                 f"the transform reads {want} frames, uint8 or float, with 1, 3 or 4 channels")
+            H, W = shape[:2] if self.layout == "hwc" else shape[1:]
+            if not self.resize and (H, W) != (S, S):
+                raise ValueError(f"SWBTransform: {pixel_key!r} is {H} x {W} but the model reads {S} x {S}; pass "
+                                 "resize=True to resize the frames")
+            if self.crop is not None:
+                from .external import _check_crop
+
+                _check_crop(self.crop, H, W)
+            return
         if pix.dtype != torch.uint8 or tuple(pix.shape[len(batch):]) != (S, S, 3):
             raise ValueError(f"SWBTransform: {pixel_key!r} is {pix.dtype} {tuple(pix.shape[len(batch):])} but the "
-                             f"model reads uint8 ({S}, {S}, 3) frames (its image_size is {S})")
+                             f"model reads uint8 ({S}, {S}, 3) frames (its image_size is {S}); pass resize=True "
+                             "(and layout='chw' for [C, H, W] frames) to convert them")
 
     def _check_action_spec(self, action_spec: Composite) -> None:
         """Refuse an env whose action space does not fit the model (ValueError); a model without
@@ -368,6 +402,10 @@ class SWBTransform(Transform):
         if pixels is None:
             raise ValueError(f"SWBTransform: the env has no pixel key {self.in_keys[0]!r} (its keys: "
                              f"{list(tensordict.keys(True, True))}); set in_keys")
+        if self._converts:
+            from .external import model_frames
+
+            pixels = model_frames(pixels, self.model.config.image_size, layout=self.layout, crop=self.crop)
         return pixels
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
