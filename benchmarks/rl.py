@@ -59,11 +59,11 @@ EXAMPLES = ROOT / "examples"
 #: A2C settings of every row, chosen on the oracle row by --tune (benchmarks/results/rl_tuning.json;
 #: docs/experiments/rl.md): the game is a contextual bandit (a step's reward depends on that step's
 #: state and action only, and actions change nothing), so the discount and GAE's lambda are 0
-TUNED = {"loss.gamma": 0.0, "loss.gae_lambda": 0.0, "optim.lr": 3e-3, "loss.entropy_coeff": 0.01,
-         "env.num_envs": 32, "collector.frames_per_batch": 640}
+TUNED = {"loss.gamma": 0.0, "loss.gae_lambda": 0.0, "optim.lr": 1e-3, "loss.entropy_coeff": 0.01,
+         "env.num_envs": 8, "collector.frames_per_batch": 160}
 #: the frame budget of every cached row: twice the frames the tuned oracle row took to reach 80 % of the
-#: greedy ceiling on the validation seeds (rl_tuning.json)
-BUDGET = 200_000
+#: greedy ceiling on the validation seeds (rl_tuning.json: 5 validation seeds per tied candidate)
+BUDGET = 400_000
 #: the candidates --tune tries (each a change to TUNE_BASE), on validation seeds
 TUNE_BASE = {"loss.gamma": 0.0, "loss.gae_lambda": 0.0, "optim.lr": 1e-3, "loss.entropy_coeff": 0.01,
              "env.num_envs": 32, "collector.frames_per_batch": 640}

@@ -284,3 +284,30 @@ def test_record_and_pretrain_a_foreign_env_with_and_without_ground_truth(tmp_pat
     assert figures["num_frames"] == 12 and 0 < figures["reconstruction_mse"] < 1
     assert np.isfinite(figures["elbo_per_frame"]) and "held-out: elbo_per_frame" in out
     assert "gt_position" not in load_dataset(tmp_path / "ds2").keys()
+
+
+@pytest.mark.parametrize("name, config", [("minigrid_dynamic_obstacles", "pretrain_minigrid"),
+                                          ("pong_flicker", "pretrain_pong")])
+def test_worked_example_recipes_match_their_pretraining_configs(name, config):
+    """The env a shipped model of a worked example is used with is the env its config pretrained on."""
+    from omegaconf import OmegaConf
+
+    from torchrl_swb.external import EXAMPLE_ENVS
+
+    cfg = OmegaConf.load(ROOT / "examples" / f"{config}.yaml")
+    recipe = dict(EXAMPLE_ENVS[name])
+    assert recipe.pop("env") == cfg.data.env_id
+    assert recipe == OmegaConf.to_container(cfg.data.external)
+
+
+@pytest.mark.parametrize("agent", ["belief", "lstm"])
+def test_a2c_example_trains_on_a_foreign_env(tmp_path, agent):
+    """examples/a2c.py on the user's env (env.id a _target_, env.external its options): both rows run."""
+    out = _run_example("a2c.py", "env.id={_target_: foreign_env.MovingSquares}", "env.external={pixels: image}",
+                       f"agent.input={agent}", "world_model.random_init=true", "world_model.random_init_preset=tiny",
+                       "env.image_size=32", "env.batched=serial", "env.num_envs=2", "env.max_steps=6",
+                       "collector.frames_per_batch=12", "collector.total_frames=24", "logger.num_test_episodes=2",
+                       "logger.test_interval=12", "logger.pictures=false", "logger.progress=false",
+                       f"logger.out={tmp_path}/run", "threads=1", cwd=tmp_path)
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert "24 frames" in out and len(summary["eval_rewards"]) >= 2

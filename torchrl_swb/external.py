@@ -463,6 +463,38 @@ class PongObjects:
         return {"gt_position": pos, "gt_visible": present & inside, "gt_present": present}
 
 
+# ------------------------------------------------------------------------------ worked examples
+#: the env options of the two worked examples (README "Your own env"), as ``examples/pretrain_minigrid.yaml``
+#: and ``pretrain_pong.yaml`` give them to :func:`make_pixel_env`: ``make_pixel_env(**EXAMPLE_ENVS[name])``
+EXAMPLE_ENVS = {
+    "minigrid_dynamic_obstacles": {
+        "env": "minigrid:MiniGrid-Dynamic-Obstacles-8x8-v0",
+        "wrappers": [{"_target_": "minigrid.wrappers.RGBImgObsWrapper", "tile_size": 8}],
+        "make_kwargs": {"highlight": False},
+        "flicker": 0.5,
+        "ground_truth": {"_target_": "torchrl_swb.external.MiniGridObjects", "num_obstacles": 4},
+    },
+    "pong_flicker": {
+        "env": "ale_py:ALE/Pong-v5",
+        "crop": [34, 0, 160, 160],
+        "flicker": 0.5,
+        "ground_truth": {"_target_": "torchrl_swb.external.PongObjects", "crop": [34, 0, 160, 160]},
+    },
+}
+
+
+def example_env(name: str, *, ground_truth: bool = True, **changes):
+    """The TorchRL env of a worked example (:data:`EXAMPLE_ENVS`), e.g. the env of the shipped
+    ``minigrid_dynamic_obstacles`` model; ``ground_truth=False`` drops the reader (what an agent
+    reads), ``changes`` override options (``max_steps=``, ``flicker=``, ...)."""
+    if name not in EXAMPLE_ENVS:
+        raise ValueError(f"name must be one of {sorted(EXAMPLE_ENVS)}, got {name!r}")
+    kwargs = {**EXAMPLE_ENVS[name], **changes}
+    if not ground_truth:
+        kwargs.pop("ground_truth", None)
+    return make_pixel_env(**kwargs)
+
+
 # ------------------------------------------------------------------------------ env factories
 def _base_env(env, make_kwargs: dict, render: bool) -> gym.Env:
     kwargs = dict(make_kwargs)
