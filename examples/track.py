@@ -19,7 +19,7 @@ from pathlib import Path
 
 import hydra
 import torch
-from omegaconf import DictConfig
+from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
 
 from torchrl_swb.evaluate import heldout_episodes, tracking_figures
@@ -43,7 +43,12 @@ def main(cfg: DictConfig) -> None:
     t0 = time.time()
     model = load_model(cfg).eval()
     S = model.config.image_size
-    episodes = heldout_episodes(cfg.env.id, num_episodes=cfg.env.episodes, steps=cfg.env.steps, image_size=S)
+    env_id = OmegaConf.to_container(cfg.env.id, resolve=True) if OmegaConf.is_config(cfg.env.id) else cfg.env.id
+    ext = cfg.env.get("external")
+    probs = cfg.env.get("action_probs")
+    episodes = heldout_episodes(env_id, num_episodes=cfg.env.episodes, steps=cfg.env.steps, image_size=S,
+                                min_steps=cfg.env.get("min_steps"), action_probs=None if probs is None else list(probs),
+                                **(OmegaConf.to_container(ext, resolve=True) if ext else {}))
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     K, N = cfg.filter.num_particles, cfg.filter.num_files
@@ -51,10 +56,19 @@ def main(cfg: DictConfig) -> None:
         png, gif = belief_figure_from_model(model, episodes[e], num_particles=K, path=out / f"episode{e}",
                                             seed=cfg.filter.seed, segments=cfg.viz.segments)
         print(f"episode {e}: {png}, {gif}")
-    figures = tracking_figures(model, episodes, num_particles=K, num_files=N, seed=cfg.filter.seed)
+    if "gt_position" not in episodes.keys():  # an env without a ground-truth reader: how well it explains the frames
+        from torchrl_swb.evaluate import fit_figures
+
+        figures = fit_figures(model, episodes, num_particles=K, seed=cfg.filter.seed)
+        (out / "metrics.json").write_text(json.dumps({"env": env_id, "figures": figures}, indent=2, default=float))
+        print(", ".join(f"{k} {v:.4g}" for k, v in figures.items()) + f"; wrote {out / 'metrics.json'}")
+        return
+    figures = tracking_figures(model, episodes, num_particles=K, num_files=N, seed=cfg.filter.seed,
+                               min_gap=int(cfg.get("figures", {}).get("min_gap", 10)))
     figures["meets_bar"] = meets_quality_bar(figures)
-    summary = {"env": cfg.env.id, "episodes": cfg.env.episodes, "steps": cfg.env.steps, "num_particles": K,
-               "model": cfg.model.checkpoint or cfg.model.pretrained, "bars": {k: list(v) for k, v in QUALITY_BARS.items()},
+    summary = {"env": env_id, "episodes": cfg.env.episodes, "steps": cfg.env.steps, "num_particles": K,
+               "model": cfg.model.checkpoint or cfg.model.pretrained, "min_gap": int(cfg.get("figures", {}).get("min_gap", 10)),
+               "bars": {k: list(v) for k, v in QUALITY_BARS.items()},
                "figures": figures, "seconds": round(time.time() - t0, 1)}
     (out / "metrics.json").write_text(json.dumps(summary, indent=2, default=float))
     for k, (op, bar) in QUALITY_BARS.items():

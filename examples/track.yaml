@@ -6,10 +6,15 @@ env:
   id: swb/BranchingSprites-NoSpawn2-v0
   episodes: 10                   # held-out episodes (reset seeds 10000+, never used for training data)
   steps: 50
+  min_steps: null                # keep episodes that end after >= this many steps (null: only full ones)
+  action_probs: null             # the random actions' probabilities (null: uniform)
+  external: null                 # an env that is not the package's: its options (README "Your own env")
 filter:
   num_particles: 10              # K at test (may differ from training)
   num_files: null                # N at test; null = the model's
   seed: 0
+figures:
+  min_gap: 10                    # hidden steps that make a re-attachment event
 viz:
   episodes: 2                    # belief pictures (PNG + GIF) of the first episodes
   segments: true                 # a row per step: each file of the heaviest particle rendered alone

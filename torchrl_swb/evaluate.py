@@ -287,8 +287,10 @@ def belief_metrics(model, episodes: TensorDict, *, num_particles: int = 10, num_
 
 
 def tracking_figures(model, episodes: TensorDict, *, num_particles: int = 10, num_files: int | None = None,
-                     seed: int = 0) -> dict:
-    """The quick tracking figures (:mod:`torchrl_swb.tracking`) pooled over ``episodes``."""
+                     seed: int = 0, **metric_kwargs) -> dict:
+    """The quick tracking figures (:mod:`torchrl_swb.tracking`) pooled over ``episodes``;
+    ``metric_kwargs`` go to :func:`~torchrl_swb.tracking.quick_tracking_metrics` (e.g. ``min_gap``,
+    the hidden steps that make a re-attachment event: 10 by default, fewer for a flickering env)."""
     traj = filter_episodes(model, episodes["pixels"], episodes.get("action", None), num_particles=num_particles,
                            num_files=num_files, seed=seed)
     per_episode = []
@@ -300,7 +302,7 @@ def tracking_figures(model, episodes: TensorDict, *, num_particles: int = 10, nu
         L = int(valid[e].sum()) if valid is not None else episodes.shape[1]  # padding after an early end: cut
         belief = {k: traj[k][e][:L].numpy() for k in ("log_weights", "ids", "visible", "position", "ancestors")}
         gt = {k: episodes[k][e][:L].numpy() for k in ("gt_position", "gt_visible", "gt_present")}
-        per_episode.append(quick_tracking_metrics(belief, gt))
+        per_episode.append(quick_tracking_metrics(belief, gt, **metric_kwargs))
     figures = aggregate(per_episode)
     mask = valid.bool() if valid is not None else torch.ones(episodes.shape, dtype=torch.bool)
     figures["elbo_per_step"] = float(traj["elbo_terms"][mask].mean())
