@@ -120,7 +120,12 @@ def heldout_progress(model, cfg: DictConfig, out: Path, logger, space_iterations
             return
         last["wall"] = row["wall_s"]
         t0 = time.time()
-        figures, names = heldout_figures(model, episodes)  # with model.filter_config = test_overrides
+        try:
+            figures, names = heldout_figures(model, episodes)  # with model.filter_config = test_overrides
+        except ValueError as err:  # e.g. the filter's weights went NaN: say so, keep training (the run is checkpointed)
+            row["heldout"] = {"error": str(err)}
+            print(f"[it {row['iteration']}] held-out evaluation failed, training goes on: {err}", flush=True)
+            return
         if pictures:
             log_belief(logger, model, episodes[0], step=row["iteration"], num_particles=10, name="heldout/belief")
         row["heldout"] = {k: float(figures[k]) for k in names}  # plain floats: train_state.pt holds the rows

@@ -28,6 +28,8 @@ model:
   overrides:
     num_actions: 3                 # MiniGrid's left, right, forward
     prior_velocity_max: 0.5        # an object steps one cell (8 px = 0.25 of the [-1, 1] frame)
+    background_posterior_reads_state: false  # a fixed room, inferred from each frame: with z^bg_{t-1} the untrained
+                                   # recursion grew to 8e18 over 26 steps of blank and drawn frames (NaN weights)
 train:
   seq_len: 12                      # episodes are short (they end on a collision); flicker hides 1-3 steps at a time
   max_minutes: 50

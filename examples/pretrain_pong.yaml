@@ -21,6 +21,8 @@ model:
   preset: maze
   overrides:
     num_actions: 6                 # Pong-v5's actions
+    background_posterior_reads_state: false  # a fixed room, inferred from each frame: with z^bg_{t-1} the untrained
+                                   # recursion grew to 8e18 over 26 steps of blank and drawn frames (NaN weights)
 train:
   seq_len: 30
   max_minutes: 50
