@@ -9,6 +9,7 @@ import pytest
 import torch
 
 import torchrl_swb
+from torchrl_swb.external import EXAMPLE_ENVS
 from torchrl_swb import pretrained
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -74,7 +75,8 @@ def test_the_registry_names_every_shipped_file_and_its_kind():
         path = pretrained.checkpoint_path(name)
         assert path.name == f"{name}.pt" and path.is_file()
         assert torch.load(path, map_location="cpu", weights_only=True)["format"] == formats[entry.kind], name
-        assert entry.env_id in torchrl_swb.envs.ENV_IDS, name
+        examples = {e["env"] for e in EXAMPLE_ENVS.values()}  # the worked examples of README "Your own env"
+        assert entry.env_id in torchrl_swb.envs.ENV_IDS or entry.env_id in examples, name
     assert pretrained.list_pretrained() == [n for n, e in pretrained.PRETRAINED.items() if e.kind == "SWB"]
     assert pretrained.list_pretrained()[0] == "branching_sprites"
 

@@ -80,3 +80,22 @@ def test_shipped_aesmc_baselines_fit_their_world(name, env_id, objects, margin):
         untrained_elbo = untrained.elbo(episodes["pixels"], actions, num_particles=4,
                                         generator=torch.Generator().manual_seed(0)).elbo.mean()
     assert trained_elbo > untrained_elbo + margin, (float(trained_elbo), float(untrained_elbo))
+
+
+# MiniGrid Dynamic Obstacles with flicker 0.5 (README "Your own env"; docs/experiments/own_env.md): the
+# shipped model's visible error on 40 held-out episodes at K = 10 is 0.154 (the four obstacles tracked, the
+# agent and the goal drawn by the background). Here the 2 of 3 episodes that last 10 steps, K = 4: measured
+# 0.136, an untrained model of its config 0.266 with 1.55 false files a step; the bound lies between.
+def test_shipped_minigrid_model_tracks_the_obstacles():
+    pytest.importorskip("minigrid")
+    from torchrl_swb.external import EXAMPLE_ENVS
+
+    recipe = dict(EXAMPLE_ENVS["minigrid_dynamic_obstacles"])
+    env_id = recipe.pop("env")
+    torch.manual_seed(0)
+    model = SWBWorldModel.from_pretrained("minigrid_dynamic_obstacles").eval()
+    episodes = heldout_episodes(env_id, num_episodes=3, steps=20, min_steps=10, image_size=model.config.image_size,
+                                action_probs=[0.45, 0.45, 0.1], **recipe)
+    figures = tracking_figures(model, episodes, num_particles=4, seed=0, min_gap=2)
+    assert figures["visible_position_error"] < 0.22, figures
+    assert figures["false_files_per_step"] < 0.3, figures

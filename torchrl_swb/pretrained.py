@@ -32,8 +32,8 @@ class Pretrained:
 
     name: str  #: the file is ``checkpoints/{name}.pt``
     kind: str  #: ``"SWB"`` (an SWBWorldModel), ``"AESMC"`` (an AESMCWorldModel), ``"probe"`` (a PositionProbe) or ``"reward"`` (a RewardHead)
-    world: str  #: ``"sprites"``, ``"maze"`` or ``"foodchase"`` (as ``benchmarks/tracking_quick.py --world``)
-    env_id: str  #: the gymnasium id it was trained on and is evaluated on
+    world: str  #: ``"sprites"``, ``"maze"``, ``"foodchase"`` (as ``benchmarks/tracking_quick.py --world``) or ``"minigrid"`` (``benchmarks/own_env.py --world``)
+    env_id: str  #: the gymnasium id it was trained on and is evaluated on (a worked example's: ``torchrl_swb.external.EXAMPLE_ENVS``)
     about: str  #: one line
 
 
@@ -62,6 +62,9 @@ PRETRAINED: dict[str, Pretrained] = {p.name: p for p in (
     Pretrained("maze_swb_reward", "reward", "maze", "swb/Maze-v0",
                "the reward head of maze (planning: torchrl_swb.reward, examples/plan.py)"),
     Pretrained("maze_aesmc_reward", "reward", "maze", "swb/Maze-v0", "the reward head of aesmc_maze"),
+    Pretrained("minigrid_dynamic_obstacles", "SWB", "minigrid", "minigrid:MiniGrid-Dynamic-Obstacles-8x8-v0",
+               "MiniGrid Dynamic Obstacles with flicker 0.5, an env nobody here wrote "
+               "(torchrl_swb.external.example_env; docs/experiments/own_env.md)"),
 )}
 
 
