@@ -21,6 +21,8 @@ model:
   preset: maze
   overrides:
     num_actions: 6                 # Pong-v5's actions
+    background_grid: 0               # a vector z^bg (as Food Chase): the room is fixed; the maze's spatial map (8 x 8)
+    background_dim: 16             # drew the moving agent / paddles and ball itself, so no file took them (own_env.md)
     background_posterior_reads_state: false  # a fixed room, inferred from each frame: with z^bg_{t-1} the untrained
                                    # recursion grew to 8e18 over 26 steps of blank and drawn frames (NaN weights)
 train:
