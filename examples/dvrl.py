@@ -103,7 +103,7 @@ def build_world_model(*, preset: str = "sprites", checkpoint: str | None = None,
 # ------------------------------------------------------------------------------------------ envs
 def make_env(env_id: str, model: AESMCWorldModel, *, num_envs: int = 4, batched: str = "parallel",
              num_particles: int = 10, alpha: float = 1.0, seed: int = 0, max_steps: int = 100,
-             image_size: int | None = None, observable: bool = False,
+             image_size: int | None = None, observable: bool = False, external: dict | None = None,
              record_draws: bool = True) -> tuple[TransformedEnv, DVRLTransform]:
     """``rl_common.make_belief_env`` with a DVRLTransform of ``model``, and that transform (outside the
     batched env: the model runs in this process, on the live weights).
@@ -115,7 +115,7 @@ def make_env(env_id: str, model: AESMCWorldModel, *, num_envs: int = 4, batched:
     size = rl.model_image_size(model, image_size)
     transform = DVRLTransform(model, num_particles=num_particles, alpha=alpha, seed=seed, record_draws=record_draws)
     env = rl.make_belief_env(env_id, transform, image_size=size, num_envs=num_envs, batched=batched, seed=seed,
-                             max_steps=max_steps, observable=observable)
+                             max_steps=max_steps, observable=observable, external=external)
     return env, transform
 
 
@@ -185,7 +185,8 @@ def main(cfg: DictConfig) -> None:
                               overrides=OmegaConf.to_container(cfg.model.overrides))
     model.train()
     env_kwargs = dict(num_particles=cfg.model.num_particles, alpha=float(cfg.model.alpha),
-                      max_steps=cfg.env.max_steps, image_size=cfg.env.image_size, observable=cfg.env.observable)
+                      max_steps=cfg.env.max_steps, image_size=cfg.env.image_size, observable=cfg.env.observable,
+                      external=OmegaConf.to_container(cfg.env.external, resolve=True) if cfg.env.get("external") else None)
     train_env, transform = make_env(cfg.env.id, model, num_envs=cfg.env.num_envs, batched=cfg.env.batched,
                                     seed=cfg.env.seed, **env_kwargs)
     eval_env = collector = None

@@ -8,6 +8,7 @@ env:
   max_steps: 100                 # episode length (the game truncates, never terminates)
   image_size: null               # null: the world model's; any other value must equal it
   observable: false              # true: hidden sprites drawn hollow (the fully observable game)
+  external: null                 # an env that is not the package's: its options (README "Your own env")
   seed: 0
 model:                           # the AESMC world model, trained with the agent
   preset: sprites                # sprites: AESMCConfig.matched_to(SWBConfig.sprites()) (64 px) | tiny: AESMCConfig.tiny() (32 px, smoke runs)

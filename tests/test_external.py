@@ -217,7 +217,7 @@ def test_swb_transform_resizes_foreign_frames_as_the_recording_did():
 
 
 def test_swb_transform_reads_chw_float_frames_like_uint8_ones():
-    from torchrl.envs import ToTensorImage, TransformedEnv
+    from torchrl.envs import Compose, ToTensorImage, TransformedEnv
 
     from torchrl_swb import SWBConfig, SWBTransform, SWBWorldModel
 
@@ -226,8 +226,8 @@ def test_swb_transform_reads_chw_float_frames_like_uint8_ones():
     beliefs, frames = [], []
     for chw in (False, True):
         base = make_pixel_env(SQUARES, image_size=32, max_steps=6)
-        env = TransformedEnv(base, ToTensorImage(in_keys=["pixels"])) if chw else base
-        env = TransformedEnv(env, SWBTransform(model, num_particles=2, seed=1, layout="chw" if chw else "hwc"))
+        swb = SWBTransform(model, num_particles=2, seed=1, layout="chw" if chw else "hwc")
+        env = TransformedEnv(base, Compose(ToTensorImage(in_keys=["pixels"]), swb) if chw else swb)
         try:
             env.set_seed(4)
             torch.manual_seed(2)  # the random actions
