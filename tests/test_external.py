@@ -311,3 +311,19 @@ def test_a2c_example_trains_on_a_foreign_env(tmp_path, agent):
                        f"logger.out={tmp_path}/run", "threads=1", cwd=tmp_path)
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
     assert "24 frames" in out and len(summary["eval_rewards"]) >= 2
+
+
+def test_record_example_draws_an_episode_without_ground_truth(tmp_path):
+    """record.py on a foreign env with no reader: the dataset has no gt_*, the picture shows the frames."""
+    import imageio.v3 as iio
+
+    from torchrl_swb.data import load_dataset
+
+    out = _run_example("record.py", "env.id={_target_: foreign_env.MovingSquares}", "env.image_size=32",
+                       "env.max_steps=6", "env.num_envs=1", "record.num_episodes=2", f"record.out={tmp_path}/ds",
+                       f"viz.out={tmp_path}/ep", "viz.every=1", "record.progress=false", f"hydra.run.dir={tmp_path}/h",
+                       "env.external={pixels: image}", cwd=tmp_path)
+    ds = load_dataset(tmp_path / "ds")
+    assert "(2, 6) [episodes, T]" in out and not any(k.startswith("gt_") for k in ds.keys())
+    strip = iio.imread(tmp_path / "ep.png")
+    assert strip.shape[0] == 32 * 4 and strip.max() > 200  # the frames, upscaled 4x, with the squares drawn

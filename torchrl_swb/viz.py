@@ -118,7 +118,8 @@ def episode_strip(frames: np.ndarray, *, every: int = 5, max_frames: int = 12, g
 def save_episode(episode, out: str | Path, *, every: int = 5, scale: int = 4, fps: int = 10) -> tuple[Path, Path]:
     """Write ``OUT.png`` (strip) and ``OUT.gif`` of one dataset episode (a TensorDict ``[T]``).
 
-    Padding steps (``valid`` False) are dropped.
+    Padding steps (``valid`` False) are dropped. Without ground truth (a foreign env recorded
+    without a reader) the frames are drawn alone, upscaled.
 
     Returns:
         the paths of the PNG and the GIF.
@@ -126,14 +127,18 @@ def save_episode(episode, out: str | Path, *, every: int = 5, scale: int = 4, fp
     import imageio.v3 as iio
 
     valid = _as_numpy(episode["valid"]) if "valid" in episode.keys() else slice(None)
-    frames = overlay_ground_truth(
-        _as_numpy(episode["pixels"])[valid],
-        _as_numpy(episode["gt_position"])[valid],
-        _as_numpy(episode["gt_visible"])[valid],
-        _as_numpy(episode["gt_present"])[valid],
-        ids=_as_numpy(episode["gt_id"])[valid],
-        scale=scale,
-    )
+    pixels = _as_numpy(episode["pixels"])[valid]
+    if "gt_position" in episode.keys():
+        frames = overlay_ground_truth(
+            pixels,
+            _as_numpy(episode["gt_position"])[valid],
+            _as_numpy(episode["gt_visible"])[valid],
+            _as_numpy(episode["gt_present"])[valid],
+            ids=_as_numpy(episode["gt_id"])[valid] if "gt_id" in episode.keys() else None,
+            scale=scale,
+        )
+    else:
+        frames = pixels.repeat(scale, axis=-3).repeat(scale, axis=-2)
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     png, gif = out.with_suffix(".png"), out.with_suffix(".gif")
