@@ -21,6 +21,13 @@ paper's filter. After training, ``refit.iterations`` > 0 refits the prior head o
 ``refit.episodes`` training episodes (:func:`torchrl_swb.refit.refit_prior`; the rest frozen) and
 writes OUT/refit.json; ``refit.checkpoint`` does that to a trained model without training.
 
+Under ``torchrun`` the same command trains on P processes (``torchrun --nproc_per_node=P
+examples/pretrain.py ...``, multi-node with torchrun's usual ``--nnodes`` / ``--rdzv-*`` flags):
+DistributedDataParallel with gradients averaged over the ranks, ``train.batch_size`` and
+``train.space_batch`` per rank (the global batch P times larger; :mod:`torchrl_swb.train`), the
+noise seeded per rank, backend gloo on CPU and nccl on CUDA. Rank 0 alone records a missing
+dataset, logs, evaluates and writes every file; ``resume=true`` continues on any number of ranks.
+
 Two runs with the same settings give the same model: ``train.seed`` seeds torch before the model
 is built (and the training loop again, with the sampler). ``resume=true`` continues OUT/train_state.pt
 with the same settings only: a changed model or ``train.*`` field is refused when the job starts,
@@ -50,7 +57,8 @@ from torchrl_swb.data import load_dataset, previous_actions, record_dataset
 from torchrl_swb.evaluate import fit_figures, heldout_episodes, tracking_figures
 from torchrl_swb.model import SWBWorldModel
 from torchrl_swb.refit import refit_prior
-from torchrl_swb.train import TrainConfig, check_resume, load_training_state, set_aside_logs, train
+from torchrl_swb.train import (TrainConfig, check_resume, init_distributed, load_training_state, set_aside_logs,
+                               train)
 from torchrl_swb.viz import log_belief
 
 
@@ -180,6 +188,16 @@ def with_test_overrides(filter_config: FilterConfig, test_overrides: dict) -> Fi
 
 @hydra.main(config_path=".", config_name="pretrain", version_base="1.3")
 def main(cfg: DictConfig) -> None:
+    rank, size = init_distributed()  # torchrun: join its process group (training runs on the CPU: gloo)
+    try:
+        run(cfg, rank, size)
+    finally:
+        if size > 1:
+            torch.distributed.destroy_process_group()
+
+
+def run(cfg: DictConfig, rank: int = 0, size: int = 1) -> None:
+    lead = rank == 0
     torch.set_num_threads(cfg.threads)
     # Denormal floats (a fresh AESMC decoder's gradients) make CPU convolution backward ~3x slower; flush them
     torch.set_flush_denormal(True)
@@ -229,30 +247,44 @@ def main(cfg: DictConfig) -> None:
         check_resume(load_training_state(state_path), tcfg, model, state_path)
     # --- data ---------------------------------------------------------------------------------
     path = Path(cfg.data.path)
-    if not path.exists():
+    if size > 1 and not path.exists():  # rank 0 records it (the folder appears complete, by a rename), the others wait
+        if lead:
+            print(f"rank 0 of {size} records {path}; the other ranks wait")
+        else:
+            torch.distributed.barrier()
+    if lead and not path.exists():
         probs = cfg.data.get("action_probs")
         record_dataset(data_env_id(cfg), path, num_episodes=cfg.data.num_episodes, max_steps=cfg.data.max_steps,
                        num_envs=cfg.data.num_envs, seed=cfg.data.seed,
                        env_kwargs={"image_size": config.image_size, **external_kwargs(cfg)},
                        action_probs=None if probs is None else list(probs), progress=cfg.progress)
+        if size > 1:
+            torch.distributed.barrier()
     dataset = load_dataset(path)
     if dataset["pixels"].shape[-2] != config.image_size:
         raise ValueError(f"data.path holds {dataset['pixels'].shape[-2]}-pixel frames but the model expects "
                          f"{config.image_size}: record a dataset at that size or choose another preset")
     # --- train --------------------------------------------------------------------------------
-    logger = make_logger(cfg.logger, out, resume=bool(cfg.resume))
+    logger = make_logger(cfg.logger, out, resume=bool(cfg.resume)) if lead else None
     t0 = time.time()
     if kind == "swb":  # the filter the trained model ships with (training itself runs the paper's)
         model.filter_config = with_test_overrides(model.filter_config, test_overrides)
-    on_log = heldout_progress(model, cfg, out, logger, tcfg.space_iterations) if kind == "swb" else None
+    on_log = heldout_progress(model, cfg, out, logger, tcfg.space_iterations) if kind == "swb" and lead else None
     if refit.get("checkpoint"):  # refit a trained model's prior alone: no training
         if kind != "swb":
             raise ValueError("refit.checkpoint needs model.kind=swb (the refit fits SWB's prior head)")
+        if not lead:  # the refit is one process's work
+            return
         model = SWBWorldModel.load(refit.checkpoint)
         history = []
     else:
         history = train(model, dataset, tcfg, state_path=out / "train_state.pt", resume=cfg.resume,
                         logger=logger, progress=cfg.progress, on_log=on_log)
+        if not lead:  # every rank holds the same weights: rank 0 writes, refits and evaluates alone
+            return
+        if size > 1:
+            print(f"trained on {size} ranks: global batch {size} x {tcfg.batch_size} sequences "
+                  f"({size} x {tcfg.space_batch} curriculum frames)")
         model.save(out / "model.pt")
         (out / "history.json").write_text(json.dumps(history))
         print(f"trained {history[-1]['iteration'] if history else 0} iterations in {time.time() - t0:.0f} s; "

@@ -4,8 +4,18 @@ Paper §4.3 and appendix "Curriculum": for the first ``space_iterations`` the im
 trained alone with the SPACE auto-encoding objective; then the whole model maximises the AESMC
 ELBO (the encoder with it). Adam, gradient clipping by norm.
 
-The loop is written so that torch's DDP could wrap it later: no module-level state, every random
-draw from generators seeded per rank, checkpoints written by the caller's rank 0 only.
+Distributed (``torchrun``; :func:`init_distributed`): with ``torch.distributed`` initialised,
+every rank runs :func:`train` on the same dataset and the model is wrapped in
+``DistributedDataParallel``, so gradients are averaged over the ranks before the clipping and the
+Adam step (one optimiser step a batch, as with one process). ``batch_size`` and ``space_batch``
+are per rank (PyTorch's convention): the sampler draws one global batch of ``world_size x
+batch_size`` windows from a generator seeded alike on every rank, and rank r trains on its
+r-th share, so P ranks see what one process with P times the batch would see. The model's noise
+(particles, Gumbel matches) is torch's generator, seeded ``seed + rank`` (rank 0's is a
+single-process run's). Rank 0 alone writes checkpoints, logs, the progress bar and calls
+``on_log``; the stop at ``max_minutes`` is rank 0's decision, broadcast. A checkpoint holds the
+shared sampler state and rank 0's torch RNG, so a run resumes on another number of ranks (its
+global batch is then the new ``world_size x batch_size``).
 
 Checkpoints (``save_training_state``) hold the model, the optimiser, the iteration, the sampler's
 and torch's RNG states, the log so far and both configs; ``resume=True`` continues from one
@@ -30,11 +40,58 @@ from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
 import torch
+import torch.distributed as dist
 from tensordict import TensorDict
 
 from .config import FilterConfig
 from .data import remove_stale_temporaries
 from .model import SWBWorldModel, load_weights
+
+
+def world() -> tuple[int, int]:
+    """``(rank, world_size)`` of the initialised ``torch.distributed`` process group, else ``(0, 1)``.
+
+    >>> world()
+    (0, 1)
+    """
+    if dist.is_available() and dist.is_initialized():
+        return dist.get_rank(), dist.get_world_size()
+    return 0, 1
+
+
+def init_distributed(device: str | torch.device = "cpu", *, timeout_minutes: float = 120.0) -> tuple[int, int]:
+    """Join the process group that ``torchrun`` describes (``WORLD_SIZE`` > 1 in the environment;
+    ``RANK``, ``MASTER_ADDR``, ``MASTER_PORT`` set by it), with backend ``nccl`` when ``device``
+    is CUDA and ``gloo`` otherwise; returns :func:`world`. Without ``torchrun`` (or with
+    ``WORLD_SIZE=1``) nothing is initialised and it returns ``(0, 1)``.
+
+    ``timeout_minutes`` bounds every collective's wait: the other ranks wait for rank 0 while it
+    records a missing dataset or evaluates held-out episodes.
+    """
+    from datetime import timedelta
+
+    if dist.is_initialized() or int(os.environ.get("WORLD_SIZE", "1")) <= 1:
+        return world()
+    backend = "nccl" if torch.device(device).type == "cuda" else "gloo"
+    dist.init_process_group(backend=backend, timeout=timedelta(minutes=timeout_minutes))
+    return world()
+
+
+class _Objective(torch.nn.Module):
+    """The training objective as a module's ``forward`` (what ``DistributedDataParallel`` hooks):
+    ``("space", x, kwargs)`` -> ``model.space_loss``, ``("elbo", pixels, actions, kwargs)`` ->
+    ``model.elbo``; returns ``(loss, value)`` tensors (DDP finds the used parameters from them)."""
+
+    def __init__(self, model):
+        super().__init__()
+        self.model = model
+
+    def forward(self, phase: str, *args, **kwargs):
+        if phase == "space":
+            out = self.model.space_loss(*args, **kwargs)
+            return out.loss, -out.loss.detach()
+        out = self.model.elbo(*args, **kwargs)
+        return out.loss, out.elbo.detach().mean()
 
 
 @dataclass
@@ -43,9 +100,9 @@ class TrainConfig:
 
     iterations: int = 3000  #: total optimiser steps (curriculum included)
     space_iterations: int = 500  #: SPACE-only curriculum steps at the start (the paper: 3000)
-    batch_size: int = 8  #: sequences per step
+    batch_size: int = 8  #: sequences per step (per rank under torchrun)
     seq_len: int = 10  #: steps per training sequence
-    space_batch: int = 32  #: frames per SPACE step
+    space_batch: int = 32  #: frames per SPACE step (per rank under torchrun)
     num_particles: int = 4  #: K in training (the paper: 10)
     lr: float = 3e-4  #: Adam learning rate of the ELBO phase (the paper: 1e-4, with far more steps)
     space_lr: float = 1e-3  #: Adam learning rate of the SPACE curriculum
@@ -105,10 +162,14 @@ class SequenceSampler:
         if len(self.episodes) == 0:
             raise ValueError(f"no episode of the dataset has {seq_len} valid steps")
 
-    def sample(self) -> TensorDict:
+    def sample(self, part: slice | None = None) -> TensorDict:
+        """A batch ``[B, L]``; with ``part``, only those rows of it are read (a rank's share of the
+        global batch: the generator draws the whole batch either way, so every rank stays in step)."""
         g = self.generator
         pick = torch.randint(len(self.episodes), (self.batch_size,), generator=g)
         start = (torch.rand(self.batch_size, generator=g) * self.num_starts[pick]).long()
+        if part is not None:
+            pick, start = pick[part], start[part]
         idx_t = start[:, None] + torch.arange(self.seq_len)  # [B, L]
         ep = self.episodes[pick][:, None].expand_as(idx_t)
         batch = self.dataset.select("pixels")[ep, idx_t].to_tensordict()  # [B, L] in memory
@@ -119,8 +180,9 @@ class SequenceSampler:
             batch["action"] = torch.where(idx_t == 0, torch.zeros_like(prev), prev)
         return batch
 
-    def frames(self, n: int, *, with_median: bool = False):
-        """``n`` random single frames uint8 ``[n, H, W, 3]`` (for the SPACE curriculum).
+    def frames(self, n: int, *, with_median: bool = False, part: slice | None = None):
+        """``n`` random single frames uint8 ``[n, H, W, 3]`` (for the SPACE curriculum); with
+        ``part``, only those of the ``n`` drawn (a rank's share).
 
         With ``with_median=True`` returns ``(frames, medians)``: each frame's episode's per-pixel
         temporal median over its valid steps, uint8 ``[n, H, W, 3]`` — what stays put in the
@@ -130,6 +192,8 @@ class SequenceSampler:
         E, T = self.dataset.batch_size
         e = self.episodes[torch.randint(len(self.episodes), (n,), generator=g)]
         t = (torch.rand(n, generator=g) * self.num_starts[torch.searchsorted(self.episodes, e)]).long()
+        if part is not None:
+            e, t = e[part], t[part]
         frames = self.dataset["pixels"][e, t].clone()
         if not with_median:
             return frames
@@ -345,12 +409,24 @@ def train(model: SWBWorldModel, dataset: TensorDict, cfg: TrainConfig, *, state_
     """
     from tqdm.auto import tqdm
 
-    torch.manual_seed(cfg.seed)
-    gen = torch.Generator().manual_seed(cfg.seed)
-    sampler = SequenceSampler(dataset, cfg.seq_len, cfg.batch_size, gen)
+    rank, size = world()
+    lead = rank == 0  # writes checkpoints and logs, shows the bar, calls on_log
+    torch.manual_seed(cfg.seed + rank)  # the model's noise: per rank
+    gen = torch.Generator().manual_seed(cfg.seed)  # the batches: the same global draws on every rank
+    sampler = SequenceSampler(dataset, cfg.seq_len, cfg.batch_size * size, gen)
+    share = slice(rank * cfg.batch_size, (rank + 1) * cfg.batch_size) if size > 1 else None
+    space_share = slice(rank * cfg.space_batch, (rank + 1) * cfg.space_batch) if size > 1 else None
+    objective = _Objective(model)
+    if size > 1:
+        from torch.nn.parallel import DistributedDataParallel
+
+        device = next(model.parameters()).device
+        # the curriculum uses the encoder (and background) alone: not every parameter has a gradient every step
+        objective = DistributedDataParallel(objective, device_ids=[device] if device.type == "cuda" else None,
+                                            find_unused_parameters=True)
     optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     start, history = 0, []
-    if state_path is not None:  # what killed runs were writing when they died
+    if state_path is not None and lead:  # what killed runs were writing when they died
         remove_stale_temporaries(Path(state_path).parent, names=[Path(state_path).name])
     if resume:
         if state_path is None or not Path(state_path).exists():
@@ -362,43 +438,55 @@ def train(model: SWBWorldModel, dataset: TensorDict, cfg: TrainConfig, *, state_
         start = int(st["iteration"])
         history = [row for row in st["history"] if row["iteration"] <= start]
         gen.set_state(st["sampler_rng"])
-        torch.set_rng_state(st["torch_rng"])
-        if logger is not None:  # rows a killed run logged after its last checkpoint come again
+        if lead:
+            torch.set_rng_state(st["torch_rng"])
+        else:  # the state holds rank 0's noise stream; the others start fresh ones, distinct per rank and resume
+            torch.manual_seed(cfg.seed + rank + 1_000_003 * start)
+        if logger is not None and lead:  # rows a killed run logged after its last checkpoint come again
             truncate_csv_logs(logger, start)
     use_actions = model.config.num_actions > 0
     is_swb = isinstance(model, SWBWorldModel)
     model.train()
     t_begin = last_ckpt = time.time()
     elapsed0 = history[-1]["wall_s"] if history else 0.0
-    bar = tqdm(total=cfg.iterations, initial=start, desc="pretrain", disable=not progress, unit="it")
+    bar = tqdm(total=cfg.iterations, initial=start, desc="pretrain", disable=not (progress and lead), unit="it")
+    if not lead:
+        logger = on_log = None
     try:
         for it in range(start, cfg.iterations):
             t0 = time.time()
             for group in optimizer.param_groups:
                 group["lr"] = cfg.space_lr if it < cfg.space_iterations else cfg.lr
             if it < cfg.space_iterations:  # curriculum: SPACE auto-encoding of single frames
+                n = cfg.space_batch * size
                 if it < cfg.space_background_iterations and getattr(model, "background", None) is not None:
-                    x, target = (f.movedim(-1, -3).float() / 255.0 for f in sampler.frames(cfg.space_batch, with_median=True))
-                    out = model.space_loss(x, foreground=False, target=target)
+                    x, target = (f.movedim(-1, -3).float() / 255.0
+                                 for f in sampler.frames(n, with_median=True, part=space_share))
+                    loss, value = objective("space", x, foreground=False, target=target)
                 else:
-                    x = sampler.frames(cfg.space_batch).movedim(-1, -3).float() / 255.0
-                    out = model.space_loss(x, kl_weight=space_kl_weight(cfg, it, model))
-                loss, phase, value = out.loss, "space", -out.loss.item()
+                    x = sampler.frames(n, part=space_share).movedim(-1, -3).float() / 255.0
+                    loss, value = objective("space", x, kl_weight=space_kl_weight(cfg, it, model))
+                phase = "space"
             else:
-                batch = sampler.sample()
+                batch = sampler.sample(share)
                 actions = batch["action"] if use_actions else None
                 warmup = it < cfg.space_iterations + cfg.visibility_warmup_iterations
                 kw = {"filter_config": WARMUP_FILTER if warmup else TRAIN_FILTER} if is_swb else {}
-                out = model.elbo(batch["pixels"], actions, num_particles=cfg.num_particles, **kw)
-                loss, phase, value = out.loss, "elbo", out.elbo.mean().item()
+                loss, value = objective("elbo", batch["pixels"], actions, num_particles=cfg.num_particles, **kw)
+                phase = "elbo"
+            log_now = (it + 1) % cfg.log_every == 0 or it + 1 == cfg.iterations
+            if size > 1 and log_now:  # the logged objective: the mean over the ranks (every rank logs at the same steps)
+                dist.all_reduce(value, op=dist.ReduceOp.SUM)
+                value = value / size
+            value = value.item()
             optimizer.zero_grad(set_to_none=True)
-            loss.backward()
+            loss.backward()  # under DDP: the gradients averaged over the ranks
             grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip).item()
             optimizer.step()
             bar.update(1)
             bar.set_postfix({phase: f"{value:.1f}"})
             wall = elapsed0 + time.time() - t_begin
-            if (it + 1) % cfg.log_every == 0 or it + 1 == cfg.iterations:
+            if log_now:
                 row = {"iteration": it + 1, "phase": phase, "objective": value, "grad_norm": grad_norm,
                        "step_s": time.time() - t0, "wall_s": wall}
                 history.append(row)
@@ -409,13 +497,17 @@ def train(model: SWBWorldModel, dataset: TensorDict, cfg: TrainConfig, *, state_
                     with torch.random.fork_rng(devices=[]):  # its draws leave the training run alone
                         on_log(row)
             timeout = cfg.max_minutes is not None and wall > 60 * cfg.max_minutes
-            if state_path is not None and (time.time() - last_ckpt > cfg.checkpoint_every_s or timeout):
+            if size > 1 and cfg.max_minutes is not None:  # rank 0's clock decides for all (no rank left waiting)
+                flag = torch.tensor([float(timeout)], device=next(model.parameters()).device)
+                dist.broadcast(flag, 0)
+                timeout = bool(flag.item())
+            if lead and state_path is not None and (time.time() - last_ckpt > cfg.checkpoint_every_s or timeout):
                 save_training_state(state_path, model, optimizer, it + 1, gen, history, cfg)
                 last_ckpt = time.time()
             if timeout:
                 break
     finally:
         bar.close()
-    if state_path is not None:
+    if lead and state_path is not None:
         save_training_state(state_path, model, optimizer, it + 1 if cfg.iterations > start else start, gen, history, cfg)
     return history
