@@ -9,11 +9,15 @@ Installed (``pip install torchrl_swb``), the same job is the console script ``sw
     python examples/a2c.py world_model.random_init=true world_model.random_init_preset=tiny \\
         env.batched=serial env.num_envs=2 env.max_steps=10 collector.frames_per_batch=20 \\
         collector.total_frames=200 logger.num_test_episodes=2 logger.out=/tmp/a2c   # smoke run
+    python examples/a2c.py world_model.checkpoint=outputs/pretrain/model.pt collector.num_workers=2  # 2 collector
+                                                                     # processes of 2 envs each (MultiSyncCollector)
 
 TorchRL's stock recipe (sota-implementations/a2c) with the belief in front:
 env = ParallelEnv of the game -> SWBTransform (frozen world model, K particles per env) ->
 RewardSum, StepCounter; actor and critic each encode the belief with a BeliefEncoder; Collector ->
-GAE (no grad) -> A2CLoss -> one Adam step per batch with clipped gradients.
+GAE (no grad) -> A2CLoss -> one Adam step per batch with clipped gradients. ``collector.num_workers=W``
+collects in W worker processes instead, each with its own envs and SWBTransform (TorchRL's
+MultiSyncCollector, or MultiAsyncCollector with ``collector.sync=false``; rl_common.make_collector).
 
 Writes into ``logger.out``: ``summary.json`` ({frames, eval_rewards, train_reward_curve, losses}),
 ``checkpoint.pt`` (every ``logger.checkpoint_interval`` frames and ``logger.checkpoint_minutes``;
@@ -89,8 +93,8 @@ def main(cfg: DictConfig) -> None:
                 checkpoint(frames)
             pbar.update(batch.numel())
         pbar.close()
-        if collector is not None:
-            collector.shutdown()
+        if collector is not None:  # its workers too (collector.num_workers > 1)
+            rl.shutdown_collector(collector)
 
         # --- final evaluation, checkpoint, summary --------------------------------------------------------
         path = rl.finish_run(record, actor, eval_env, frames=frames, max_steps=cfg.env.max_steps, checkpoint=checkpoint)

@@ -31,6 +31,12 @@ model:                           # actor and critic: BeliefEncoder -> MLP, one e
 collector:
   frames_per_batch: 80           # num_envs x 20 steps per update
   total_frames: 100_000
+  num_workers: 1                 # collector processes: 1 = one stock Collector here; W > 1: TorchRL's
+                                 # MultiSync/MultiAsyncCollector, W worker processes of env.num_envs // W envs
+                                 # each (W must divide env.num_envs), each with its own belief transform
+  sync: true                     # true: MultiSyncCollector (every batch after the last update); false:
+                                 # MultiAsyncCollector (workers collect while this process trains; a batch
+                                 # is one worker's frames_per_batch; with num_workers=1 too: one worker)
 optim:
   lr: 0.0003
   eps: 1.0e-5
@@ -84,6 +90,8 @@ hydra:
         world_model.random_init=BOOL  an untrained model (smoke tests only) [${world_model.random_init}]
         collector.frames_per_batch=F  frames per update [${collector.frames_per_batch}]
         collector.total_frames=F      frames in all [${collector.total_frames}]
+        collector.num_workers=W       collector worker processes [${collector.num_workers}]
+        collector.sync=BOOL           sync (true) or async (false) workers [${collector.sync}]
         optim.lr=LR                   Adam learning rate [${optim.lr}]
         logger.backend=KIND           csv | tensorboard | wandb | none [${logger.backend}]
         logger.out=DIR                where it writes (default: a dated folder)

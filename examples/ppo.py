@@ -14,7 +14,8 @@ TorchRL's stock recipe (sota-implementations/ppo) with the belief in front:
 env = ParallelEnv of the game -> SWBTransform (frozen world model, K particles per env) ->
 RewardSum, StepCounter; actor and critic each encode the belief with a BeliefEncoder; Collector ->
 for each epoch: GAE (no grad) -> replay buffer of the batch -> ClipPPOLoss on minibatches drawn
-without replacement -> Adam with clipped gradients.
+without replacement -> Adam with clipped gradients. ``collector.num_workers=W`` collects in W worker
+processes instead, each with its own envs and SWBTransform (rl_common.make_collector).
 
 Writes into ``logger.out``: ``summary.json`` ({frames, eval_rewards, train_reward_curve, losses}),
 ``checkpoint.pt`` (every ``logger.checkpoint_interval`` frames and ``logger.checkpoint_minutes``;
@@ -101,8 +102,8 @@ def main(cfg: DictConfig) -> None:
                 checkpoint(frames)
             pbar.update(batch.numel())
         pbar.close()
-        if collector is not None:
-            collector.shutdown()
+        if collector is not None:  # its workers too (collector.num_workers > 1)
+            rl.shutdown_collector(collector)
 
         # --- final evaluation, checkpoint, summary --------------------------------------------------------
         path = rl.finish_run(record, actor, eval_env, frames=frames, max_steps=cfg.env.max_steps, checkpoint=checkpoint)

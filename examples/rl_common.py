@@ -11,6 +11,18 @@ own trainable :class:`~torchrl_swb.agent.BeliefEncoder`. Everything after that i
     save_checkpoint(path, ...), RunRecord           # atomic files in the run's folder
     close_run(collector, train_env, eval_env)       # in a ``finally``: no ParallelEnv worker outlives the run
 
+Collector processes (``collector.num_workers``, ``collector.sync``; :func:`make_collector`): with the
+defaults (1, true) the training env is built here and one stock ``Collector`` steps it in this
+process. With ``num_workers`` W > 1 (or ``sync=false``) the training env is a :class:`WorkerEnvs`,
+one picklable factory per worker, and TorchRL's ``MultiSyncCollector`` (``MultiAsyncCollector``)
+runs W worker processes: each builds its own env of ``env.num_envs // W`` envs with its own belief
+transform and its own copy of the world model (a transform's model lives where the env lives, as
+TorchRL's docs place transforms in worker-built envs). ``collector.frames_per_batch`` stays the
+frames of one batch in all. The policy reaches the workers through TorchRL's weight sync scheme
+(``SharedMemWeightSyncScheme(atomic=True)``, pushed by ``collector.update_policy_weights_()``);
+more modules of the workers' envs (DVRL's trained world model) through schemes of their own
+(``make_collector(worker_models=...)``).
+
 Gradients: the world model is frozen (``SWBTransform`` computes the belief without gradients), so
 the losses' gradients stop at the belief and train only the two encoders and their heads.
 
@@ -23,7 +35,8 @@ that episode, with each particle's lineage (the transform keeps no ancestors). T
 puts them under ``logger.out/logs/EXP/videos/eval/``; ``logger.pictures=false`` turns them off.
 
 Nothing here reads a hydra config: every function takes plain keyword arguments (except
-:func:`build_run` and :func:`start_training`, which read the scripts' config).
+:func:`build_run`, :func:`collector_settings` and :func:`start_training`, which read the scripts'
+config, and :func:`collector_throughput`, which loads one).
 """
 from __future__ import annotations
 
@@ -41,10 +54,11 @@ from omegaconf import OmegaConf
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule, TensorDictSequential
 from torch import nn
-from torchrl.collectors import Collector
+from torchrl.collectors import Collector, MultiAsyncCollector, MultiSyncCollector
 from torchrl.envs import Compose, ExplorationType, ParallelEnv, RewardSum, SerialEnv, StepCounter, TransformedEnv
 from torchrl.envs.utils import set_exploration_type
 from torchrl.modules import MLP, ProbabilisticActor, ValueOperator
+from torchrl.weight_update import SharedMemWeightSyncScheme
 
 from torchrl_swb.agent import BeliefEncoder
 from torchrl_swb.config import SWBConfig
@@ -52,7 +66,7 @@ from torchrl_swb.data import is_package_env
 from torchrl_swb.envs import make_torchrl_env
 from torchrl_swb.external import make_pixel_env
 from torchrl_swb.model import SWBWorldModel
-from torchrl_swb.transform import SWBTransform
+from torchrl_swb.transform import SWBTransform, env_seeds
 from torchrl_swb.viz import episode_from_rollout, log_belief
 
 #: keys of the two embeddings (distinct, so the critic never overwrites the actor's in a batch)
@@ -232,20 +246,105 @@ def make_oracle_env(*, num_envs: int, seed: int, max_steps: int, observable: boo
     return env
 
 
+def live_env(agent_input: str, env_id, *, num_envs: int, batched: str, seed: int, max_steps: int,
+             observable: bool, model=None, env_kwargs: dict | None = None, lstm_actor=None,
+             image_size: int | None = None, external: dict | None = None) -> TransformedEnv:
+    """The live env of one agent input (:data:`AGENT_INPUTS`): the game with its true state
+    (``"oracle"``), the frames with the pixel LSTM's transforms of ``lstm_actor`` (``"lstm"``), or
+    the SWB belief of ``model`` (``"belief"``, :func:`make_env` with ``env_kwargs``). A module-level
+    function, so that a ``functools.partial`` of it is the picklable env factory of a collector
+    worker (:func:`worker_env_factories`)."""
+    if agent_input == "oracle":
+        return make_oracle_env(num_envs=num_envs, seed=seed, max_steps=max_steps, observable=observable)
+    if agent_input == "lstm":
+        from torchrl_swb.baselines.pixel_lstm import lstm_transforms
+
+        return make_belief_env(env_id, None, image_size=image_size, num_envs=num_envs, batched=batched,
+                               seed=seed, max_steps=max_steps, observable=observable,
+                               transforms=lstm_transforms(lstm_actor), external=external)
+    return make_env(env_id, model, num_envs=num_envs, batched=batched, seed=seed, **(env_kwargs or {}))
+
+
+class WorkerEnvs:
+    """The training env of a multi-process collector: one picklable factory per collector worker
+    (``factories[w]()`` builds worker w's env, in that worker's process: its batched env, its belief
+    transform and its copy of the world model). Nothing of it runs in this process, so there is
+    nothing to close here (the collector's shutdown ends the workers and their envs); it still
+    answers ``is_closed`` and ``close()`` as the envs :func:`close_run` closes."""
+
+    is_closed = True
+
+    def __init__(self, factories, *, envs_per_worker: int):
+        self.factories, self.envs_per_worker = list(factories), int(envs_per_worker)
+
+    def __len__(self) -> int:
+        return len(self.factories)
+
+    def close(self) -> None:
+        pass
+
+
+def worker_env_factories(make, *, num_envs: int, num_workers: int, seed: int, **kwargs) -> WorkerEnvs:
+    """``num_workers`` factories ``functools.partial(make, num_envs=num_envs // num_workers, seed=s_w,
+    **kwargs)`` (``make`` and ``kwargs`` picklable: a module-level function, models, plain values).
+
+    Seeds: worker w's env is seeded ``s_w = env_seeds(seed, num_envs)[w * num_envs // num_workers]``,
+    the seed env ``w * num_envs // num_workers`` gets in a one-process ``SerialEnv(num_envs)`` seeded
+    ``seed`` (TorchRL's chain ``torchrl._utils.seed_generator``: env i + 1 gets what env i's
+    ``set_seed`` returns). So the workers' envs get the seeds of the one-process run's envs, all
+    different, and :func:`make_collector`'s ``collector.set_seed(seed)`` (TorchRL: worker w + 1 is
+    seeded with what worker w's env returned) seeds them the same again and also seeds each worker's
+    torch and numpy RNG (the policy's action draws) with its ``s_w``.
+    """
+    per_worker = num_envs // num_workers
+    seeds = env_seeds(seed, num_envs)[::per_worker]
+    return WorkerEnvs([functools.partial(make, num_envs=per_worker, seed=s, **kwargs) for s in seeds],
+                      envs_per_worker=per_worker)
+
+
+def collector_settings(cfg) -> tuple[int, bool]:
+    """``(collector.num_workers, collector.sync)`` of a run's config (defaults 1 and true), checked
+    before anything is built. ``(1, true)``: one stock ``Collector`` in this process (the env built
+    here); otherwise worker processes (:func:`make_collector`).
+
+    Raises:
+        ValueError: naming the key: ``num_workers`` not a positive int or not a divisor of
+            ``env.num_envs``; ``sync`` not a bool; worker processes with ``env.cache`` (a cache
+            replay computes no belief: nothing to spread over processes).
+    """
+    workers, sync = cfg.collector.get("num_workers", 1), cfg.collector.get("sync", True)
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise ValueError(f"collector.num_workers must be a positive int (1: collect in this process), got {workers!r}")
+    if not isinstance(sync, bool):
+        raise ValueError(f"collector.sync must be true or false, got {sync!r}")
+    num_envs = cfg.env.num_envs
+    if workers > 1 and isinstance(num_envs, int) and not isinstance(num_envs, bool) and num_envs % workers:
+        raise ValueError(f"collector.num_workers={workers} must divide env.num_envs={num_envs}: each worker "
+                         f"process steps env.num_envs // collector.num_workers envs")
+    if (workers > 1 or not sync) and cfg.env.get("cache"):
+        raise ValueError(f"collector.num_workers={workers}, collector.sync={str(sync).lower()}: worker processes "
+                         "collect from live envs, but env.cache replays a recorded belief (nothing to compute in "
+                         "them); use collector.num_workers=1 collector.sync=true with env.cache")
+    return workers, sync
+
+
 def build_run(cfg) -> tuple:
     """The pieces both scripts build from their hydra config, in order: the world model
     (``cfg.world_model``; ``None`` when ``agent.input=oracle``), the training env (``cfg.env``; a
-    replay of ``env.cache`` when set), the serial evaluation env (always live;
-    ``cfg.logger.num_test_episodes`` envs, seeds + 1000) and the actor and critic (``cfg.model``).
-    Returns ``(model, train_env, eval_env, actor, critic)``.
+    replay of ``env.cache`` when set; a :class:`WorkerEnvs` of factories when the collector runs
+    worker processes, :func:`collector_settings`), the serial evaluation env (always live, in this
+    process; ``cfg.logger.num_test_episodes`` envs, seeds + 1000) and the actor and critic
+    (``cfg.model``). Returns ``(model, train_env, eval_env, actor, critic)``.
 
     Raises:
-        ValueError: an unknown ``agent.input``; ``env.cache`` recorded with other settings.
+        ValueError: an unknown ``agent.input``; ``env.cache`` recorded with other settings; bad
+            ``collector.num_workers`` / ``collector.sync``.
     """
     wm = cfg.world_model
     agent_input = cfg.get("agent", {}).get("input", "belief")
     if agent_input not in AGENT_INPUTS:
         raise ValueError(f"agent.input must be one of {list(AGENT_INPUTS)}, got {agent_input!r}")
+    num_workers, sync = collector_settings(cfg)
     cache = cfg.env.get("cache")
     model = None
     if agent_input == "belief":
@@ -257,6 +356,7 @@ def build_run(cfg) -> tuple:
                       image_size=cfg.env.image_size, observable=cfg.env.observable, external=external)
 
     lstm = None
+    actor = image_size = None
     if agent_input == "lstm":  # the networks first: every env gets its own InitTracker and primer
         from torchrl.data import Categorical
 
@@ -270,15 +370,11 @@ def build_run(cfg) -> tuple:
                             lstm_hidden=cfg.model.hidden_dim, head_hidden=cfg.model.hidden_dim))
         lstm = functools.partial(lstm_transforms, actor)
 
-    def live(num_envs, batched, seed):
-        if agent_input == "oracle":
-            return make_oracle_env(num_envs=num_envs, seed=seed, max_steps=cfg.env.max_steps,
-                                   observable=cfg.env.observable)
-        if agent_input == "lstm":
-            return make_belief_env(cfg.env.id, None, image_size=image_size, num_envs=num_envs, batched=batched,
-                                   seed=seed, max_steps=cfg.env.max_steps, observable=cfg.env.observable,
-                                   transforms=lstm(), external=external)
-        return make_env(cfg.env.id, model, num_envs=num_envs, batched=batched, seed=seed, **env_kwargs)
+    # live(num_envs=, batched=, seed=): a partial of the module-level live_env, so that it also is
+    # the picklable factory of a collector worker's env (with the world model in it)
+    live = functools.partial(live_env, agent_input, cfg.env.id, max_steps=cfg.env.max_steps,
+                             observable=cfg.env.observable, model=model, env_kwargs=env_kwargs, lstm_actor=actor,
+                             image_size=image_size, external=external)
 
     if cache:
         train_env = make_cached_env(cache, num_envs=cfg.env.num_envs, seed=cfg.env.seed, max_steps=cfg.env.max_steps,
@@ -287,18 +383,23 @@ def build_run(cfg) -> tuple:
                                     model_label=None if wm.random_init else world_model_label(wm),
                                     pixels=agent_input == "lstm", transforms=lstm() if lstm else (),
                                     num_episodes=cfg.env.get("cache_episodes"))
+    elif num_workers > 1 or not sync:  # each worker process builds its own env (worker_env_factories: the seeds)
+        train_env = worker_env_factories(live, num_envs=cfg.env.num_envs, num_workers=num_workers,
+                                         seed=cfg.env.seed, batched=cfg.env.batched)
     else:
-        train_env = live(cfg.env.num_envs, cfg.env.batched, cfg.env.seed)
+        train_env = live(num_envs=cfg.env.num_envs, batched=cfg.env.batched, seed=cfg.env.seed)
     eval_env = None
     try:
-        eval_env = live(cfg.logger.num_test_episodes, "serial", cfg.env.seed + 1000)
+        eval_env = live(num_envs=cfg.logger.num_test_episodes, batched="serial", seed=cfg.env.seed + 1000)
+        # the actor's action spec: the training env's, or (worker processes) the evaluation env's, the same game's
+        spec_env = eval_env if isinstance(train_env, WorkerEnvs) else train_env
         if agent_input == "oracle":
             actor, critic = make_oracle_actor_critic(eval_env.observation_spec["oracle"].shape[-1],
-                                                     train_env.action_spec.n, train_env.action_spec,
+                                                     spec_env.action_spec.n, spec_env.action_spec,
                                                      embedding_dim=cfg.model.embedding_dim,
                                                      hidden_dim=cfg.model.hidden_dim)
         elif agent_input == "belief":
-            actor, critic = make_actor_critic(model.config, train_env.action_spec.n, train_env.action_spec,
+            actor, critic = make_actor_critic(model.config, spec_env.action_spec.n, spec_env.action_spec,
                                               embedding_dim=cfg.model.embedding_dim, hidden_dim=cfg.model.hidden_dim)
     except BaseException:  # no worker of the training env left running
         with contextlib.suppress(Exception):
@@ -397,13 +498,14 @@ def close_run(collector=None, *envs) -> None:
     """Shut the collector down and close every env not closed yet (``None`` entries skipped).
 
     Call it in a ``finally``: a ``ParallelEnv`` left open keeps its worker processes, and the
-    interpreter then hangs at exit. Every step runs even when an earlier one fails; the first error
-    is raised at the end.
+    interpreter then hangs at exit (so would a multi-process collector's workers:
+    :func:`shutdown_collector` ends them, and their envs with them). Every step runs even when an
+    earlier one fails; the first error is raised at the end.
     """
     errors = []
     if collector is not None:
         try:
-            collector.shutdown()
+            shutdown_collector(collector)
         except Exception as err:  # noqa: BLE001 - the envs are still closed below
             errors.append(err)
     for env in envs:
@@ -449,8 +551,11 @@ def save_checkpoint(path, *, actor, critic, optimizer, frames: int, world_model_
     return _atomic(Path(path), lambda tmp: torch.save(state, tmp))
 
 
-#: settings a resumed run may change: where and how it logs, its frame budget, its threads
-RESUMABLE_CHANGES = ("logger", "collector.total_frames", "threads", "resume")
+#: settings a resumed run may change: where and how it logs, its frame budget, its threads and
+#: collector processes (the envs restart from a reset anyway)
+RESUMABLE_CHANGES = ("logger", "collector.total_frames", "collector.num_workers", "threads", "resume")
+#: settings added after checkpoints were written without them: such a checkpoint ran with these values
+SETTING_DEFAULTS = {"collector.num_workers": 1, "collector.sync": True}
 
 
 def _flat(d: dict, prefix: str = "") -> dict:
@@ -490,6 +595,7 @@ def resume_run(path, *, actor, critic, optimizer, record: "RunRecord", settings:
         raise ValueError(f"{str(path)!r} is not a resumable agent checkpoint (no curves or RNG state in it)")
     free = lambda key: any(key == c or key.startswith(c + ".") for c in RESUMABLE_CHANGES)  # noqa: E731
     old, new = _flat(state["settings"]), _flat(settings)
+    old = {**{k: v for k, v in SETTING_DEFAULTS.items() if k in new}, **old}  # a checkpoint older than the key
     changed = sorted(k for k in set(old) | set(new) if not free(k) and old.get(k) != new.get(k))
     if changed:
         raise ValueError(f"resume=true: the settings differ from the checkpoint's at {changed} "
@@ -507,9 +613,12 @@ def resume_run(path, *, actor, critic, optimizer, record: "RunRecord", settings:
 
 
 def start_training(cfg, name: str, *, train_env, actor, critic, optimizer, record: "RunRecord", settings: dict,
-                   eval_env, world_model=None):
-    """The start of a training loop: resume (``cfg.resume``) or evaluate the untrained policy, then a
-    stock ``Collector`` for the frames left (``None`` when none are) and the :class:`CheckpointClock`.
+                   eval_env, world_model=None, worker_models: dict | None = None):
+    """The start of a training loop: resume (``cfg.resume``) or evaluate the untrained policy, then
+    the collector for the frames left (``None`` when none are; :func:`make_collector`: a stock
+    ``Collector`` of ``train_env``, or worker processes when ``train_env`` is a :class:`WorkerEnvs`)
+    and the :class:`CheckpointClock`. ``worker_models``: more modules of the workers' envs to keep
+    in sync (:func:`make_collector`).
 
     Returns ``(frames done, collector, clock)``.
     """
@@ -521,10 +630,166 @@ def start_training(cfg, name: str, *, train_env, actor, critic, optimizer, recor
     else:
         record.evaluate(frames, actor, eval_env, max_steps=cfg.env.max_steps)  # the untrained policy
     remaining = cfg.collector.total_frames - frames
-    collector = None if remaining <= 0 else Collector(
-        train_env, actor, frames_per_batch=cfg.collector.frames_per_batch, total_frames=remaining,
-        auto_register_policy_transforms=False)
+    if remaining <= 0:
+        collector = None
+    elif isinstance(train_env, WorkerEnvs):  # after the resume: the workers start from the loaded weights
+        collector = make_collector(train_env, actor, frames_per_batch=cfg.collector.frames_per_batch,
+                                   total_frames=remaining, sync=cfg.collector.get("sync", True), seed=cfg.env.seed,
+                                   worker_models=worker_models)
+    else:
+        collector = Collector(train_env, actor, frames_per_batch=cfg.collector.frames_per_batch,
+                              total_frames=remaining, auto_register_policy_transforms=False)
     return frames, collector, CheckpointClock(cfg.logger.checkpoint_interval, cfg.logger.checkpoint_minutes)
+
+
+def _mp_context():
+    """The multiprocessing context TorchRL's collectors start their workers with (its queues must
+    be of the same context as the processes they are pickled into)."""
+    try:
+        from torchrl._utils import _get_mp_ctx
+    except ImportError:  # pragma: no cover - a TorchRL without the helper: its default, spawn
+        import multiprocessing
+
+        return multiprocessing.get_context("spawn")
+    return _get_mp_ctx()
+
+
+def make_collector(train_env: WorkerEnvs, policy, *, frames_per_batch: int, total_frames: int, sync: bool = True,
+                   seed: int | None = None, worker_models: dict | None = None):
+    """TorchRL's multi-process collector over the worker factories of ``train_env``.
+
+    ``sync=True``: ``MultiSyncCollector`` (``cat_results=0``): every worker collects
+    ``frames_per_batch // W`` frames of its ``envs_per_worker`` envs, after the ``update_policy_weights_()``
+    of the previous batch (the workers wait between batches), and the batch is their rows one after
+    the other, ``[env.num_envs, T]`` as the one-process ``Collector`` yields it (worker w's envs are
+    rows ``w * envs_per_worker`` ...). ``sync=False``: ``MultiAsyncCollector``: every batch is one
+    worker's ``frames_per_batch`` frames, ``[envs_per_worker, frames_per_batch // envs_per_worker]``,
+    collected while this process trains (with the weights of the last update that reached it).
+
+    Weights: the policy goes to the workers by TorchRL's ``SharedMemWeightSyncScheme(atomic=True)``
+    (the v0.16 default, asked for here): each worker keeps a private copy, and
+    ``collector.update_policy_weights_()`` copies the trainer's weights into a shared-memory staging
+    buffer, tells the workers, and (sync scheme) waits until every worker has copied them (between two
+    of its policy calls). ``worker_models`` (``{model_id: module}``) adds a scheme of the same kind per
+    module of the workers' envs, ``model_id`` its path from a worker's ``Collector`` (e.g.
+    ``"env.transform[0].model"``: the first transform's model) and ``module`` the trainer's copy.
+    TorchRL resolves such ids in the workers (``Collector._update_local_model``), but the sender, the
+    multi collector, holds no env to resolve them in, so those schemes are initialised on the sender
+    here, from ``module`` (TorchRL's pre-initialised form, ``init_on_sender(model=..., devices=...)``);
+    push them with ``collector.update_policy_weights_(weights_dict={"policy": None, model_id: None})``.
+
+    ``seed``: ``collector.set_seed(seed)`` (see :func:`worker_env_factories`). Threads: this process
+    keeps its torch threads (TorchRL would lower them by the number of workers); every worker runs one.
+    Call :func:`shutdown_collector` (or :func:`close_run`) to end the workers.
+    """
+    if not isinstance(train_env, WorkerEnvs):
+        raise TypeError(f"make_collector takes the WorkerEnvs of build_run, got {type(train_env).__name__}")
+    num_workers = len(train_env)
+    schemes = {"policy": SharedMemWeightSyncScheme(atomic=True)}
+    for model_id, module in (worker_models or {}).items():
+        scheme = SharedMemWeightSyncScheme(atomic=True)
+        scheme.init_on_sender(model_id=model_id, model=module, devices=[torch.device("cpu")] * num_workers,
+                              ctx=_mp_context())
+        schemes[model_id] = scheme
+    kwargs = dict(frames_per_batch=frames_per_batch, total_frames=total_frames, auto_register_policy_transforms=False,
+                  weight_sync_schemes=schemes, num_threads=torch.get_num_threads(), num_sub_threads=1,
+                  use_buffers=True)  # the envs' specs are static
+    threads = torch.get_num_threads()
+    try:
+        if sync:
+            collector = MultiSyncCollector(train_env.factories, policy, cat_results=0, **kwargs)
+        else:
+            collector = MultiAsyncCollector(train_env.factories, policy, **kwargs)
+    except BaseException:  # TorchRL ends the workers it started; the schemes' queues are ended here
+        for scheme in schemes.values():
+            with contextlib.suppress(Exception):
+                scheme.shutdown()
+        torch.set_num_threads(threads)
+        raise
+    try:
+        if seed is not None:
+            collector.set_seed(seed)
+    except BaseException:
+        shutdown_collector(collector)
+        raise
+    finally:
+        torch.set_num_threads(threads)
+    return collector
+
+
+def shutdown_collector(collector) -> None:
+    """``collector.shutdown()`` (a multi-process collector's: its workers and their envs end), then its
+    weight sync schemes' shutdown, keeping this process's torch threads.
+
+    TorchRL 0.15's multi-process shutdown ends the workers but leaves the sender side of its schemes
+    (their queues, the feeder threads of those queues) to the schemes' ``__del__``; run at interpreter
+    exit, that ``__del__`` puts a message in a queue, which starts a feeder thread while the
+    interpreter shuts down, and the process can hang there. It also raises this process's torch
+    threads by the number of workers; they are set back. Safe to call twice.
+    """
+    threads = torch.get_num_threads()
+    try:
+        collector.shutdown()
+    finally:
+        try:
+            for scheme in (getattr(collector, "_weight_sync_schemes", None) or {}).values():
+                scheme.shutdown()  # idempotent (the scheme remembers it)
+        finally:
+            if torch.get_num_threads() != threads:
+                torch.set_num_threads(threads)
+
+
+def collector_throughput(num_workers: int = 1, *, frames: int = 2000, sync: bool = True, overrides=(),
+                         config: str = "a2c") -> dict:
+    """Frames per second of an RL example's collection alone, for benchmarks (``benchmarks/scaling.py``).
+
+    Builds the run of ``examples/<config>.yaml`` with the hydra-style ``overrides`` (e.g.
+    ``["world_model.random_init=true", "env.num_envs=4"]``) and ``collector.num_workers``,
+    ``collector.sync``, ``collector.total_frames=frames``, as the script does (:func:`build_run`, the
+    stock ``Collector`` or :func:`make_collector`), then collects ``frames`` frames, calling
+    ``collector.update_policy_weights_()`` after every batch as the scripts do, without training.
+    Runs in this process with the config's ``threads`` (the workers: one each); with worker
+    processes, call it under ``if __name__ == "__main__":`` (they are spawned).
+
+    Returns:
+        ``{"num_workers", "sync", "frames", "batches", "startup_s"`` (world model, envs, collector: the
+        workers' start, imports and first reset included), ``"collect_s"`` (all batches),
+        ``"fps"`` (``frames / collect_s``), ``"fps_after_first"`` (the batches after the first)``}``.
+    """
+    cfg = OmegaConf.merge(OmegaConf.load(Path(__file__).with_name(f"{config}.yaml")),
+                          OmegaConf.from_dotlist([*overrides, f"collector.num_workers={num_workers}",
+                                                  f"collector.sync={str(bool(sync)).lower()}",
+                                                  f"collector.total_frames={frames}"]))
+    threads = torch.get_num_threads()
+    torch.set_num_threads(cfg.threads)
+    torch.manual_seed(cfg.env.seed)
+    check_batch_sizes(frames_per_batch=cfg.collector.frames_per_batch, num_envs=cfg.env.num_envs,
+                      total_frames=cfg.collector.total_frames)
+    started = time.perf_counter()
+    model, train_env, eval_env, actor, critic = build_run(cfg)
+    collector = None
+    try:
+        if isinstance(train_env, WorkerEnvs):
+            collector = make_collector(train_env, actor, frames_per_batch=cfg.collector.frames_per_batch,
+                                       total_frames=frames, sync=cfg.collector.sync, seed=cfg.env.seed)
+        else:
+            collector = Collector(train_env, actor, frames_per_batch=cfg.collector.frames_per_batch,
+                                  total_frames=frames, auto_register_policy_transforms=False)
+        ready = time.perf_counter()
+        done, batches, first = 0, 0, None
+        for batch in collector:
+            done, batches = done + batch.numel(), batches + 1
+            if first is None:
+                first = (time.perf_counter(), done)
+            collector.update_policy_weights_()
+        end = time.perf_counter()
+    finally:
+        close_run(collector, train_env, eval_env)
+        torch.set_num_threads(threads)
+    after = end - first[0]
+    return {"num_workers": num_workers, "sync": bool(sync), "frames": done, "batches": batches,
+            "startup_s": ready - started, "collect_s": end - ready, "fps": done / (end - ready),
+            "fps_after_first": (done - first[1]) / after if after > 0 else float("nan")}
 
 
 class CheckpointClock:

@@ -34,7 +34,11 @@ fresh: the beliefs are another sample of the same filter.
 
 Sync. The transform holds the very module the optimizer trains and sits outside the batched env
 (``TransformedEnv(ParallelEnv(...), DVRLTransform(model))``), so every batch is collected with the
-latest weights. Multi-process collectors (``MultiSyncCollector``, ...) copy the env: unsupported.
+latest weights. Multi-process collectors (``MultiSyncCollector``) copy the env into each worker:
+examples/dvrl.py (``collector.num_workers``) then sends the world model's weights to the workers
+after every update by TorchRL's weight sync schemes, each worker writes its draw states and a
+checksum of its weights into the batch, and the update re-filters each worker's rows with them
+(``WorkerDVRLTransform``, ``WorkerDVRLLoss`` there); ``MultiAsyncCollector`` is refused.
 
 Gradient window and what it leaves out (written down here): back-propagation is truncated at the
 batch (T steps, from the stored b_0); when a batch starts with the first frame of an episode,
