@@ -207,3 +207,25 @@ def test_reasoning_benchmark_quick(tmp_path):
     rows = json.loads((tmp_path / "reasoning.json").read_text())["rows"]
     assert set(rows) == {"truth", "swb_K1", "swb_K2", "aesmc_K1", "aesmc_K2"}
     assert all(0 <= r["accuracy"] <= 1 for r in rows.values())
+
+
+def test_scaling_benchmark_quick(tmp_path):
+    """benchmarks/scaling.py --quick: pretraining on 1 and 2 torchrun ranks (tiny model), collection
+    with 1 and 2 collector workers, and the projection, whose speedups follow its stated model."""
+    out = tmp_path / "scaling.json"
+    res = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "scaling.py"), "--quick", "--out", str(out)],
+                         capture_output=True, text=True, timeout=900)
+    assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-4000:]
+    result = json.loads(out.read_text())
+    table = result["pretraining"]
+    assert set(table) == {"1x1", "1x2", "2x1"}
+    assert all(row["step_s"] > 0 and row["sequences_per_s"] > 0 for row in table.values())
+    assert table["2x1"]["allreduce_s"] > 0 and table["1x1"]["allreduce_s"] is None
+    rows = result["collection"]
+    assert rows["1"]["frames_per_s"] > 0 and rows["2"]["frames_per_s"] > 0
+    for proj in result["projection"].values():
+        t1, bw = proj["t1_s"], proj["bandwidth_Bps"]
+        assert proj["speedup"]["1"] == pytest.approx(1.0)
+        for P, s in proj["speedup"].items():
+            comm = 2 * (int(P) - 1) / int(P) * table["1x1"]["param_bytes"] / bw
+            assert s == pytest.approx(int(P) * t1 / (t1 + comm), rel=1e-9) and s <= int(P)

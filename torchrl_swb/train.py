@@ -420,6 +420,11 @@ def train(model: SWBWorldModel, dataset: TensorDict, cfg: TrainConfig, *, state_
     if size > 1:
         from torch.nn.parallel import DistributedDataParallel
 
+        import warnings
+
+        # 1x1 convolutions' gradients come channels-last, unlike their bucket views: DDP copies them and
+        # says so once per rank; a copy of 2.6 MB, measured harmless (docs/experiments/scaling.md)
+        warnings.filterwarnings("ignore", message="Grad strides do not match bucket view strides")
         device = next(model.parameters()).device
         # the curriculum uses the encoder (and background) alone: not every parameter has a gradient every step
         objective = DistributedDataParallel(objective, device_ids=[device] if device.type == "cuda" else None,
