@@ -83,9 +83,10 @@ def test_shipped_aesmc_baselines_fit_their_world(name, env_id, objects, margin):
 
 
 # MiniGrid Dynamic Obstacles with flicker 0.5 (README "Your own env"; docs/experiments/own_env.md): the
-# shipped model's visible error on 40 held-out episodes at K = 10 is 0.154 (the four obstacles tracked, the
+# shipped model's visible error on 40 held-out episodes at K = 10 is 0.130 (the four obstacles tracked, the
 # agent and the goal drawn by the background). Here the 2 of 3 episodes that last 10 steps, K = 4: measured
-# 0.136, an untrained model of its config 0.266 with 1.55 false files a step; the bound lies between.
+# 0.137 (the file shipped before: 0.136), an untrained model of its config 0.266 with 1.55 false files a
+# step; the bound lies between.
 def test_shipped_minigrid_model_tracks_the_obstacles():
     pytest.importorskip("minigrid")
     from torchrl_swb.external import EXAMPLE_ENVS
