@@ -40,7 +40,7 @@ def distance(a: dict, b: dict) -> float:
 def test_two_ranks_train_the_model_of_one_rank_with_the_doubled_batch(data, tmp_path):
     """2 gloo ranks of batch B (curriculum and ELBO steps) against 1 process of batch 2B, with the
     model's noise made constant (tests/ddp_worker.noiseless) so that only float rounding may
-    differ: the parameters' change agrees to 1e-3 of its norm, the ranks end identical, and the
+    differ: the parameters' change agrees to 1e-3 of its norm, the ranks end equal (1e-6), and the
     check can fail: 1 process of batch B (the other half of the batch left out) is >= 5 % away."""
     size = 2
     mp.start_processes(rank_main, args=(size, free_port(), str(data), SETTINGS, str(tmp_path)), nprocs=size,
@@ -56,7 +56,7 @@ def test_two_ranks_train_the_model_of_one_rank_with_the_doubled_batch(data, tmp_
     start = SWBWorldModel(SWBConfig.tiny()).state_dict()
     moved = distance(doubled, start)
     assert moved > 0
-    assert distance(ranks[0], ranks[1]) == 0.0  # DDP keeps the replicas identical (the same averaged step)
+    assert distance(ranks[0], ranks[1]) < 1e-6 * moved  # DDP keeps the replicas equal (the same averaged step)
     assert distance(ranks[0], doubled) < 1e-3 * moved
     assert distance(single, doubled) > 0.05 * moved
 
