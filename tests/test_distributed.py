@@ -69,12 +69,15 @@ def torchrun(*args, cwd):
     return res.stdout
 
 
-def test_pretrain_example_runs_under_torchrun_and_resumes_on_one_process(data, tmp_path):
-    common = ["model.preset=tiny", f"data.path={data}", "train.space_iterations=2", "train.batch_size=2",
+def test_pretrain_example_runs_under_torchrun_and_resumes_on_one_process(tmp_path):
+    # a dataset that is not there yet: rank 0 records it while rank 1 waits at the barrier
+    common = ["model.preset=tiny", f"data.path={tmp_path}/ds", "data.num_episodes=4", "data.max_steps=8",
+              "data.num_envs=1", "train.space_iterations=2", "train.batch_size=2",
               "train.seq_len=3", "train.space_batch=3", "train.num_particles=2", "train.log_every=1",
               "eval.episodes=0", "eval.progress_episodes=0", "refit.iterations=0", "threads=1",
               f"out={tmp_path}/run", "progress=false", f"hydra.run.dir={tmp_path}/hydra"]
     out = torchrun("train.iterations=4", *common, cwd=tmp_path)
+    assert "rank 0 of 2 records" in out and (tmp_path / "ds").is_dir()
     assert out.count("trained 4 iterations") == 1  # rank 0 alone reports and writes
     assert "trained on 2 ranks: global batch 2 x 2 sequences" in out
     history = json.loads((tmp_path / "run" / "history.json").read_text())
