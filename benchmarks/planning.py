@@ -320,6 +320,9 @@ def main(argv=None) -> None:
     if not args.gather:
         run(args)
     result = gather(args)
+    if not result["worlds"]:  # e.g. --episodes 0 (the reward heads alone): nothing to tabulate, the table is kept
+        print(f"no episodes under {args.out_dir}: {args.out} is not written")
+        return
     for world, w in result["worlds"].items():
         for row, r in w["rows"].items():
             print(f"{world:10s} {row:16s} {r['mean']:+8.3f} ± {r['sem']:.3f} ({r['episodes']} episodes, "

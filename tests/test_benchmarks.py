@@ -229,3 +229,15 @@ def test_scaling_benchmark_quick(tmp_path):
         for P, s in proj["speedup"].items():
             comm = 2 * (int(P) - 1) / int(P) * table["1x1"]["param_bytes"] / bw
             assert s == pytest.approx(int(P) * t1 / (t1 + comm), rel=1e-9) and s <= int(P)
+
+
+def test_planning_benchmark_without_episodes_keeps_the_table(tmp_path):
+    """--episodes 0 (e.g. to fit the reward heads alone) runs nothing to tabulate: the results json
+    is not rewritten from the empty runs folder."""
+    out = tmp_path / "planning.json"
+    out.write_text('{"kept": true}')
+    res = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "planning.py"), "--world", "maze", "--rows", "random",
+                          "--episodes", "0", "--out-dir", str(tmp_path / "runs"), "--out", str(out)],
+                         capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr[-4000:]
+    assert "is not written" in res.stdout and json.loads(out.read_text()) == {"kept": True}
