@@ -247,19 +247,16 @@ def run(cfg: DictConfig, rank: int = 0, size: int = 1) -> None:
         check_resume(load_training_state(state_path), tcfg, model, state_path)
     # --- data ---------------------------------------------------------------------------------
     path = Path(cfg.data.path)
-    if size > 1 and not path.exists():  # rank 0 records it (the folder appears complete, by a rename), the others wait
-        if lead:
+    if lead and not path.exists():  # rank 0 records it (the folder appears complete, by a rename)
+        if size > 1:
             print(f"rank 0 of {size} records {path}; the other ranks wait")
-        else:
-            torch.distributed.barrier()
-    if lead and not path.exists():
         probs = cfg.data.get("action_probs")
         record_dataset(data_env_id(cfg), path, num_episodes=cfg.data.num_episodes, max_steps=cfg.data.max_steps,
                        num_envs=cfg.data.num_envs, seed=cfg.data.seed,
                        env_kwargs={"image_size": config.image_size, **external_kwargs(cfg)},
                        action_probs=None if probs is None else list(probs), progress=cfg.progress)
-        if size > 1:
-            torch.distributed.barrier()
+    if size > 1:  # the other ranks wait for it
+        torch.distributed.barrier()
     dataset = load_dataset(path)
     if dataset["pixels"].shape[-2] != config.image_size:
         raise ValueError(f"data.path holds {dataset['pixels'].shape[-2]}-pixel frames but the model expects "

@@ -36,6 +36,7 @@ from __future__ import annotations
 import numbers
 import os
 import time
+import warnings
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
@@ -419,8 +420,6 @@ def train(model: SWBWorldModel, dataset: TensorDict, cfg: TrainConfig, *, state_
     objective = _Objective(model)
     if size > 1:
         from torch.nn.parallel import DistributedDataParallel
-
-        import warnings
 
         # 1x1 convolutions' gradients come channels-last, unlike their bucket views: DDP copies them and
         # says so once per rank; a copy of 2.6 MB, measured harmless (docs/experiments/scaling.md)
