@@ -5,8 +5,9 @@
 
 One run measures, in turn and repeated, the same collector settings (a ``SerialEnv`` of the
 Branching Sprites Game, random policy, ``frames_per_batch`` = 8 x 16) with
-``SWBTransform(SWB K=10)``, ``SWBTransform(AESMC K=10)`` (capacity matched) and no transform
-(raw pixels). Weights are those of the shipped checkpoint for SWB (random ones otherwise, the
+``SWBTransform(SWB K=10)`` (one filter step per env, each with its own generator: the default
+``isolated=True``), the same with ``isolated=False`` (one batched step for all the envs: "SWB
+batched"), ``SWBTransform(AESMC K=10)`` (capacity matched) and no transform (raw pixels). Weights are those of the shipped checkpoint for SWB (random ones otherwise, the
 cost does not depend on them) and of a fresh matched AESMC. Medians of the repeats, and the
 ratios to raw pixels. Writes benchmarks/results/collector_speed.json.
 """
@@ -36,10 +37,11 @@ from torchrl_swb.transform import SWBTransform  # noqa: E402
 GAME = "swb/BranchingSpritesGame-v0"
 
 
-def make_env(num_envs: int, image_size: int, model=None, num_particles: int = 10):
+def make_env(num_envs: int, image_size: int, model=None, num_particles: int = 10, isolated: bool = True):
     base = SerialEnv(num_envs, functools.partial(make_torchrl_env, GAME, ground_truth=False,
                                                  image_size=image_size, max_steps=100))
-    env = base if model is None else TransformedEnv(base, SWBTransform(model, num_particles=num_particles, seed=0))
+    env = base if model is None else TransformedEnv(base, SWBTransform(model, num_particles=num_particles, seed=0,
+                                                                       isolated=isolated))
     env.set_seed(0)
     return env
 
@@ -72,10 +74,13 @@ def main() -> None:
     aesmc = AESMCWorldModel(AESMCConfig.matched_to(swb.config))
     S = swb.config.image_size
     per_batch = args.envs * (4 if args.quick else 16)
-    rows = {"pixels": None, "SWB": swb, "AESMC": aesmc}
+    rows = {"pixels": None, "SWB": swb, "SWB batched": swb, "AESMC": aesmc}
     speeds = {name: [] for name in rows}
-    collectors = {name: Collector(make_env(args.envs, S, model, args.particles), None,  # random policy
-                                  frames_per_batch=per_batch, total_frames=-1) for name, model in rows.items()}
+    # "SWB batched": isolated=False, one filter step for all the envs with one generator (the
+    # default, isolated=True, runs one step per env with its own generator: bit-for-bit isolation)
+    collectors = {name: Collector(make_env(args.envs, S, model, args.particles, isolated=name != "SWB batched"),
+                                  None, frames_per_batch=per_batch, total_frames=-1)  # random policy
+                  for name, model in rows.items()}
     batches = {name: iter(c) for name, c in collectors.items()}
     for it in batches.values():
         next(it)  # warm-up batch (first resets, allocations)
@@ -94,7 +99,7 @@ def main() -> None:
         "ratio_to_pixels": {name: med[name] / med["pixels"] for name in rows},
     }
     for name in rows:
-        print(f"{name:7s}: {med[name]:8.1f} frames/s (median of {args.repeats}), {result['ratio_to_pixels'][name]:.3f} x pixels")
+        print(f"{name:11s}: {med[name]:8.1f} frames/s (median of {args.repeats}), {result['ratio_to_pixels'][name]:.3f} x pixels")
     print(f"load average {load_before:.1f} -> {result['load_average']['after']:.1f} on {os.cpu_count()} cores")
     write(result, args.out)
 

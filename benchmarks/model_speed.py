@@ -33,12 +33,20 @@ figures are wall-clock on a shared machine: the JSON records the load average be
 On a busy machine use ``--threads 1``: with every thread asked for while another process holds a
 core, the OpenMP threads of the many small ops wait for each other (here a filter step took 60 x
 longer at 2 threads than at 1, and the matmul peak halved).
+6. a roofline table (:func:`roofline`) of the filter step and the prior-only imagination step
+   (what planners call, ``BeliefFilter.prior_step`` without frames) at 8 and 32 envs, and of the
+   training iteration: per op class, the profiled time, FLOPs, bytes moved, and the time that
+   class would take at the machine's matmul peak or its copy bandwidth (whichever binds);
+7. throughput (env-frames/s) of the filter step against the number of envs B and particles K,
+   and the imagination step's throughput per particle against the filter step's.
+
 Writes benchmarks/results/model_speed.json (``--out``).
 """
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import platform
 import statistics
@@ -58,11 +66,14 @@ ENV = "swb/BranchingSprites-NoSpawn2-v0"
 #: (full, quick, smoke) sizes and repeat counts
 SIZES = {
     "full": dict(matmul_n=2048, matmul_repeats=10, num_envs=8, repeats=7, warmup=2, train_batch=4, train_seq_len=30,
-                 train_repeats=3, train_warmup=1, burn_in=5),
+                 train_repeats=3, train_warmup=1, burn_in=5, roofline_envs=(8, 32), sweep_envs=(1, 8, 16, 32, 64),
+                 sweep_particles=(1, 3, 10, 30), sweep_repeats=5, bandwidth_mb=256),
     "quick": dict(matmul_n=2048, matmul_repeats=4, num_envs=2, repeats=3, warmup=1, train_batch=2, train_seq_len=3,
-                  train_repeats=2, train_warmup=1, burn_in=3),
+                  train_repeats=2, train_warmup=1, burn_in=3, roofline_envs=(2,), sweep_envs=(1, 2),
+                  sweep_particles=(1, 10), sweep_repeats=2, bandwidth_mb=64),
     "smoke": dict(matmul_n=512, matmul_repeats=2, num_envs=1, repeats=1, warmup=1, train_batch=1, train_seq_len=2,
-                  train_repeats=1, train_warmup=0, burn_in=1),
+                  train_repeats=1, train_warmup=0, burn_in=1, roofline_envs=(1,), sweep_envs=(1,),
+                  sweep_particles=(1,), sweep_repeats=1, bandwidth_mb=16),
 }
 FILTER_K, TRAIN_K, LARGE_K = 10, 4, 30
 
@@ -208,6 +219,166 @@ def op_accounting(step, *, flops: int, peak: float, tiny_op_s: float, repeats: i
             "ceiling_with_op_floor": flops / floor / 1e9 / peak if floor else float("nan")}
 
 
+def copy_bandwidth(megabytes: int, *, repeats: int = 7) -> dict:
+    """Median GB/s of copying a ``megabytes`` fp32 buffer (read + write = 2 x its bytes moved)."""
+    n = megabytes * 2**20 // 4
+    src, dst = torch.rand(n), torch.empty(n)
+    sec, times = median_seconds(lambda: dst.copy_(src), repeats=repeats, warmup=2)
+    return {"megabytes": megabytes, "repeats": repeats, "median_s": sec, "gbps": 2 * 4 * n / sec / 1e9}
+
+
+def imagination_workload(model: SWBWorldModel, pixels: torch.Tensor, num_particles: int, burn_in: int):
+    """A closure running one prior-only step (every particle, no frame drawn) from a filtered belief."""
+    g = torch.Generator().manual_seed(0)
+    with torch.no_grad():
+        belief = model.init_belief([pixels.shape[0]], num_particles)
+        for t in range(burn_in):
+            belief, _ = model.filter_step(belief, pixels[:, t], generator=g)
+    step = model.belief_filter()
+    action = model._action(None, (pixels.shape[0],))
+
+    @torch.no_grad()
+    def imagine():
+        return step.prior_step(belief, action, torch.Generator().manual_seed(1), render=False)
+
+    return imagine
+
+
+#: op classes of the roofline table, by the aten op names the profiler reports (first match wins)
+OP_CLASSES = [
+    ("convolution", ("conv", "mkldnn_convolution")),
+    ("matmul (linear)", ("addmm", "mm", "bmm", "baddbmm", "linear", "matmul")),
+    ("grid_sample", ("grid_sampler",)),
+    ("scatter / gather / index", ("index", "scatter", "gather", "take", "put", "nonzero", "unique", "masked_select",
+                                  "embedding")),
+    ("transcendental elementwise", ("elu", "celu", "exp", "log", "sigmoid", "tanh", "softplus", "erf", "pow",
+                                    "sqrt", "rsqrt", "lgamma")),
+    ("reduction", ("sum", "mean", "norm", "amax", "amin", "max", "min", "logsumexp", "softmax", "cumsum", "argmax",
+                   "any", "all", "prod", "var", "std")),
+    ("copy / fill / layout", ("copy", "fill", "zero", "cat", "stack", "clone", "contiguous", "_to_copy", "pixel_shuffle",
+                              "permute", "empty", "repeat", "expand", "where", "masked_fill")),
+]
+#: FlopCounterMode op packets -> class (it counts FLOPs of these only)
+FLOP_CLASSES = {"convolution": "convolution", "convolution_backward": "convolution", "_convolution": "convolution",
+                "mm": "matmul (linear)", "addmm": "matmul (linear)", "bmm": "matmul (linear)",
+                "baddbmm": "matmul (linear)"}
+
+
+def op_class(name: str) -> str:
+    """The roofline class of an aten op (``aten::index_add_`` -> "scatter / gather / index")."""
+    base = name.split("::")[-1].rstrip("_")
+    for cls, keys in OP_CLASSES:
+        for k in keys:
+            if base == k or base.startswith(k + "_") or base.startswith("_" + k) or (len(k) > 3 and k in base):
+                return cls
+    return "other elementwise"
+
+
+def _bytes_moved(event) -> int:
+    """An estimate of an op's memory traffic: its tensor inputs (4 bytes an element; the profiler
+    does not give dtypes) plus what it allocates. An in-place scatter is counted without its
+    destination (it touches only the entries it writes, counted by its source)."""
+    shapes = [sh for sh in (event.input_shapes or []) if sh]
+    name = event.name.split("::")[-1]
+    if name.endswith("_") and any(k in name for k in ("index", "scatter", "put")) and len(shapes) > 1:
+        shapes = shapes[1:] + shapes[-1:]  # the source read and written once more
+    elements = sum(math.prod(sh) for sh in shapes)
+    return 4 * elements + max(int(event.self_cpu_memory_usage), 0)
+
+
+def roofline(fn, *, peak_gflops: float, bandwidth_gbps: float, repeats: int = 3) -> dict:
+    """Where ``fn()``'s time goes, per op class, against what this machine could do for that class.
+
+    One run under ``FlopCounterMode`` gives the FLOPs of each class (convolutions and matmuls
+    only: elementwise ops, ``grid_sample`` and reductions count 0 FLOPs); ``repeats`` profiled
+    runs (``record_shapes``, ``profile_memory``) give each top-level aten op's self time and an
+    estimate of its bytes moved (:func:`_bytes_moved`). Per class: calls, profiled ms, GFLOP, GB,
+    achieved GFLOP/s and GB/s, and ``bound_ms`` = max(FLOPs / matmul peak, bytes / copy
+    bandwidth), the time that class's work would take at this machine's own limits;
+    ``fraction_of_bound`` = bound_ms / ms. ``floor_ms`` is the per-call floor (calls x one
+    1-element op). The profiler inflates small ops, so the ms sum above the plain median.
+    """
+    from torch.profiler import ProfilerActivity, profile
+
+    with FlopCounterMode(display=False) as counter:
+        fn()
+    flops_by_class: dict[str, float] = {}
+    for packet, n in counter.get_flop_counts().get("Global", {}).items():
+        cls = FLOP_CLASSES.get(str(packet).split(".")[-1], "matmul (linear)")
+        flops_by_class[cls] = flops_by_class.get(cls, 0.0) + float(n)
+    fn()
+    with profile(activities=[ProfilerActivity.CPU], record_shapes=True, profile_memory=True) as prof:
+        for _ in range(repeats):
+            fn()
+    events = [e for e in prof.events() if e.name.startswith("aten::")]
+    top = [e for e in events if e.cpu_parent is None or not e.cpu_parent.name.startswith("aten::")]
+    rows: dict[str, dict] = {}
+    for e in events:  # self time of every aten op, in the class of its own name
+        r = rows.setdefault(op_class(e.name), {"calls": 0, "ms": 0.0, "bytes": 0})
+        r["ms"] += e.self_cpu_time_total / 1e3 / repeats
+    for e in top:  # calls and bytes of the top-level ops (a composite op's children move the same data)
+        r = rows.setdefault(op_class(e.name), {"calls": 0, "ms": 0.0, "bytes": 0})
+        r["calls"] += 1 / repeats
+        r["bytes"] += _bytes_moved(e) / repeats
+    total_ms = sum(r["ms"] for r in rows.values())
+    table = []
+    for cls, r in sorted(rows.items(), key=lambda kv: -kv[1]["ms"]):
+        flops = flops_by_class.get(cls, 0.0)
+        bound_ms = 1e3 * max(flops / (peak_gflops * 1e9), r["bytes"] / (bandwidth_gbps * 1e9))
+        table.append({"class": cls, "calls": round(r["calls"], 1), "ms": r["ms"], "share": r["ms"] / total_ms,
+                      "gflop": flops / 1e9, "gb": r["bytes"] / 1e9,
+                      "gflops": flops / 1e9 / (r["ms"] / 1e3) if r["ms"] else 0.0,
+                      "gbps": r["bytes"] / 1e9 / (r["ms"] / 1e3) if r["ms"] else 0.0,
+                      "bound_ms": bound_ms, "fraction_of_bound": bound_ms / r["ms"] if r["ms"] else float("nan")})
+    return {"profiled_repeats": repeats, "profiled_ms": total_ms, "top_level_ops": len(top) / repeats,
+            "peak_gflops": peak_gflops, "bandwidth_gbps": bandwidth_gbps, "classes": table,
+            "bound_ms": sum(r["bound_ms"] for r in table)}
+
+
+def roofline_lines(title: str, rf: dict) -> str:
+    lines = [f"{title}: {rf['profiled_ms']:.1f} ms profiled, {rf['top_level_ops']:.0f} top-level ops; "
+             f"the sum of the class bounds {rf['bound_ms']:.1f} ms",
+             f"    {'class':28s} {'calls':>6s} {'ms':>7s} {'share':>6s} {'GFLOP':>7s} {'GB':>7s} {'GFLOP/s':>8s} "
+             f"{'GB/s':>6s} {'bound ms':>8s} {'of bound':>8s}"]
+    for r in rf["classes"]:
+        lines.append(f"    {r['class']:28s} {r['calls']:6.0f} {r['ms']:7.2f} {100 * r['share']:5.1f}% {r['gflop']:7.3f} "
+                     f"{r['gb']:7.3f} {r['gflops']:8.1f} {r['gbps']:6.1f} {r['bound_ms']:8.2f} "
+                     f"{100 * r['fraction_of_bound']:7.1f}%")
+    return "\n".join(lines)
+
+
+#: tensor methods and functions that read a value back to the host (on CUDA each waits for the
+#: device): a data-dependent size (nonzero, unique, masked indexing) or a Python number
+SYNC_OPS = {"item", "tolist", "__bool__", "__int__", "__float__", "__index__", "nonzero", "unique",
+            "_unique2", "unique_consecutive", "masked_select", "argwhere"}
+
+
+def host_syncs(fn) -> dict:
+    """Count the calls of :data:`SYNC_OPS` made while ``fn()`` runs, by name (a
+    ``TorchFunctionMode``): the points where a CUDA step would wait for the device."""
+    from torch.overrides import TorchFunctionMode
+
+    class Counter(TorchFunctionMode):
+        def __init__(self):
+            super().__init__()
+            self.counts: dict[str, int] = {}
+
+        def __torch_function__(self, func, types, args=(), kwargs=None):
+            name = getattr(func, "__name__", str(func))
+            if name in SYNC_OPS:
+                self.counts[name] = self.counts.get(name, 0) + 1
+            return func(*args, **(kwargs or {}))
+
+    with Counter() as c:
+        fn()
+    return {"total": sum(c.counts.values()), "by_op": dict(sorted(c.counts.items()))}
+
+
+def throughput(fn, num_envs: int, *, repeats: int, warmup: int) -> dict:
+    sec, times = median_seconds(fn, repeats=repeats, warmup=warmup)
+    return {"num_envs": num_envs, "median_s": sec, "times_s": times, "env_frames_per_s": num_envs / sec}
+
+
 def profile_filter_step(model, pixels, *, num_particles: int, burn_in: int, row_limit: int = 15) -> list[dict]:
     """Print and return the top ops by self CPU time of one (warm) filter step."""
     from torch.profiler import ProfilerActivity, profile
@@ -251,7 +422,7 @@ def main(argv=None) -> dict:
     model = SWBWorldModel.load(args.checkpoint) if args.checkpoint else SWBWorldModel(SWBConfig.sprites())
     model.eval()
     S = model.config.image_size
-    E = max(sz["num_envs"], sz["train_batch"])
+    E = max(sz["num_envs"], sz["train_batch"], *sz["sweep_envs"], *sz["roofline_envs"])
     T = max(sz["burn_in"] + 1, sz["train_seq_len"])
     episodes = heldout_episodes(ENV, num_episodes=E, steps=T, image_size=S)
     pixels = episodes["pixels"]  # [E, T, S, S, 3] uint8
@@ -279,6 +450,65 @@ def main(argv=None) -> dict:
           f"{tr['gflops_achieved']:.1f} GFLOP/s = {100 * tr['fraction_of_peak']:.1f} % of peak")
     print(ops_line(tr["ops"]))
 
+    bw = copy_bandwidth(sz["bandwidth_mb"])
+    print(f"copy bandwidth ({bw['megabytes']} MB fp32): {bw['gbps']:.1f} GB/s (median)")
+    rkw = dict(peak_gflops=P, bandwidth_gbps=bw["gbps"])
+    rooflines = {}
+    for B in sz["roofline_envs"]:
+        for name, make in (("filter_step", filter_workload), ("imagination_step", imagination_workload)):
+            rf = roofline(make(model, pixels[:B], FILTER_K, sz["burn_in"]), **rkw)
+            rooflines[f"{name}_B{B}_K{FILTER_K}"] = rf
+            print(roofline_lines(f"roofline {name} B={B} K={FILTER_K}", rf))
+    train_px = pixels[: sz["train_batch"], : sz["train_seq_len"]]
+    model.train()
+    opt = torch.optim.Adam(model.parameters(), lr=3e-4)
+
+    def train_iteration():
+        opt.zero_grad(set_to_none=True)
+        model.elbo(train_px, num_particles=TRAIN_K, generator=torch.Generator().manual_seed(2)).loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
+        opt.step()
+
+    rf = roofline(train_iteration, repeats=1, **rkw)
+    model.eval()
+    rooflines[f"train_iteration_B{sz['train_batch']}_T{sz['train_seq_len']}_K{TRAIN_K}"] = rf
+    print(roofline_lines(f"roofline train iteration batch {sz['train_batch']} x {sz['train_seq_len']} K={TRAIN_K}", rf))
+
+    rep = dict(repeats=sz["sweep_repeats"], warmup=1)
+    sweep_b = [dict(throughput(filter_workload(model, pixels[:B], FILTER_K, sz["burn_in"]), B, **rep),
+                    num_particles=FILTER_K) for B in sz["sweep_envs"]]
+    imag_b = [dict(throughput(imagination_workload(model, pixels[:B], FILTER_K, sz["burn_in"]), B, **rep),
+                   num_particles=FILTER_K) for B in sz["sweep_envs"]]
+    kB = sz["roofline_envs"][0]
+    sweep_k = [dict(throughput(filter_workload(model, pixels[:kB], K, sz["burn_in"]), kB, **rep), num_particles=K)
+               for K in sz["sweep_particles"]]
+    print(f"filter step, K={FILTER_K}, env-frames/s by envs: " +
+          ", ".join(f"B={r['num_envs']}: {r['env_frames_per_s']:.0f}" for r in sweep_b))
+    print(f"imagination step, K={FILTER_K}, env-frames/s by envs: " +
+          ", ".join(f"B={r['num_envs']}: {r['env_frames_per_s']:.0f}" for r in imag_b))
+    print(f"filter step, B={kB}, ms by particles: " +
+          ", ".join(f"K={r['num_particles']}: {1e3 * r['median_s']:.1f}" for r in sweep_k))
+    big = max(sz["sweep_envs"])
+    at32 = next((r for r in sweep_b if r["num_envs"] == 32), sweep_b[-1])
+    im32 = next(r for r in imag_b if r["num_envs"] == at32["num_envs"])
+    f32 = rooflines.get(f"filter_step_B32_K{FILTER_K}")
+    flops32 = count_flops(filter_workload(model, pixels[: at32["num_envs"]], FILTER_K, sz["burn_in"]))
+    targets = {
+        "filter_env_frames_per_s_B32_K10": at32["env_frames_per_s"], "filter_env_frames_per_s_target": 1000.0,
+        "filter_fraction_of_peak_B32_K10": flops32 / at32["median_s"] / 1e9 / P, "filter_fraction_of_peak_target": 0.30,
+        "imagination_over_filter_per_particle_B32_K10": im32["env_frames_per_s"] / at32["env_frames_per_s"],
+        "imagination_over_filter_target": 10.0,
+        "time_ratio_K30_over_K10": ratio, "time_ratio_target": 3.3,
+        "envs_of_these_figures": at32["num_envs"], "largest_sweep_envs": big,
+    }
+    syncs = {"filter_step": host_syncs(filter_workload(model, pixels[:kB], FILTER_K, sz["burn_in"])),
+             "imagination_step": host_syncs(imagination_workload(model, pixels[:kB], FILTER_K, sz["burn_in"]))}
+    for name, sy in syncs.items():
+        print(f"host reads in one {name.replace('_', ' ')} (where a CUDA step would wait): {sy['total']} {sy['by_op']}")
+    print(f"targets: filter B={at32['num_envs']} K={FILTER_K} {at32['env_frames_per_s']:.0f} env-frames/s (target 1,000), "
+          f"{100 * targets['filter_fraction_of_peak_B32_K10']:.1f} % of peak (30 %); imagination / filter per particle "
+          f"{targets['imagination_over_filter_per_particle_B32_K10']:.1f} (10); K30/K10 {ratio:.2f} (<= 3.3)")
+
     results = {
         "mode": mode, "weights": args.checkpoint or "untrained weights (torch.manual_seed(0), SWBConfig.sprites()): "
         "a random model makes random files visible, so the rendering work differs from a trained model's",
@@ -289,6 +519,12 @@ def main(argv=None) -> dict:
         "flop_counter": "torch.utils.flop_counter.FlopCounterMode: matmul-class ops only (no elementwise, grid_sample)",
         "matmul_peak": peak, "tiny_op_s": tiny, "filter_step": f10, f"filter_step_K{LARGE_K}": f30,
         f"time_ratio_K{LARGE_K}_over_K{FILTER_K}": ratio, "train_iteration": tr,
+        "copy_bandwidth": bw, "roofline": rooflines, "throughput_by_envs": sweep_b,
+        "imagination_throughput_by_envs": imag_b, "throughput_by_particles": sweep_k, "targets": targets,
+        "host_syncs": syncs,
+        "roofline_note": "per op class: profiled self ms, FLOPs (FlopCounterMode: convolutions and matmuls only), "
+                         "bytes moved (an estimate: 4 bytes per input element + the op's allocations), and bound_ms = "
+                         "max(FLOPs / matmul peak, bytes / copy bandwidth): the class's work at this machine's limits",
     }
     if args.profile:
         results["profile_filter_step"] = profile_filter_step(model, fpix, num_particles=FILTER_K, burn_in=sz["burn_in"])

@@ -45,6 +45,7 @@ OUT/logs/pretrain/videos/heldout/belief_IT.gif and belief_strip_IT.png, mp4 / pt
 logger's video format when it can write them; the end-of-run one as videos/final/).
 """
 import json
+import os
 import time
 from pathlib import Path
 
@@ -188,12 +189,27 @@ def with_test_overrides(filter_config: FilterConfig, test_overrides: dict) -> Fi
 
 @hydra.main(config_path=".", config_name="pretrain", version_base="1.3")
 def main(cfg: DictConfig) -> None:
-    rank, size = init_distributed()  # torchrun: join its process group (training runs on the CPU: gloo)
+    device = training_device(cfg.get("device", "cpu"))
+    rank, size = init_distributed(device)  # torchrun: join its process group (gloo on the CPU, nccl on CUDA)
     try:
         run(cfg, rank, size)
     finally:
         if size > 1:
             torch.distributed.destroy_process_group()
+
+
+def training_device(name: str) -> torch.device:
+    """``device`` of the config as a torch device; a plain ``cuda`` under torchrun is this rank's GPU."""
+    try:
+        device = torch.device(str(name))
+    except RuntimeError:
+        raise ValueError(f"device must be a torch device such as cpu, cuda or cuda:1, got {name!r}") from None
+    if device.type == "cuda":
+        if not torch.cuda.is_available():
+            raise ValueError(f"device={name!r} but this machine has no CUDA device (torch {torch.__version__})")
+        if device.index is None and "LOCAL_RANK" in os.environ:
+            device = torch.device("cuda", int(os.environ["LOCAL_RANK"]))
+    return device
 
 
 def run(cfg: DictConfig, rank: int = 0, size: int = 1) -> None:
@@ -232,6 +248,7 @@ def run(cfg: DictConfig, rank: int = 0, size: int = 1) -> None:
             raise ValueError(f"model.init={cfg.model.init!r} does not fit model.preset={cfg.model.preset!r} with "
                              f"these overrides (another architecture): {err}") from None
         print(f"model.init: started from the weights of {cfg.model.init}")
+    model.to(training_device(cfg.get("device", "cpu")))  # the batches follow the model (filter_step, elbo, space_loss)
     test_overrides = OmegaConf.to_container(cfg.test_overrides) if cfg.get("test_overrides") else {}
     if kind == "swb":
         with_test_overrides(model.filter_config, test_overrides)  # refused now, not after training

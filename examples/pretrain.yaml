@@ -76,6 +76,7 @@ resume: false
 logger: csv                      # csv | tensorboard | wandb (`pip install "torchrl_swb[tensorboard]"` or [wandb]) | none
 progress: true
 threads: 2                       # torch threads; use 1 when another job shares the 2 cores
+device: cpu                      # where the model trains: cpu | cuda | cuda:1 (under torchrun, rank r uses cuda:LOCAL_RANK)
 
 hydra:
   run:
@@ -110,6 +111,7 @@ hydra:
         out=DIR                   where it writes [${out}]
         resume=BOOL               continue a killed run in OUT [${resume}]
         threads=N                 torch threads [${threads}]
+        device=DEV                cpu | cuda | cuda:1 [${device}]
 
       Examples:
         swb-pretrain

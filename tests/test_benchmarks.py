@@ -90,7 +90,7 @@ def test_collector_speed_quick(tmp_path):
                           "--out", str(out)], capture_output=True, text=True, timeout=600)
     assert res.returncode == 0, res.stderr[-4000:]
     result = json.loads(out.read_text())
-    assert set(result["frames_per_s"]) == {"pixels", "SWB", "AESMC"}
+    assert set(result["frames_per_s"]) == {"pixels", "SWB", "SWB batched", "AESMC"}
     assert all(len(v["runs"]) == 2 and v["median"] > 0 for v in result["frames_per_s"].values())
     assert result["ratio_to_pixels"]["pixels"] == 1.0
 

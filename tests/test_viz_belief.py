@@ -207,3 +207,17 @@ def test_model_speed_quick(tmp_path):
     assert r["filter_step_K30"]["gflop"] > r["filter_step"]["gflop"]  # 3x the particles, more FLOPs
     assert r["time_ratio_K30_over_K10"] > 0
     assert "GFLOP/s" in res.stdout
+    # the roofline table: per op class, the time and what bounds it; convolutions carry FLOPs
+    assert r["copy_bandwidth"]["gbps"] > 0
+    for name, rf in r["roofline"].items():
+        classes = {row["class"]: row for row in rf["classes"]}
+        if not name.startswith("imagination"):  # imagination: no glimpse, no frame, so no convolution
+            assert "convolution" in classes and classes["convolution"]["gflop"] > 0, name
+        assert sum(row["gflop"] for row in rf["classes"]) > 0, name
+        assert abs(sum(row["share"] for row in rf["classes"]) - 1) < 1e-6
+        assert all(row["bound_ms"] >= 0 and row["calls"] > 0 for row in rf["classes"]), name
+    assert {k.split("_B")[0] for k in r["roofline"]} == {"filter_step", "imagination_step", "train_iteration"}
+    assert [row["num_envs"] for row in r["throughput_by_envs"]] == [1, 2]
+    assert [row["num_particles"] for row in r["throughput_by_particles"]] == [1, 10]
+    assert r["targets"]["imagination_over_filter_per_particle_B32_K10"] > 1  # no glimpses, no rendering
+    assert "roofline filter_step" in res.stdout

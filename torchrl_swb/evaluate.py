@@ -215,7 +215,7 @@ def filter_episodes(model, pixels, actions=None, *, num_particles: int = 10, num
 
     for t in range(t_obs):
         a = None if actions is None or model.config.num_actions == 0 else actions[:, t]
-        belief, step = model.filter_step(belief, pixels[:, t], a, generator=g)
+        belief, step = model.filter_step(belief, pixels[:, t], a, generator=g, render=reconstruction)
         record(belief, step.ancestors if t else identity, step.elbo_term)
         if reconstruction:
             w = belief[keys.LOG_WEIGHTS].exp()[..., None, None, None]  # [E, K, 1, 1, 1]

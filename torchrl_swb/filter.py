@@ -49,7 +49,6 @@ from .nn.dynamics import (
 )
 from .nn.encoder import GridCells, Slots, select_top_m
 from .nn.matching import gather_slots
-from .nn.renderer import gaussian_log_likelihood
 
 if TYPE_CHECKING:
     from .model import SWBWorldModel
@@ -67,7 +66,8 @@ class StepOutput(NamedTuple):
     ``log_increment``: the log-weight increment; ``log_weights_prev``: the (soft-resampled)
     weights it was added to; ``elbo_term`` ``[*B]``: log Σ_k w_{t-1}^k exp(increment);
     ``log_q_discrete``: Σ_n log q(m) + log q(z^vis) (REINFORCE); ``ancestors``: resampling
-    indices; ``log_likelihood``: log p(x_t | s_t); ``rendered``: ``[*B, K, 3, H, W]`` means;
+    indices; ``log_likelihood``: log p(x_t | s_t); ``rendered``: ``[*B, K, 3, H, W]`` means
+    (``filter_step(..., render=True)``; ``None`` otherwise);
     the named terms of the increment (§4.2.2): ``log_ratio_obj``, ``log_ratio_vis``,
     ``log_ratio_match`` ``[*B, K, N]`` (w^file = obj + vis, w^match) and ``log_ratio_background``.
     ``increment = log_likelihood + Σ_n (obj + vis + match) + background``;
@@ -82,7 +82,7 @@ class StepOutput(NamedTuple):
     log_q_discrete: torch.Tensor
     ancestors: torch.Tensor
     log_likelihood: torch.Tensor
-    rendered: torch.Tensor
+    rendered: torch.Tensor | None
     log_ratio_obj: torch.Tensor
     log_ratio_vis: torch.Tensor
     log_ratio_match: torch.Tensor
@@ -567,6 +567,11 @@ class RenderWeighStage:
         where = torch.cat((files[keys.POSITION], files[keys.SCALE], files[keys.DEPTH]), -1)
         return self.renderer(files[keys.WHAT], where, files[keys.VISIBLE], background=bg_image)  # [*B, K, 3, H, W]
 
+    def log_likelihood(self, x: torch.Tensor, files: TensorDict, bg_image) -> torch.Tensor:
+        """log p(x_t | s_t) ``[*B, K]`` without drawing the means (``Renderer.score``)."""
+        where = torch.cat((files[keys.POSITION], files[keys.SCALE], files[keys.DEPTH]), -1)
+        return self.renderer.score(x.unsqueeze(-4), files[keys.WHAT], where, files[keys.VISIBLE], background=bg_image)
+
     def collision_term(self, m: torch.Tensor, visible: torch.Tensor, position: torch.Tensor, *,
                        active_prev: torch.Tensor | None = None) -> torch.Tensor:
         """The optional prior terms of a file's discrete choices ``[.., N]`` (not in the paper):
@@ -646,9 +651,8 @@ class RenderWeighStage:
                               prior_visible=None if prior_visible is None else grow_stats(prior_visible),
                               mix_uniform=mix_u)
         where = torch.cat((cf.position, cf.scale, cf.depth), -1)  # [*B, K, R, N, 5]
-        rendered = self.renderer(cf.what, where, cf.visible,
-                                 background=None if bg_image is None else bg_image.unsqueeze(-4))
-        log_lik = gaussian_log_likelihood(x[..., None, None, :, :, :], rendered, self.sigma)  # [*B, K, R]
+        log_lik = self.renderer.score(x[..., None, None, :, :, :], cf.what, where, cf.visible,
+                                      background=None if bg_image is None else bg_image.unsqueeze(-4))  # [*B, K, R]
         match = log_ratio_match.unsqueeze(-2) + self.collision_term(
             m.unsqueeze(-2), cf.visible, cf.position, active_prev=None if active_prev is None else active_prev.unsqueeze(-2))
         own = cf.log_ratio_obj + cf.log_ratio_vis + match  # [*B, K, R, N]
@@ -689,8 +693,9 @@ class BeliefFilter:
         self.weigh = RenderWeighStage(model, self.sample)
 
     def step(self, belief: TensorDict, x: torch.Tensor, action, *, alpha: float, generator,
-             encoded: tuple[GridCells, Slots] | None = None) -> tuple[TensorDict, StepOutput]:
-        """b_{t-1} -> b_t with the checked image ``x [*B, 3, S, S]`` and one-hot action ``[*B, 1, A]``."""
+             encoded: tuple[GridCells, Slots] | None = None, render: bool = False) -> tuple[TensorDict, StepOutput]:
+        """b_{t-1} -> b_t with the checked image ``x [*B, 3, S, S]`` and one-hot action ``[*B, 1, A]``;
+        ``render``: also draw the particles' means (``StepOutput.rendered``, else ``None``)."""
         model = self.model
         # 1. resample (the weights carried into step t)
         ancestors, log_w, prev = self.resample(belief, alpha, generator, model.training)
@@ -730,8 +735,11 @@ class BeliefFilter:
         new_files, next_id = self.sample.commit(files, s, prev[NEXT_ID])
         # 8. render and weigh
         bg_image = None if bg is None else bg.image
-        rendered = self.weigh.render(new_files, bg_image)  # [*B, K, 3, H, W]
-        log_lik = model.renderer.log_likelihood(x, rendered)  # [*B, K]
+        if render:
+            rendered = self.weigh.render(new_files, bg_image)  # [*B, K, 3, H, W]
+            log_lik = model.renderer.log_likelihood(x, rendered)  # [*B, K]
+        else:  # the same log-likelihood without drawing the means (faster)
+            rendered, log_lik = None, self.weigh.log_likelihood(x, new_files, bg_image)
         base_ratio_match = log_p_m - log_q_m  # [*B, K, N]
         log_ratio_match = base_ratio_match + self.weigh.collision_term(m, s.visible, s.position, active_prev=active)
         log_ratio_bg = torch.zeros_like(log_lik) if bg is None else bg.log_ratio

@@ -52,7 +52,7 @@ class BeliefTransition(TensorDictModuleBase):
         action = tensordict["action"]
         if action.dim() > belief.batch_dims - 1:  # [*B, 1] categorical or [*B, A] one-hot -> index [*B]
             action = action.argmax(-1) if action.shape[-1] > 1 else action.squeeze(-1)
-        action = action.long()
+        action = action.long().to(belief.device)
         uses = self.model.config.num_actions > 0
         nb, _ = self.model.generate(belief, 1, action.unsqueeze(-1) if uses else None, generator=self.generator,
                                     render=False)
@@ -95,7 +95,8 @@ class ImaginationEnv(ModelBasedEnvBase):
             raise ValueError(f"num_particles must be an int >= 1, got {num_particles!r}")
         model.eval()
         reward_head.eval()
-        self._generator = None if seed is None else torch.Generator().manual_seed(int(seed))
+        dev = next(model.parameters()).device  # the prior draws where the model is
+        self._generator = None if seed is None else torch.Generator(device=dev).manual_seed(int(seed))
         transition = BeliefTransition(model, reward_head, generator=self._generator)
         super().__init__(transition, device=device, batch_size=batch_size)
         self.model, self.num_particles = model, num_particles
@@ -122,6 +123,6 @@ class ImaginationEnv(ModelBasedEnvBase):
     def _set_seed(self, seed: int | None) -> None:
         if seed is not None:
             if self._generator is None:
-                self._generator = torch.Generator()
+                self._generator = torch.Generator(device=next(self.model.parameters()).device)
                 self.world_model.generator = self._generator
             self._generator.manual_seed(int(seed))

@@ -288,6 +288,10 @@ class SWBWorldModel(nn.Module):
             belief[keys.BACKGROUND] = torch.zeros(B + (K, c.background_dim), device=dev)
         return belief
 
+    def _device(self) -> torch.device:
+        """The device of the model's weights: inputs are moved there (pixels, actions)."""
+        return next(self.parameters()).device
+
     def _check_belief(self, belief) -> tuple[tuple[int, ...], int]:
         """Batch dims and K of a belief. N may differ from ``config.num_files`` (test-time N)."""
         if not isinstance(belief, TensorDict) or keys.FILES not in belief.keys() or belief.batch_dims < 1:
@@ -375,7 +379,8 @@ class SWBWorldModel(nn.Module):
 
     def filter_step(self, belief: TensorDict, pixels, action=None, *, alpha: float | None = None,
                     generator: torch.Generator | None = None, filter_config: FilterConfig | None = None,
-                    _encoded: tuple[GridCells, Slots] | None = None) -> tuple[TensorDict, StepOutput]:
+                    render: bool = False, _encoded: tuple[GridCells, Slots] | None = None
+                    ) -> tuple[TensorDict, StepOutput]:
         """One belief update b_{t-1} -> b_t with the observation x_t (paper §4.2).
 
         Args:
@@ -388,6 +393,9 @@ class SWBWorldModel(nn.Module):
             generator: random generator for every sample of the step (determinism by seed).
             filter_config: the :class:`~torchrl_swb.config.FilterConfig` of this step (default
                 ``model.filter_config``).
+            render: also draw each particle's mean image (``StepOutput.rendered``); by default
+                the likelihood is computed without it (the same value, faster) and ``rendered``
+                is ``None``.
             _encoded: ``self._encode(x_t)`` computed beforehand (:meth:`elbo` encodes a whole
                 sequence in one batch); internal.
 
@@ -400,13 +408,13 @@ class SWBWorldModel(nn.Module):
         """
         c = self.config
         step = self.belief_filter(filter_config)
-        x = as_image(pixels, c.image_size)  # [*B, 3, S, S]
+        x = as_image(pixels, c.image_size).to(self._device(), non_blocking=True)  # [*B, 3, S, S], on the model's device
         batch, K = self._check_belief(belief)
         if tuple(x.shape[:-3]) != batch:
             raise ValueError(f"pixels have batch {tuple(x.shape[:-3])} but the belief has batch {batch}")
         a = self._action(action, batch)
         alpha = (c.alpha if self.training else 1.0) if alpha is None else alpha
-        return step.step(belief, x, a, alpha=alpha, generator=generator, encoded=_encoded)
+        return step.step(belief, x, a, alpha=alpha, generator=generator, encoded=_encoded, render=render)
 
     # -------------------------------------------------------------------------- generation
     @torch.no_grad()
@@ -479,6 +487,8 @@ class SWBWorldModel(nn.Module):
             >>> out.loss.shape, out.reconstruction.shape
             (torch.Size([]), torch.Size([2, 3, 32, 32]))
         """
+        x = x.to(self._device(), non_blocking=True)
+        target = None if target is None else target.to(x.device, non_blocking=True)
         if self.background is None:
             return self.encoder.space_loss(x, generator=generator, kl_weight=kl_weight)
         n = x.shape[0]
@@ -533,7 +543,7 @@ class SWBWorldModel(nn.Module):
         belief = self.init_belief(batch, num_particles, filter_config=filter_config)
         # the encoder sees x_t alone: the whole sequence goes through it in one batch (forward and
         # backward), ~1.7x faster here than T batches of B images
-        x = as_image(px, self.config.image_size)  # [*B, T, 3, S, S]
+        x = as_image(px, self.config.image_size).to(self._device(), non_blocking=True)  # [*B, T, 3, S, S]
         cells, slots = self._encode(x)
         at = lambda nt, t: type(nt)(*(f.select(time_dim, t) for f in nt))  # noqa: E731  frame t of a NamedTuple
         terms, surrogate = [], []

@@ -74,7 +74,8 @@ class BeliefSimulator:
         if belief.batch_dims != 1:
             raise ValueError(f"belief must be one env's belief [K], got batch {tuple(belief.batch_size)}")
         w = torch.softmax(belief[keys.LOG_WEIGHTS].float(), -1)
-        idx = torch.multinomial(w, num, replacement=True, generator=generator)
+        # the search runs on the host (its generator is a CPU one); the draw's indices go back to the belief
+        idx = torch.multinomial(w.cpu(), num, replacement=True, generator=generator).to(w.device)
         state = belief[idx].unsqueeze(-1).clone()  # [num, 1]
         state[keys.LOG_WEIGHTS] = torch.zeros_like(state[keys.LOG_WEIGHTS])
         return self.env.reset(TensorDict({keys.BELIEF: state}, batch_size=[num]))
@@ -84,7 +85,8 @@ class BeliefSimulator:
         state = state.clone(False)
         state["action"] = actions
         out = self.env.step(state)["next"]
-        return out, out["reward"].squeeze(-1), out["done"].squeeze(-1)
+        # the search runs on the host: its rewards and flags come back there (one copy per step)
+        return out, out["reward"].squeeze(-1).cpu(), out["done"].squeeze(-1).cpu()
 
 
 class TrueSimulator:

@@ -117,6 +117,9 @@ class SWBTransform(Transform):
             ``False``: one batched ``filter_step`` per step with one shared generator, about 2-3x
             less filter time on CPU, but env i's draws then depend on the batch around it (its
             beliefs equal a single-env run's in distribution only).
+        device: where the filter runs (e.g. ``"cuda"``): the model is moved there and the
+            transform's generators are made there; the pixels and actions are copied to it and
+            the beliefs come back on the pixels' device. ``None``: the model's device as it is.
 
     Seeding:
         ``env.set_seed(s)`` on the TransformedEnv that holds the transform (or on any env that
@@ -157,7 +160,7 @@ class SWBTransform(Transform):
     def __init__(self, model: SWBWorldModel, *, num_particles: int = 10, num_files: int | None = None,
                  in_keys: Sequence = ("pixels",), out_key=keys.BELIEF, action_key="action", alpha: float = 1.0,
                  seed: int | None = None, frozen: bool = True, filter_config: FilterConfig | None = None,
-                 isolated: bool = True, resize: bool = False, layout: str = "hwc", crop=None):
+                 isolated: bool = True, resize: bool = False, layout: str = "hwc", crop=None, device=None):
         from .baselines.aesmc import AESMCWorldModel
 
         if not isinstance(model, (SWBWorldModel, AESMCWorldModel)):
@@ -182,6 +185,8 @@ class SWBTransform(Transform):
         if crop is not None and not resize:
             raise ValueError("crop needs resize=True (a cropped frame is resized to the model's size)")
         super().__init__(in_keys=in_keys, out_keys=[out_key])
+        if device is not None:  # the filter runs where the model is; beliefs come back on the pixels' device
+            model.to(torch.device(device))
         self.resize, self.layout, self.crop = resize, layout, crop
         self._converts = resize or layout != "hwc"
         self.model = model
@@ -191,7 +196,7 @@ class SWBTransform(Transform):
         self._filter_kwargs = {} if filter_config is None else {"filter_config": filter_config}
         self.seed, self.isolated = None if seed is None else int(seed), isolated
         #: the shared generator (``seed + s``; a single env's; see "Seeding"), None = torch's global RNG
-        self.generator = None if seed is None else torch.Generator().manual_seed(self._derived_seed(0))
+        self.generator = None if seed is None else self._new_generator().manual_seed(self._derived_seed(0))
         self._env_seed = None if seed is None else (0, False)  # (s, static_seed) the generators derive from
         self._env_generators: list[torch.Generator] | None = None  # one per env, built at the first use
         if frozen:
@@ -212,9 +217,16 @@ class SWBTransform(Transform):
         seed = int(seed)
         self._env_seed = (seed, bool(static_seed))
         self._env_generators = None  # rebuilt from the new seed at the next reset or step
-        if self.generator is None:
-            self.generator = torch.Generator()
+        if self.generator is None or self.generator.device != self._model_device():
+            self.generator = self._new_generator()
         self.generator.manual_seed(self._derived_seed(seed))  # in place: holders of self.generator follow
+
+    def _model_device(self) -> torch.device:
+        return next(self.model.parameters()).device
+
+    def _new_generator(self) -> torch.Generator:
+        """A generator on the model's device (the filter draws there: a CUDA model needs a CUDA one)."""
+        return torch.Generator(device=self._model_device())
 
     def _draws_per_env(self) -> bool:
         """Per-env generators (``isolated``), unless torch's global RNG is in use (no seed yet) or a
@@ -228,7 +240,7 @@ class SWBTransform(Transform):
             if batch == ():  # a single env: the shared generator is its own
                 self._env_generators = [self.generator]
             else:
-                self._env_generators = [torch.Generator().manual_seed(self._derived_seed(s))
+                self._env_generators = [self._new_generator().manual_seed(self._derived_seed(s))
                                         for s in env_seeds(seed, n, static)]
         return self._env_generators
 
@@ -359,7 +371,11 @@ class SWBTransform(Transform):
     # ---------------------------------------------------------------------------- filtering
     def _filter_with(self, belief, pixels, action, generator):
         model = self.model
-        model_device = next(model.parameters()).device
+        model_device = self._model_device()
+        if generator is not None and generator.device != model_device:
+            raise RuntimeError(f"SWBTransform: the model moved to {model_device} after its generators were made on "
+                               f"{generator.device}; pass device= to SWBTransform, or call env.set_seed(...) again "
+                               "after moving the model")
         a = action if model.config.num_actions > 0 else None
         with torch.set_grad_enabled(not self.frozen):
             new, _ = model.filter_step(belief.to(model_device), pixels.to(model_device),

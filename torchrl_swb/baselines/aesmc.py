@@ -446,7 +446,7 @@ class AESMCWorldModel(nn.Module):
 
     # --------------------------------------------------------------------------- filtering
     def filter_step(self, belief: TensorDict, pixels, action=None, *, alpha: float | None = None,
-                    generator: torch.Generator | None = None) -> tuple[TensorDict, AESMCStepOutput]:
+                    generator: torch.Generator | None = None, render: bool = True) -> tuple[TensorDict, AESMCStepOutput]:
         """One belief update b_{t-1} -> b_t with the observation x_t (module docstring).
 
         Args:
@@ -458,6 +458,8 @@ class AESMCWorldModel(nn.Module):
             alpha: soft-resampling α; default ``config.alpha`` in training mode, 1 in eval mode.
             generator: random generator of the resampling and the latent draw (determinism by seed);
                 the resampling draws first.
+            render: accepted for the interface of ``SWBWorldModel.filter_step``; AESMC scores x_t
+                under its decoded means, so ``rendered`` is always returned.
 
         Returns:
             ``(belief_t, AESMCStepOutput)``; the input belief is not modified.

@@ -278,7 +278,9 @@ class GridEncoder(nn.Module):
         """
         batch = self._check_image(x)
         S, C = self.image_size, self.grid_size**2
-        h = self.head(self.backbone(x.reshape(-1, 3, S, S)))  # [B', 11 + F, G, G]
+        # channels-last convolutions: 1.4x faster on CPU here (8x for the 3-channel first one),
+        # the same maths (docs/experiments/speed.md)
+        h = self.head(self.backbone(x.reshape(-1, 3, S, S).contiguous(memory_format=torch.channels_last)))
         h = h.flatten(2).transpose(1, 2).reshape(*batch, C, -1)  # [*B, C, 11 + F], row-major cells
         pres_logits, where_loc, where_std, depth_loc, depth_std, features = h.split(
             [1, 4, 4, 1, 1, self.feature_dim], dim=-1

@@ -374,7 +374,8 @@ class GlimpseEncoder(nn.Module):
         """
         g, C = self.glimpse_size, self.in_channels
         dims = check_shape("glimpse", glimpse, (C, g, g), f"[*S, {C}, {g}, {g}]")
-        return self.net(glimpse.reshape(-1, C, g, g)).view(*dims, self.out_dim)
+        flat = glimpse.reshape(-1, C, g, g).contiguous(memory_format=torch.channels_last)  # faster convolutions
+        return self.net(flat).view(*dims, self.out_dim)
 
     def crop_and_encode(self, x: torch.Tensor, where: torch.Tensor, rows: torch.Tensor | None = None) -> torch.Tensor:
         """Crop ``x [*B, C, H, W]`` at ``where [*B, *S, >=4]`` and encode: ``[*B, *S, out_dim]``.

@@ -17,6 +17,7 @@ Invisible files are dropped before decoding and placing (no compute, no effect).
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import torch
 from torch import nn
@@ -24,7 +25,7 @@ from torch import nn
 from ._checks import check_float, check_shape
 from .glimpse import place_window, window_sizes
 
-__all__ = ["GlimpseDecoder", "composite_glimpses", "gaussian_log_likelihood", "Renderer"]
+__all__ = ["GlimpseDecoder", "composite_glimpses", "composite_log_likelihood", "gaussian_log_likelihood", "Renderer"]
 
 _TINY = 1e-30  # alpha floor inside the log of the depth weights
 
@@ -76,7 +77,8 @@ class GlimpseDecoder(nn.Module):
         """``what [*S, Dw]`` -> glimpses ``[*S, C + 1, g, g]`` (RGB then alpha)."""
         dims = check_shape("what", what, (self.what_dim,), "[*S, Dw]")
         g = self.glimpse_size
-        out = self.net(self.fc(what.reshape(-1, self.what_dim)))  # [S', C + 1, g, g]
+        h = self.net[:2](self.fc(what.reshape(-1, self.what_dim)))  # [S', c0, g/4, g/4]
+        out = self.net[2:](h.contiguous(memory_format=torch.channels_last))  # [S', C + 1, g, g], channels-last (faster convolutions)
         return torch.sigmoid(out).view(*dims, self.out_channels + 1, g, g)
 
 
@@ -111,6 +113,100 @@ def _place_in_windows(
         empty = owner.new_zeros(0)
         return empty, glimpses.new_zeros(C1, 0), empty
     return torch.cat(pixels), torch.cat(layers, dim=1), torch.cat(entries)
+
+
+class _Entries(NamedTuple):
+    """The placed pixel entries of the visible files of ``n_img`` images (:func:`_composite_entries`)."""
+
+    pixel: torch.Tensor  # [E] flat index into [n_img·H·W]
+    image: torch.Tensor  # [E] the image (in [0, n_img)) of each entry
+    rgb: torch.Tensor  # [C, E] the placed colour
+    share: torch.Tensor  # [E] imp_n alpha_n / max(1, sum_n' imp_n') of the entry's file at its pixel
+    n_img: int
+    size: tuple[int, int]
+    shared: torch.Tensor  # [E'] the entries on pixels that several entries cover
+    shared_pixel: torch.Tensor  # [E'] their pixel, as an index into the n_shared such pixels
+    n_shared: int
+
+
+def _check_composite_inputs(glimpses, where, out_size, visible, presence, background):
+    check_float("glimpses", glimpses)
+    file_dims = check_shape("glimpses", glimpses, (None, None, None), "[*P, N, C + 1, g, g]", min_batch=1)
+    wdims = check_shape("where", where, (5,), "[*P, N, 5]", min_batch=1)
+    if wdims != file_dims:
+        raise ValueError(
+            f"glimpses [*P, N, C + 1, g, g] and where [*P, N, 5] disagree: got "
+            f"{tuple(glimpses.shape)} and {tuple(where.shape)}"
+        )
+    for name, t in (("visible", visible), ("presence", presence)):
+        if t is not None and tuple(t.shape) != file_dims:
+            raise ValueError(f"{name} must have shape [*P, N] = {file_dims}, got {tuple(t.shape)}")
+    if visible is not None and visible.dtype != torch.bool:
+        raise ValueError(f"visible must be a bool tensor, got {visible.dtype}")
+    H, W = (out_size, out_size) if isinstance(out_size, int) else tuple(out_size)
+    P = file_dims[:-1]
+    if background is not None:
+        want = (*P, glimpses.shape[-3] - 1, H, W)
+        try:
+            ok = torch.broadcast_shapes(background.shape, want) == torch.Size(want)
+        except RuntimeError:
+            ok = False
+        if not ok:
+            raise ValueError(f"background must be broadcastable to [*P, C, H, W] = {want}, got {tuple(background.shape)}")
+    return file_dims, (H, W)
+
+
+def _visible_rows(glimpses, where, visible):
+    """``(flat glimpses [P'·N, C + 1, g, g], flat where [P'·N, 5], idx [V])``: the visible rows."""
+    C1, gh, gw = glimpses.shape[-3:]
+    flat_w = where.reshape(-1, 5)  # [P'·N, 5]
+    if visible is None:
+        idx = torch.arange(flat_w.shape[0], device=where.device)
+    else:
+        idx = visible.reshape(-1).nonzero().squeeze(-1)  # [V]
+    return glimpses.reshape(-1, C1, gh, gw), flat_w, idx
+
+
+def _composite_entries(glimpses, where, size, visible, presence, depth_temperature) -> _Entries:
+    """Place the visible files' glimpses on windows and weigh each entry by the depth mix."""
+    flat_g, flat_w, idx = _visible_rows(glimpses, where, visible)
+    pres = None if presence is None else presence.reshape(-1)[idx]
+    return _entries(flat_g[idx], flat_w[idx], idx, glimpses.shape[:-3], size, pres, depth_temperature)
+
+
+def _entries(glimpses, where, idx, file_dims, size, presence, depth_temperature) -> _Entries:
+    """:func:`_composite_entries` from the visible rows: ``glimpses [V, C + 1, g, g]``, ``where
+    [V, 5]``, ``idx [V]`` their flat index in ``file_dims = (*P, N)``, ``presence [V]`` or None."""
+    *P, N = file_dims
+    H, W = size
+    n_img = math.prod(P)
+    owner = torch.div(idx, N, rounding_mode="floor")  # [V] image of each visible file
+    pixel, layers, entry = _place_in_windows(glimpses, where, owner, (H, W))
+    # pixel [E] flat index into [P'·H·W], layers [C + 1, E], entry [E] its visible file in [0, V)
+    rgb, alpha = layers[:-1], layers[-1]
+    if presence is not None:
+        alpha = alpha * presence[entry]
+    depth = where[:, 4][entry]  # [E]
+    # imp_n = alpha_n exp(-depth_n / T), scaled per pixel by the largest one (w is invariant to
+    # this): every scaled imp is in [0, 1], the top file's is 1, so nothing overflows or vanishes.
+    # Each entry's share of its pixel is imp_n alpha_n / max(1, sum imp). A pixel that one entry
+    # alone covers (most of them) has imp = 1, sum 1, share = alpha (the same value and gradient);
+    # the depth mix is computed only for the entries of pixels that several files cover, on a
+    # compact index of those pixels, so no per-pixel buffer of every image is needed but a count
+    small = torch.uint8 if N < 256 else torch.int32  # a pixel holds at most N entries (one per file of its image)
+    count = torch.zeros(n_img * H * W, dtype=small, device=pixel.device)  # uint8: 4x less memory to clear
+    count.index_add_(0, pixel, torch.ones_like(pixel, dtype=small))
+    shared = (count[pixel] > 1).nonzero().squeeze(-1)  # [E'] entries on pixels covered more than once
+    share, where_at, n_shared = alpha, shared, 0
+    if shared.numel():
+        _, where_at = torch.unique(pixel[shared], return_inverse=True)  # [E'] compact pixel index
+        n_shared = int(where_at.max()) + 1
+        log_imp = alpha[shared].clamp_min(_TINY).log() - depth[shared] / depth_temperature  # [E']
+        top = log_imp.new_full((n_shared,), float("-inf")).scatter_reduce_(0, where_at, log_imp.detach(), "amax")
+        imp = torch.exp(log_imp - top[where_at])  # [E']
+        den = imp.new_zeros(n_shared).index_add_(0, where_at, imp)  # sum_n imp_n per shared pixel
+        share = alpha.index_copy(0, shared, imp * alpha[shared] / den[where_at].clamp_min(1.0))
+    return _Entries(pixel, owner[entry], rgb, share, n_img, (H, W), shared, where_at, n_shared)
 
 
 def composite_glimpses(
@@ -155,63 +251,118 @@ def composite_glimpses(
             [0., 0., 1., 1.],
             [0., 0., 1., 1.]])
     """
-    check_float("glimpses", glimpses)
-    file_dims = check_shape("glimpses", glimpses, (None, None, None), "[*P, N, C + 1, g, g]", min_batch=1)
-    wdims = check_shape("where", where, (5,), "[*P, N, 5]", min_batch=1)
-    if wdims != file_dims:
-        raise ValueError(
-            f"glimpses [*P, N, C + 1, g, g] and where [*P, N, 5] disagree: got "
-            f"{tuple(glimpses.shape)} and {tuple(where.shape)}"
-        )
-    for name, t in (("visible", visible), ("presence", presence)):
-        if t is not None and tuple(t.shape) != file_dims:
-            raise ValueError(f"{name} must have shape [*P, N] = {file_dims}, got {tuple(t.shape)}")
-    H, W = (out_size, out_size) if isinstance(out_size, int) else out_size
-    *P, N = file_dims
-    C1, gh, gw = glimpses.shape[-3:]
-    if background is not None:
-        want = (*P, C1 - 1, H, W)
-        try:
-            ok = torch.broadcast_shapes(background.shape, want) == torch.Size(want)
-        except RuntimeError:
-            ok = False
-        if not ok:
-            raise ValueError(f"background must be broadcastable to [*P, C, H, W] = {want}, got {tuple(background.shape)}")
-    n_img = math.prod(P)
-    flat_g = glimpses.reshape(-1, C1, gh, gw)  # [P'·N, C + 1, g, g]
-    flat_w = where.reshape(-1, 5)  # [P'·N, 5]
-    if visible is None:
-        idx = torch.arange(flat_w.shape[0], device=where.device)
-    else:
-        if visible.dtype != torch.bool:
-            raise ValueError(f"visible must be a bool tensor, got {visible.dtype}")
-        idx = visible.reshape(-1).nonzero().squeeze(-1)  # [V]
-    owner = torch.div(idx, N, rounding_mode="floor")  # [V] image of each visible file
-    pixel, layers, entry = _place_in_windows(flat_g[idx], flat_w[idx], owner, (H, W))
-    # pixel [E] flat index into [P'·H·W], layers [C + 1, E], entry [E] its visible file in [0, V)
-    rgb, alpha = layers[:-1], layers[-1]
-    if presence is not None:
-        alpha = alpha * presence.reshape(-1)[idx][entry]
-    depth = flat_w[idx, 4][entry]  # [E]
-    # imp_n = alpha_n exp(-depth_n / T), scaled per pixel by the largest one (w is invariant to
-    # this): every scaled imp is in [0, 1], the top file's is 1, so nothing overflows or vanishes
-    log_imp = alpha.clamp_min(_TINY).log() - depth / depth_temperature  # [E]
-    top = log_imp.new_full((n_img * H * W,), float("-inf"))
-    top.scatter_reduce_(0, pixel, log_imp.detach(), "amax")  # [P'·H·W]
-    imp = torch.exp(log_imp - top[pixel])  # [E]
-    den = imp.new_zeros(n_img * H * W).index_add_(0, pixel, imp)  # [P'·H·W] sum_n imp_n
-    # each entry's share of its pixel, imp_n alpha_n / max(1, sum imp): normalised per entry (E of
-    # them), not per pixel of every image, so no full-image division is needed
-    share = imp * alpha / den[pixel].clamp_min(1.0)  # [E]
-    C, HW = C1 - 1, H * W
-    image = owner[entry]  # [E]
-    at = (image * (C * HW) + (pixel - image * HW))[None] + torch.arange(C, device=pixel.device)[:, None] * HW  # [C, E]
-    fg = share.new_zeros(n_img * C * HW).index_add_(0, at.reshape(-1), (share * rgb).reshape(-1))
+    file_dims, (H, W) = _check_composite_inputs(glimpses, where, out_size, visible, presence, background)
+    P = file_dims[:-1]
+    ent = _composite_entries(glimpses, where, (H, W), visible, presence, depth_temperature)
+    C, HW = ent.rgb.shape[0], H * W
+    at = (ent.image * (C * HW) + (ent.pixel - ent.image * HW))[None] + torch.arange(C, device=ent.pixel.device)[:, None] * HW
+    fg = ent.share.new_zeros(ent.n_img * C * HW).index_add_(0, at.reshape(-1), (ent.share * ent.rgb).reshape(-1))
     fg = fg.view(*P, C, H, W)  # sum_n share_n rgb_n, contiguous
     if background is None:
         return fg
-    cover = share.new_zeros(n_img * HW).index_add_(0, pixel, share).view(*P, 1, H, W)  # fg alpha / den
+    cover = ent.share.new_zeros(ent.n_img * HW).index_add_(0, ent.pixel, ent.share).view(*P, 1, H, W)  # fg alpha / den
     return torch.addcmul(fg, 1.0 - cover, background)
+
+
+def composite_log_likelihood(
+    x: torch.Tensor,
+    glimpses: torch.Tensor,
+    where: torch.Tensor,
+    sigma: float,
+    *,
+    visible: torch.Tensor | None = None,
+    presence: torch.Tensor | None = None,
+    background: torch.Tensor | None = None,
+    depth_temperature: float = 1.0,
+) -> torch.Tensor:
+    """``gaussian_log_likelihood(x, composite_glimpses(...), sigma)`` without the mean images.
+
+    The mean is mu = fg + (1 - cover) bg, so with y = x - bg and d = mu - bg (zero where no
+    file is placed) the squared error is sum_p y_p^2 - 2 sum_p y_p d_p + sum_p d_p^2. The
+    first term needs no file; d is a sum over the placed entries e of b_e = share_e (rgb_e -
+    bg_e), so sum_p y_p d_p = sum_e b_e y_p(e) and sum_p d_p^2 = sum_e b_e d_p(e): only the
+    covered pixels are touched: no full image is composited, subtracted or reduced. Most
+    pixels hold one entry, whose d is its own b; the sums run over the entries of pixels that
+    several files cover, on a compact index of those pixels. The two per-image sums are accumulated in float64, so
+    the large sum_p y_p^2 does not swallow the particles' differences.
+
+    Args:
+        x: the observation, broadcastable to ``[*P, C, H, W]`` (e.g. ``[*B, 1, C, H, W]``).
+        glimpses, where: as :func:`composite_glimpses`.
+        sigma: the likelihood std.
+
+    Keyword Args:
+        visible, presence, background, depth_temperature: as :func:`composite_glimpses`.
+
+    Returns:
+        ``[*P]``, equal to the dense form within float32 rounding; differentiable like it
+        (w.r.t. glimpses, where, presence, background and ``x``).
+
+    Raises:
+        ValueError: if the shapes do not match.
+
+    >>> g = torch.rand(2, 3, 4, 8, 8); where = torch.rand(2, 3, 5) - 0.5; x = torch.rand(2, 3, 16, 16)
+    >>> dense = gaussian_log_likelihood(x, composite_glimpses(g, where, 16), 0.1)
+    >>> bool(torch.allclose(composite_log_likelihood(x, g, where, 0.1), dense, rtol=1e-5, atol=1e-3))
+    True
+    """
+    file_dims, (H, W) = _check_composite_inputs(glimpses, where, x.shape[-2:] if x.dim() >= 3 else (0, 0),
+                                                visible, presence, background)
+    P = file_dims[:-1]
+    C = glimpses.shape[-3] - 1
+    check_float("x", x)
+    try:
+        ok = torch.broadcast_shapes(x.shape, (*P, C, H, W)) == torch.Size((*P, C, H, W))
+    except RuntimeError:
+        ok = False
+    if not ok:
+        raise ValueError(f"x must be broadcastable to [*P, C, H, W] = {(*P, C, H, W)}, got {tuple(x.shape)}")
+    ent = _composite_entries(glimpses, where, (H, W), visible, presence, depth_temperature)
+    return _log_likelihood_from_entries(x, ent, P, sigma, background)
+
+
+def _log_likelihood_from_entries(x, ent: _Entries, P, sigma: float, background) -> torch.Tensor:
+    """The squared-error decomposition of :func:`composite_log_likelihood` on placed entries."""
+    C = ent.rgb.shape[0]
+    H, W = ent.size
+    HW = H * W
+    y = x if background is None else x - background
+    # sum_p y_p^2 per image, at y's own (broadcast) size; float64
+    yy = y.double().square().sum((-3, -2, -1)).expand(P).reshape(-1)  # [P']
+    full, local = (*P, C, H, W), ent.pixel - ent.image * HW
+    y_at = _gather_pixels(y, full, ent.image, local)  # [C, E]
+    b = ent.share * ent.rgb  # [C, E]
+    if background is not None:
+        b = b - ent.share * _gather_pixels(background, full, ent.image, local)
+    # d at each entry's pixel: b itself where one entry covers the pixel, else the sum over the
+    # pixel's entries (on the compact index of the shared pixels)
+    d_at = b
+    if ent.n_shared:
+        d_shared = b.new_zeros(ent.n_shared, C).index_add_(0, ent.shared_pixel, b[:, ent.shared].t())
+        d_at = b.index_copy(1, ent.shared, d_shared[ent.shared_pixel].t())  # [C, E]
+    per_entry = (b * (d_at - 2.0 * y_at)).sum(0)  # [E]
+    sq = yy.index_add(0, ent.image, per_entry.double()).to(x.dtype)  # [P']
+    n = C * HW
+    return (sq * (-0.5 / sigma**2) - n * (math.log(sigma) + 0.5 * math.log(2 * math.pi))).view(P)
+
+
+def _gather_pixels(images: torch.Tensor, full: tuple[int, ...], image: torch.Tensor, pixel: torch.Tensor) -> torch.Tensor:
+    """``images`` broadcast to ``full = (*P, C, H, W)``, at flat image ``image [E]`` (in [0, P'))
+    and pixel ``pixel [E]`` (row-major in H·W): ``[C, E]``, read from ``images`` at its own size
+    (a broadcast dim has stride 0), so no broadcast image is materialised; differentiable."""
+    images = images.contiguous()
+    *P, C, H, W = full
+    stride = images.expand(full).stride()
+    offset = torch.zeros_like(image)
+    rest = image
+    for dim in range(len(P) - 1, -1, -1):  # unravel the flat image index over the P dims
+        if stride[dim]:
+            offset = offset + (rest % P[dim]) * stride[dim]
+        rest = torch.div(rest, P[dim], rounding_mode="floor")
+    row = torch.div(pixel, W, rounding_mode="floor")
+    offset = offset + row * stride[-2] + (pixel - row * W) * stride[-1]  # [E]
+    at = offset[None] + torch.arange(C, device=image.device)[:, None] * stride[-3]  # [C, E]
+    return images.reshape(-1)[at]
 
 
 def gaussian_log_likelihood(x: torch.Tensor, mean: torch.Tensor, sigma: float) -> torch.Tensor:
@@ -303,13 +454,8 @@ class Renderer(nn.Module):
         """
         check_shape("what", what, (None, self.what_dim), "[*P, N, Dw]")
         dims = tuple(what.shape[:-1])  # (*P, N)
-        if tuple(where.shape) != dims + (5,):
-            raise ValueError(f"where must have shape [*P, N, 5] = {dims + (5,)}, got {tuple(where.shape)}")
+        self._check_files(what, where, visible)
         if visible is not None:
-            if tuple(visible.shape) != dims or visible.dtype != torch.bool:
-                raise ValueError(
-                    f"visible must be a bool tensor of shape [*P, N] = {dims}, got {visible.dtype} {tuple(visible.shape)}"
-                )
             # decode only the visible files; scatter them back into a [*P, N] stack of glimpses
             idx = visible.reshape(-1).nonzero().squeeze(-1)  # [V]
             decoded = self.decoder(what.reshape(-1, self.what_dim)[idx])  # [V, 4, g, g]
@@ -321,6 +467,70 @@ class Renderer(nn.Module):
             glimpses, where, self.image_size, visible=visible, background=background,
             depth_temperature=self.depth_temperature,
         )
+
+    def _check_files(self, what, where, visible) -> None:
+        dims = tuple(what.shape[:-1])  # (*P, N)
+        if tuple(where.shape) != dims + (5,):
+            raise ValueError(f"where must have shape [*P, N, 5] = {dims + (5,)}, got {tuple(where.shape)}")
+        if visible is not None and (tuple(visible.shape) != dims or visible.dtype != torch.bool):
+            raise ValueError(
+                f"visible must be a bool tensor of shape [*P, N] = {dims}, got {visible.dtype} {tuple(visible.shape)}"
+            )
+
+    def score(
+        self,
+        x: torch.Tensor,
+        what: torch.Tensor,
+        where: torch.Tensor,
+        visible: torch.Tensor | None = None,
+        background: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """log p(x | s) of each particle without drawing its mean image: equal (within float32
+        rounding, gradients too) to ``self.log_likelihood(x, self(what, where, visible, background))``
+        and faster (:func:`composite_log_likelihood`: only the pixels the files cover are touched;
+        the decoded glimpses are placed straight from the visible rows).
+
+        Args:
+            x: the observation, broadcastable to ``[*P, 3, H, W]`` (e.g. ``[*B, 1, 3, H, W]``
+                against ``*P = *B, K``).
+            what, where, visible, background: as :meth:`forward`.
+
+        Returns:
+            ``[*P]``.
+
+        Raises:
+            ValueError: if the shapes do not match.
+
+        Example:
+            >>> _ = torch.manual_seed(0)
+            >>> r = Renderer(what_dim=4, image_size=32, decoder=GlimpseDecoder(what_dim=4, channels=(8, 8)))
+            >>> what, where = torch.randn(2, 3, 4, 4), torch.rand(2, 3, 4, 5) - 0.5
+            >>> visible, x = torch.rand(2, 3, 4) < 0.5, torch.rand(2, 1, 3, 32, 32)
+            >>> dense = r.log_likelihood(x[:, 0], r(what, where, visible))
+            >>> bool(torch.allclose(r.score(x, what, where, visible), dense, rtol=1e-5, atol=1e-2))
+            True
+        """
+        check_shape("what", what, (None, self.what_dim), "[*P, N, Dw]")
+        self._check_files(what, where, visible)
+        dims = tuple(what.shape[:-1])
+        check_float("x", x)
+        P, (H, W), C = dims[:-1], self.image_size, x.shape[-3] if x.dim() >= 3 else 0
+        try:
+            ok = torch.broadcast_shapes(x.shape, (*P, C, H, W)) == torch.Size((*P, C, H, W))
+        except RuntimeError:
+            ok = False
+        if not ok:
+            raise ValueError(f"x must be broadcastable to [*P, 3, H, W] = {(*P, C, H, W)}, got {tuple(x.shape)}")
+        if background is not None:
+            _check_composite_inputs(what.new_empty(*dims, C + 1, 1, 1), where, (H, W), visible, None, background)
+        flat_w = where.reshape(-1, 5)
+        idx = (torch.arange(flat_w.shape[0], device=where.device) if visible is None
+               else visible.reshape(-1).nonzero().squeeze(-1))  # [V]
+        decoded = self.decoder(what.reshape(-1, self.what_dim)[idx])  # [V, C + 1, g, g]
+        if decoded.shape[1] != C + 1:
+            raise ValueError(f"x has {C} channels but the decoder draws {decoded.shape[1] - 1}")
+        ent = _entries(decoded, flat_w[idx], idx, dims, (H, W), None, self.depth_temperature)
+        return _log_likelihood_from_entries(x, ent, P, self.sigma, background)
 
     def log_likelihood(self, x: torch.Tensor, mean: torch.Tensor) -> torch.Tensor:
         """log p(x | s) per particle with the fixed sigma, summed over pixels.
