@@ -227,6 +227,16 @@ def copy_bandwidth(megabytes: int, *, repeats: int = 7) -> dict:
     return {"megabytes": megabytes, "repeats": repeats, "median_s": sec, "gbps": 2 * 4 * n / sec / 1e9}
 
 
+def exp_rate(megabytes: int, *, repeats: int = 7) -> dict:
+    """Median elements/s of ``torch.exp`` into a preallocated buffer (``megabytes`` of fp32): the
+    machine's rate for the transcendental elementwise ops (ELU / CELU, sigmoid, tanh, softplus,
+    exp, log), which are bound by it rather than by FLOPs or bandwidth."""
+    n = megabytes * 2**20 // 4
+    src, dst = torch.randn(n), torch.empty(n)
+    sec, _ = median_seconds(lambda: torch.exp(src, out=dst), repeats=repeats, warmup=2)
+    return {"megabytes": megabytes, "repeats": repeats, "median_s": sec, "elements_per_s": n / sec}
+
+
 def imagination_workload(model: SWBWorldModel, pixels: torch.Tensor, num_particles: int, burn_in: int):
     """A closure running one prior-only step (every particle, no frame drawn) from a filtered belief."""
     g = torch.Generator().manual_seed(0)
@@ -286,7 +296,8 @@ def _bytes_moved(event) -> int:
     return 4 * elements + max(int(event.self_cpu_memory_usage), 0)
 
 
-def roofline(fn, *, peak_gflops: float, bandwidth_gbps: float, repeats: int = 3) -> dict:
+def roofline(fn, *, peak_gflops: float, bandwidth_gbps: float, exp_per_s: float | None = None,
+             repeats: int = 3) -> dict:
     """Where ``fn()``'s time goes, per op class, against what this machine could do for that class.
 
     One run under ``FlopCounterMode`` gives the FLOPs of each class (convolutions and matmuls
@@ -294,7 +305,9 @@ def roofline(fn, *, peak_gflops: float, bandwidth_gbps: float, repeats: int = 3)
     runs (``record_shapes``, ``profile_memory``) give each top-level aten op's self time and an
     estimate of its bytes moved (:func:`_bytes_moved`). Per class: calls, profiled ms, GFLOP, GB,
     achieved GFLOP/s and GB/s, and ``bound_ms`` = max(FLOPs / matmul peak, bytes / copy
-    bandwidth), the time that class's work would take at this machine's own limits;
+    bandwidth), the time that class's work would take at this machine's own limits (for the
+    transcendental class also elements / ``exp_per_s``, one exp per element, elements estimated as
+    bytes / 8: an input and an output of 4 bytes);
     ``fraction_of_bound`` = bound_ms / ms. ``floor_ms`` is the per-call floor (calls x one
     1-element op). The profiler inflates small ops, so the ms sum above the plain median.
     """
@@ -324,14 +337,17 @@ def roofline(fn, *, peak_gflops: float, bandwidth_gbps: float, repeats: int = 3)
     table = []
     for cls, r in sorted(rows.items(), key=lambda kv: -kv[1]["ms"]):
         flops = flops_by_class.get(cls, 0.0)
-        bound_ms = 1e3 * max(flops / (peak_gflops * 1e9), r["bytes"] / (bandwidth_gbps * 1e9))
+        bounds = [flops / (peak_gflops * 1e9), r["bytes"] / (bandwidth_gbps * 1e9)]
+        if cls == "transcendental elementwise" and exp_per_s:
+            bounds.append(r["bytes"] / 8 / exp_per_s)
+        bound_ms = 1e3 * max(bounds)
         table.append({"class": cls, "calls": round(r["calls"], 1), "ms": r["ms"], "share": r["ms"] / total_ms,
                       "gflop": flops / 1e9, "gb": r["bytes"] / 1e9,
                       "gflops": flops / 1e9 / (r["ms"] / 1e3) if r["ms"] else 0.0,
                       "gbps": r["bytes"] / 1e9 / (r["ms"] / 1e3) if r["ms"] else 0.0,
                       "bound_ms": bound_ms, "fraction_of_bound": bound_ms / r["ms"] if r["ms"] else float("nan")})
     return {"profiled_repeats": repeats, "profiled_ms": total_ms, "top_level_ops": len(top) / repeats,
-            "peak_gflops": peak_gflops, "bandwidth_gbps": bandwidth_gbps, "classes": table,
+            "peak_gflops": peak_gflops, "bandwidth_gbps": bandwidth_gbps, "exp_per_s": exp_per_s, "classes": table,
             "bound_ms": sum(r["bound_ms"] for r in table)}
 
 
@@ -452,7 +468,9 @@ def main(argv=None) -> dict:
 
     bw = copy_bandwidth(sz["bandwidth_mb"])
     print(f"copy bandwidth ({bw['megabytes']} MB fp32): {bw['gbps']:.1f} GB/s (median)")
-    rkw = dict(peak_gflops=P, bandwidth_gbps=bw["gbps"])
+    ex = exp_rate(sz["bandwidth_mb"] // 4)
+    print(f"exp rate ({ex['megabytes']} MB fp32): {ex['elements_per_s'] / 1e9:.2f} G elements/s (median)")
+    rkw = dict(peak_gflops=P, bandwidth_gbps=bw["gbps"], exp_per_s=ex["elements_per_s"])
     rooflines = {}
     for B in sz["roofline_envs"]:
         for name, make in (("filter_step", filter_workload), ("imagination_step", imagination_workload)):
@@ -519,12 +537,13 @@ def main(argv=None) -> dict:
         "flop_counter": "torch.utils.flop_counter.FlopCounterMode: matmul-class ops only (no elementwise, grid_sample)",
         "matmul_peak": peak, "tiny_op_s": tiny, "filter_step": f10, f"filter_step_K{LARGE_K}": f30,
         f"time_ratio_K{LARGE_K}_over_K{FILTER_K}": ratio, "train_iteration": tr,
-        "copy_bandwidth": bw, "roofline": rooflines, "throughput_by_envs": sweep_b,
+        "copy_bandwidth": bw, "exp_rate": ex, "roofline": rooflines, "throughput_by_envs": sweep_b,
         "imagination_throughput_by_envs": imag_b, "throughput_by_particles": sweep_k, "targets": targets,
         "host_syncs": syncs,
         "roofline_note": "per op class: profiled self ms, FLOPs (FlopCounterMode: convolutions and matmuls only), "
                          "bytes moved (an estimate: 4 bytes per input element + the op's allocations), and bound_ms = "
-                         "max(FLOPs / matmul peak, bytes / copy bandwidth): the class's work at this machine's limits",
+                         "max(FLOPs / matmul peak, bytes / copy bandwidth, and for the transcendental class elements / "
+                         "exp rate): the class's work at this machine's limits",
     }
     if args.profile:
         results["profile_filter_step"] = profile_filter_step(model, fpix, num_particles=FILTER_K, burn_in=sz["burn_in"])
