@@ -25,6 +25,7 @@ world_model:
   random_init_preset: sprites    # sprites (64 px) | tiny (32 px); only with random_init
   num_particles: 10              # K
   num_files: null                # N at run time; null: the model's
+  isolated: true                 # one filter step per env, bit for bit a single env's; false: one batched step (~3x faster)
 model:                           # actor and critic: BeliefEncoder -> MLP, one each
   embedding_dim: 128
   hidden_dim: 128
@@ -87,6 +88,7 @@ hydra:
         world_model.pretrained=NAME   a shipped world model [${world_model.pretrained}]
         world_model.checkpoint=FILE   a model.pt of swb-pretrain (wins when set) [${world_model.checkpoint}]
         world_model.num_particles=K   particles of the belief [${world_model.num_particles}]
+        world_model.isolated=BOOL     per-env filter steps (false: one batched step) [${world_model.isolated}]
         world_model.random_init=BOOL  an untrained model (smoke tests only) [${world_model.random_init}]
         collector.frames_per_batch=F  frames per update [${collector.frames_per_batch}]
         collector.total_frames=F      frames in all [${collector.total_frames}]

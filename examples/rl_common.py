@@ -172,15 +172,17 @@ def model_image_size(model, image_size: int | None) -> int:
 
 def make_env(env_id: str, model: SWBWorldModel, *, num_envs: int = 4, batched: str = "parallel",
              num_particles: int = 10, num_files: int | None = None, seed: int = 0, max_steps: int = 100,
-             image_size: int | None = None, observable: bool = False, external: dict | None = None) -> TransformedEnv:
-    """:func:`make_belief_env` with an ``SWBTransform`` of ``model``. ``image_size=None`` takes the model's.
+             image_size: int | None = None, observable: bool = False, external: dict | None = None,
+             isolated: bool = True) -> TransformedEnv:
+    """:func:`make_belief_env` with an ``SWBTransform`` of ``model``. ``image_size=None`` takes the model's;
+    ``isolated``: as ``SWBTransform``'s (``False``: one batched filter step for all the envs).
 
     Raises:
         ValueError: ``batched`` not "parallel" / "serial", ``num_envs < 1``, or an ``image_size``
             other than the model's.
     """
     size = model_image_size(model, image_size)
-    transform = SWBTransform(model, num_particles=num_particles, num_files=num_files, seed=seed)
+    transform = SWBTransform(model, num_particles=num_particles, num_files=num_files, seed=seed, isolated=isolated)
     return make_belief_env(env_id, transform, image_size=size, num_envs=num_envs, batched=batched, seed=seed,
                            max_steps=max_steps, observable=observable, external=external)
 
@@ -353,7 +355,8 @@ def build_run(cfg) -> tuple:
     ext = cfg.env.get("external")
     external = OmegaConf.to_container(ext, resolve=True) if ext else None
     env_kwargs = dict(num_particles=wm.num_particles, num_files=wm.num_files, max_steps=cfg.env.max_steps,
-                      image_size=cfg.env.image_size, observable=cfg.env.observable, external=external)
+                      image_size=cfg.env.image_size, observable=cfg.env.observable, external=external,
+                      isolated=bool(wm.get("isolated", True)))
 
     lstm = None
     actor = image_size = None
