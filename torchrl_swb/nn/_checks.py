@@ -5,11 +5,27 @@ tensor is refused with a message naming the argument, the expected layout and th
 """
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import torch
 
-__all__ = ["check_shape", "check_float"]
+__all__ = ["check_shape", "check_float", "normal_log_prob"]
+
+_HALF_LOG_2PI = 0.5 * math.log(2 * math.pi)
+
+
+def normal_log_prob(z: torch.Tensor, loc: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
+    """Elementwise log N(z; loc, scale^2): ``torch.distributions.Normal(loc, scale).log_prob(z)``'s
+    formula without building the distribution. Its argument validation reads every parameter back
+    to the host (a wait per call on CUDA) and costs a pass over the tensors on the CPU; the scales
+    here come from softplus + a floor, so they need no check.
+
+    >>> z, loc, scale = torch.randn(4), torch.randn(4), torch.rand(4) + 0.1
+    >>> bool(torch.allclose(normal_log_prob(z, loc, scale), torch.distributions.Normal(loc, scale).log_prob(z)))
+    True
+    """
+    return -((z - loc) ** 2) / (2 * scale**2) - scale.log() - _HALF_LOG_2PI
 
 
 def check_shape(

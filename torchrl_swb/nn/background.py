@@ -25,7 +25,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ._checks import check_float, check_shape
+from ._checks import check_float, check_shape, normal_log_prob
 from .glimpse import crop
 
 __all__ = ["BackgroundStats", "BackgroundStep", "Background"]
@@ -299,8 +299,8 @@ class Background(nn.Module):
     @staticmethod
     def log_ratio(z: torch.Tensor, prior: BackgroundStats, posterior: BackgroundStats) -> torch.Tensor:
         """log p(z) − log q(z), summed over Dbg: ``[*B, K]``."""
-        lp = torch.distributions.Normal(prior.loc, prior.scale).log_prob(z).sum(-1)
-        lq = torch.distributions.Normal(posterior.loc, posterior.scale).log_prob(z).sum(-1)
+        lp = normal_log_prob(z, prior.loc, prior.scale).sum(-1)
+        lq = normal_log_prob(z, posterior.loc, posterior.scale).sum(-1)
         return lp - lq
 
     # --- one step -------------------------------------------------------------------------

@@ -32,7 +32,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ._checks import check_float, check_shape
+from ._checks import check_float, check_shape, normal_log_prob
 
 __all__ = [
     "file_state_dim",
@@ -318,7 +318,7 @@ def mixture_log_prob(v: torch.Tensor, logits: torch.Tensor, loc: torch.Tensor, s
     >>> torch.allclose(one, torch.distributions.Normal(0.0, 1.0).log_prob(v).sum())
     True
     """
-    comp = torch.distributions.Normal(loc, scale).log_prob(v.unsqueeze(-2)).sum(-1)  # [.., M]
+    comp = normal_log_prob(v.unsqueeze(-2), loc, scale).sum(-1)  # [.., M]
     return torch.logsumexp(logits.log_softmax(-1) + comp, -1)
 
 
@@ -378,7 +378,7 @@ def file_log_prob(z: torch.Tensor, stats) -> torch.Tensor:
     mix = velocity_mixture(stats)
     if mix is None:
         return _normal_log_prob(z, stats.loc, stats.scale)
-    other = torch.distributions.Normal(stats.loc, stats.scale).log_prob(z)  # [.., Dobj]
+    other = normal_log_prob(z, stats.loc, stats.scale)  # [.., Dobj]
     rest = other[..., :3].sum(-1) + other[..., 5:].sum(-1)
     return rest + mixture_log_prob(z[..., _VEL], *mix)
 
@@ -560,7 +560,7 @@ class FileSample(NamedTuple):
 
 
 def _normal_log_prob(z: torch.Tensor, loc: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
-    return torch.distributions.Normal(loc, scale).log_prob(z).sum(-1)
+    return normal_log_prob(z, loc, scale).sum(-1)
 
 
 def _bernoulli_log_prob(v: torch.Tensor, logits: torch.Tensor) -> torch.Tensor:
