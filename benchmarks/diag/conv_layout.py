@@ -9,11 +9,14 @@ visible files). Random inputs and weights; median ms of 20 calls after 3 warm-up
 from __future__ import annotations
 
 import argparse
-import statistics
-import time
+import sys
+from pathlib import Path
 
 import torch
 import torch.nn.functional as F
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from model_speed import median_seconds  # noqa: E402
 
 #: (name, batch, in channels, side, out channels, stride)
 LAYERS = [("grid encoder 1", 32, 3, 64, 32, 2), ("grid encoder 2", 32, 32, 32, 64, 2),
@@ -23,14 +26,7 @@ LAYERS = [("grid encoder 1", 32, 3, 64, 32, 2), ("grid encoder 2", 32, 32, 32, 6
 
 
 def median_ms(fn, n=20):
-    for _ in range(3):
-        fn()
-    times = []
-    for _ in range(n):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return 1e3 * statistics.median(times)
+    return 1e3 * median_seconds(fn, repeats=n, warmup=3)[0]
 
 
 def main() -> None:

@@ -146,14 +146,18 @@ def _check_composite_inputs(glimpses, where, out_size, visible, presence, backgr
     H, W = (out_size, out_size) if isinstance(out_size, int) else tuple(out_size)
     P = file_dims[:-1]
     if background is not None:
-        want = (*P, glimpses.shape[-3] - 1, H, W)
-        try:
-            ok = torch.broadcast_shapes(background.shape, want) == torch.Size(want)
-        except RuntimeError:
-            ok = False
-        if not ok:
-            raise ValueError(f"background must be broadcastable to [*P, C, H, W] = {want}, got {tuple(background.shape)}")
+        _check_broadcast("background", background, (*P, glimpses.shape[-3] - 1, H, W))
     return file_dims, (H, W)
+
+
+def _check_broadcast(name: str, t: torch.Tensor, want: tuple[int, ...]) -> None:
+    """Refuse ``t`` unless it broadcasts to ``want = (*P, C, H, W)``, naming it."""
+    try:
+        ok = torch.broadcast_shapes(t.shape, want) == torch.Size(want)
+    except RuntimeError:
+        ok = False
+    if not ok:
+        raise ValueError(f"{name} must be broadcastable to [*P, C, H, W] = {want}, got {tuple(t.shape)}")
 
 
 def _visible_rows(glimpses, where, visible):
@@ -311,12 +315,7 @@ def composite_log_likelihood(
     P = file_dims[:-1]
     C = glimpses.shape[-3] - 1
     check_float("x", x)
-    try:
-        ok = torch.broadcast_shapes(x.shape, (*P, C, H, W)) == torch.Size((*P, C, H, W))
-    except RuntimeError:
-        ok = False
-    if not ok:
-        raise ValueError(f"x must be broadcastable to [*P, C, H, W] = {(*P, C, H, W)}, got {tuple(x.shape)}")
+    _check_broadcast("x", x, (*P, C, H, W))
     ent = _composite_entries(glimpses, where, (H, W), visible, presence, depth_temperature)
     return _log_likelihood_from_entries(x, ent, P, sigma, background)
 
@@ -515,12 +514,7 @@ class Renderer(nn.Module):
         dims = tuple(what.shape[:-1])
         check_float("x", x)
         P, (H, W), C = dims[:-1], self.image_size, x.shape[-3] if x.dim() >= 3 else 0
-        try:
-            ok = torch.broadcast_shapes(x.shape, (*P, C, H, W)) == torch.Size((*P, C, H, W))
-        except RuntimeError:
-            ok = False
-        if not ok:
-            raise ValueError(f"x must be broadcastable to [*P, 3, H, W] = {(*P, C, H, W)}, got {tuple(x.shape)}")
+        _check_broadcast("x", x, (*P, C, H, W))
         if background is not None:
             _check_composite_inputs(what.new_empty(*dims, C + 1, 1, 1), where, (H, W), visible, None, background)
         flat_w = where.reshape(-1, 5)
