@@ -109,13 +109,19 @@ def matmul_peak(n: int, *, repeats: int) -> dict:
 
 
 # ---------------------------------------------------------------------------------- workloads
+@torch.no_grad()
+def filtered_belief(model: SWBWorldModel, pixels: torch.Tensor, num_particles: int, burn_in: int):
+    """The belief after filtering the first ``burn_in`` frames of ``pixels [B, T, ...]`` (seed 0)."""
+    g = torch.Generator().manual_seed(0)
+    belief = model.init_belief([pixels.shape[0]], num_particles)
+    for t in range(burn_in):
+        belief, _ = model.filter_step(belief, pixels[:, t], generator=g)
+    return belief
+
+
 def filter_workload(model: SWBWorldModel, pixels: torch.Tensor, num_particles: int, burn_in: int):
     """A closure running one no_grad filter step on frame ``burn_in`` from the belief after ``burn_in`` frames."""
-    g = torch.Generator().manual_seed(0)
-    with torch.no_grad():
-        belief = model.init_belief([pixels.shape[0]], num_particles)
-        for t in range(burn_in):
-            belief, _ = model.filter_step(belief, pixels[:, t], generator=g)
+    belief = filtered_belief(model, pixels, num_particles, burn_in)
     frame = pixels[:, burn_in]  # [B, H, W, 3]
 
     @torch.no_grad()
@@ -239,11 +245,7 @@ def exp_rate(megabytes: int, *, repeats: int = 7) -> dict:
 
 def imagination_workload(model: SWBWorldModel, pixels: torch.Tensor, num_particles: int, burn_in: int):
     """A closure running one prior-only step (every particle, no frame drawn) from a filtered belief."""
-    g = torch.Generator().manual_seed(0)
-    with torch.no_grad():
-        belief = model.init_belief([pixels.shape[0]], num_particles)
-        for t in range(burn_in):
-            belief, _ = model.filter_step(belief, pixels[:, t], generator=g)
+    belief = filtered_belief(model, pixels, num_particles, burn_in)
     step = model.belief_filter()
     action = model._action(None, (pixels.shape[0],))
 

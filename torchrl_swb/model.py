@@ -114,6 +114,7 @@ class _FaintAlpha(nn.Module):
     def __init__(self, decoder: GlimpseDecoder, offset: float):
         super().__init__()
         self.inner, self.offset, self.what_dim = decoder, float(offset), decoder.what_dim
+        self.out_channels = decoder.out_channels
 
     def forward(self, what: torch.Tensor) -> torch.Tensor:
         g = self.inner(what)  # [*S, C + 1, g, g] in (0, 1)

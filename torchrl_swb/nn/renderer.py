@@ -160,22 +160,19 @@ def _check_broadcast(name: str, t: torch.Tensor, want: tuple[int, ...]) -> None:
         raise ValueError(f"{name} must be broadcastable to [*P, C, H, W] = {want}, got {tuple(t.shape)}")
 
 
-def _visible_rows(glimpses, where, visible):
-    """``(flat glimpses [P'·N, C + 1, g, g], flat where [P'·N, 5], idx [V])``: the visible rows."""
-    C1, gh, gw = glimpses.shape[-3:]
-    flat_w = where.reshape(-1, 5)  # [P'·N, 5]
+def _visible_index(where: torch.Tensor, visible: torch.Tensor | None) -> torch.Tensor:
+    """``[V]``: the flat indices (in ``[P'·N]``) of the visible files (every file when ``visible`` is None)."""
     if visible is None:
-        idx = torch.arange(flat_w.shape[0], device=where.device)
-    else:
-        idx = visible.reshape(-1).nonzero().squeeze(-1)  # [V]
-    return glimpses.reshape(-1, C1, gh, gw), flat_w, idx
+        return torch.arange(where[..., 0].numel(), device=where.device)
+    return visible.reshape(-1).nonzero().squeeze(-1)
 
 
 def _composite_entries(glimpses, where, size, visible, presence, depth_temperature) -> _Entries:
     """Place the visible files' glimpses on windows and weigh each entry by the depth mix."""
-    flat_g, flat_w, idx = _visible_rows(glimpses, where, visible)
+    idx = _visible_index(where, visible)
+    flat_g = glimpses.reshape(-1, *glimpses.shape[-3:])  # [P'·N, C + 1, g, g]
     pres = None if presence is None else presence.reshape(-1)[idx]
-    return _entries(flat_g[idx], flat_w[idx], idx, glimpses.shape[:-3], size, pres, depth_temperature)
+    return _entries(flat_g[idx], where.reshape(-1, 5)[idx], idx, glimpses.shape[:-3], size, pres, depth_temperature)
 
 
 def _entries(glimpses, where, idx, file_dims, size, presence, depth_temperature) -> _Entries:
@@ -258,7 +255,13 @@ def composite_glimpses(
     file_dims, (H, W) = _check_composite_inputs(glimpses, where, out_size, visible, presence, background)
     P = file_dims[:-1]
     ent = _composite_entries(glimpses, where, (H, W), visible, presence, depth_temperature)
-    C, HW = ent.rgb.shape[0], H * W
+    return _image_from_entries(ent, P, background)
+
+
+def _image_from_entries(ent: _Entries, P, background) -> torch.Tensor:
+    """The mean images ``[*P, C, H, W]`` of placed entries: sum_n share_n rgb_n + (1 - cover) bg."""
+    (H, W), C = ent.size, ent.rgb.shape[0]
+    HW = H * W
     at = (ent.image * (C * HW) + (ent.pixel - ent.image * HW))[None] + torch.arange(C, device=ent.pixel.device)[:, None] * HW
     fg = ent.share.new_zeros(ent.n_img * C * HW).index_add_(0, at.reshape(-1), (ent.share * ent.rgb).reshape(-1))
     fg = fg.view(*P, C, H, W)  # sum_n share_n rgb_n, contiguous
@@ -451,23 +454,21 @@ class Renderer(nn.Module):
         Raises:
             ValueError: if the shapes do not match.
         """
-        check_shape("what", what, (None, self.what_dim), "[*P, N, Dw]")
-        dims = tuple(what.shape[:-1])  # (*P, N)
-        self._check_files(what, where, visible)
-        if visible is not None:
-            # decode only the visible files; scatter them back into a [*P, N] stack of glimpses
-            idx = visible.reshape(-1).nonzero().squeeze(-1)  # [V]
-            decoded = self.decoder(what.reshape(-1, self.what_dim)[idx])  # [V, 4, g, g]
-            glimpses = decoded.new_zeros(math.prod(dims), *decoded.shape[1:]).index_copy_(0, idx, decoded)
-            glimpses = glimpses.view(*dims, *decoded.shape[1:])  # [*P, N, 4, g, g]; invisible rows 0
-        else:
-            glimpses = self.decoder(what)  # [*P, N, 4, g, g]
-        return composite_glimpses(
-            glimpses, where, self.image_size, visible=visible, background=background,
-            depth_temperature=self.depth_temperature,
-        )
+        dims = self._check_files(what, where, visible)
+        if background is not None:
+            _check_broadcast("background", background, (*dims[:-1], self.decoder.out_channels, *self.image_size))
+        return _image_from_entries(self._visible_entries(what, where, visible), dims[:-1], background)
 
-    def _check_files(self, what, where, visible) -> None:
+    def _visible_entries(self, what, where, visible) -> _Entries:
+        """Decode only the visible files and place them (an invisible file costs nothing)."""
+        idx = _visible_index(where, visible)  # [V]
+        decoded = self.decoder(what.reshape(-1, self.what_dim)[idx])  # [V, C + 1, g, g]
+        return _entries(decoded, where.reshape(-1, 5)[idx], idx, tuple(what.shape[:-1]), self.image_size, None,
+                        self.depth_temperature)
+
+    def _check_files(self, what, where, visible) -> tuple[int, ...]:
+        """Check what / where / visible and return their dims ``(*P, N)``."""
+        check_shape("what", what, (None, self.what_dim), "[*P, N, Dw]")
         dims = tuple(what.shape[:-1])  # (*P, N)
         if tuple(where.shape) != dims + (5,):
             raise ValueError(f"where must have shape [*P, N, 5] = {dims + (5,)}, got {tuple(where.shape)}")
@@ -475,6 +476,7 @@ class Renderer(nn.Module):
             raise ValueError(
                 f"visible must be a bool tensor of shape [*P, N] = {dims}, got {visible.dtype} {tuple(visible.shape)}"
             )
+        return dims
 
     def score(
         self,
@@ -509,22 +511,13 @@ class Renderer(nn.Module):
             >>> bool(torch.allclose(r.score(x, what, where, visible), dense, rtol=1e-5, atol=1e-2))
             True
         """
-        check_shape("what", what, (None, self.what_dim), "[*P, N, Dw]")
-        self._check_files(what, where, visible)
-        dims = tuple(what.shape[:-1])
+        P = self._check_files(what, where, visible)[:-1]
         check_float("x", x)
-        P, (H, W), C = dims[:-1], self.image_size, x.shape[-3] if x.dim() >= 3 else 0
-        _check_broadcast("x", x, (*P, C, H, W))
+        full = (*P, self.decoder.out_channels, *self.image_size)
+        _check_broadcast("x", x, full)
         if background is not None:
-            _check_composite_inputs(what.new_empty(*dims, C + 1, 1, 1), where, (H, W), visible, None, background)
-        flat_w = where.reshape(-1, 5)
-        idx = (torch.arange(flat_w.shape[0], device=where.device) if visible is None
-               else visible.reshape(-1).nonzero().squeeze(-1))  # [V]
-        decoded = self.decoder(what.reshape(-1, self.what_dim)[idx])  # [V, C + 1, g, g]
-        if decoded.shape[1] != C + 1:
-            raise ValueError(f"x has {C} channels but the decoder draws {decoded.shape[1] - 1}")
-        ent = _entries(decoded, flat_w[idx], idx, dims, (H, W), None, self.depth_temperature)
-        return _log_likelihood_from_entries(x, ent, P, self.sigma, background)
+            _check_broadcast("background", background, full)
+        return _log_likelihood_from_entries(x, self._visible_entries(what, where, visible), P, self.sigma, background)
 
     def log_likelihood(self, x: torch.Tensor, mean: torch.Tensor) -> torch.Tensor:
         """log p(x | s) per particle with the fixed sigma, summed over pixels.
