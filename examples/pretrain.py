@@ -178,6 +178,25 @@ def fit_aesmc_probe(model, dataset, cfg: DictConfig, out: Path) -> None:
         print("held-out: " + ", ".join(f"{k} {v:.3f}" for k, v in figures.items()))
 
 
+def fit_clock(model, dataset, clock: DictConfig, seed: int, out: Path, *, progress: bool):
+    """Give ``model`` an appearance clock of ``clock.hidden_dim`` (its other weights kept), fit it on
+    the `what` sequences of ``clock.episodes`` training episodes, save ``out/model.pt``, report."""
+    from torchrl_swb.refit import fit_appearance_clock, with_appearance_clock
+
+    t1 = time.time()
+    E = min(int(clock.episodes), dataset.batch_size[0])
+    actions = previous_actions(dataset["action"][:E]) if model.config.num_actions > 0 else None
+    model = with_appearance_clock(model, int(clock.hidden_dim))
+    report = fit_appearance_clock(model, dataset["pixels"][:E], actions, iterations=int(clock.iterations),
+                                  window=int(clock.window), seed=seed, progress=progress)
+    report["seconds"] = round(time.time() - t1, 1)
+    model.save(out / "model.pt")
+    (out / "clock.json").write_text(json.dumps(report, indent=2))
+    print(f"appearance clock fitted on {report['windows']} file lives of {E} episodes in {report['seconds']:.0f} s: "
+          f"held-out nll {report['before']:.3f} -> {report['after']:.3f} nats per value; wrote {out / 'model.pt'}")
+    return model
+
+
 def with_test_overrides(filter_config: FilterConfig, test_overrides: dict) -> FilterConfig:
     """``filter_config`` with the yaml's ``test_overrides`` (FilterConfig fields); a field that is
     not one (an architecture field, a typo, a removed switch) is refused naming ``test_overrides``."""
@@ -257,6 +276,9 @@ def run(cfg: DictConfig, rank: int = 0, size: int = 1) -> None:
         print(f"model.kind=aesmc: no SPACE curriculum (train.space_iterations {tcfg.space_iterations} -> 0)")
         tcfg = TrainConfig(**{**OmegaConf.to_container(cfg.train), "space_iterations": 0})
     refit = cfg.get("refit", {})
+    if cfg.get("clock", {}).get("iterations", 0) > 0 and (kind != "swb" or config.background):
+        raise ValueError("clock.iterations > 0 needs model.kind=swb and a model without the background module "
+                         "(the clock's sequences come from one-particle runs, collect_file_runs)")
     if cfg.resume and not refit.get("checkpoint"):  # other settings than the run's: refused now, before any work
         state_path = out / "train_state.pt"
         if not state_path.exists():
@@ -321,6 +343,9 @@ def run(cfg: DictConfig, rank: int = 0, size: int = 1) -> None:
         print(f"refit the prior on {report['transitions']} visible transitions of {E} episodes in "
               f"{report['seconds']:.0f} s: held-out nll {report['before']:.2f} -> {report['after']:.2f} nats; "
               f"wrote {out / 'model.pt'}")
+    clock = cfg.get("clock", {})
+    if kind == "swb" and clock.get("iterations", 0) > 0:
+        model = fit_clock(model, dataset, clock, tcfg.seed, out, progress=cfg.progress)
     if kind == "aesmc":
         fit_aesmc_probe(model, dataset, cfg, out)
         return

@@ -59,6 +59,12 @@ refit:                           # after training: refit the prior head on visib
   episodes: 300                  # training episodes filtered for the transitions
   num_particles: 4
   checkpoint: null               # a model file: refit that model alone (no training), write out/model.pt
+clock:                           # after the refit: fit an appearance clock (a hidden file's `what` from a learned
+                                 # recurrent predictor; torchrl_swb.refit.fit_appearance_clock; not in the paper)
+  iterations: 0                  # Adam steps; 0 = off (no clock in the model)
+  hidden_dim: 64                 # its state size (SWBConfig.appearance_clock_dim)
+  episodes: 300                  # training episodes filtered (K = 1) for the `what` sequences
+  window: 50                     # steps of each file's life from its birth
 probe:                           # model.kind=aesmc only: the supervised position read-out
   episodes: 200
   iterations: 2000
@@ -105,6 +111,7 @@ hydra:
         train.space_iterations=N  of those, SPACE curriculum steps [${train.space_iterations}]
         train.max_minutes=M       wall-clock cap (checkpointed) [${train.max_minutes}]
         refit.iterations=N        prior refit steps after training (0: off) [${refit.iterations}]
+        clock.iterations=N        appearance-clock steps after the refit (0: off) [${clock.iterations}]
         eval.every_minutes=M      held-out figures and belief picture every M min [${eval.every_minutes}]
         eval.pictures=BOOL        belief pictures to the logger [${eval.pictures}]
         logger=KIND               csv | tensorboard | wandb | none [${logger}]

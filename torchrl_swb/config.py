@@ -27,7 +27,7 @@ from dataclasses import dataclass
 DEPARTURES = (
     "slot_nms_radius", "prior_velocity_max", "prior_velocity_max_std", "background_posterior_reads_state", "background_grid",
     "visibility_signal", "match_collision_penalty", "match_collision_radius", "new_id_log_prior",
-    "match_exclusive", "null_slot_invisible", "prior_velocity_components",
+    "match_exclusive", "null_slot_invisible", "prior_velocity_components", "appearance_clock_dim",
 )
 
 
@@ -90,6 +90,7 @@ class SWBConfig:
     match_exclusive: bool = False  #: a slot drawn by several files goes to the one of highest q; the others get the null slot
     null_slot_invisible: bool = False  #: a file matched to the null slot is invisible, q(z^vis=1 | m=0) = 0
     prior_velocity_components: int = 1  #: M: the prior's velocity is a mixture of M diagonal Gaussians, learned by the ELBO (1: the paper's single Gaussian); M > 1 lets K particles of a hidden file split at a branch
+    appearance_clock_dim: int = 0  #: > 0: a hidden file's `what` follows a learned per-file recurrent predictor of this state size (:class:`~torchrl_swb.nn.dynamics.AppearanceClock`, fitted after pretraining by :func:`~torchrl_swb.refit.fit_appearance_clock`); 0: the paper's prior
 
     def __post_init__(self) -> None:
         if not isinstance(self.background_grid, int) or self.background_grid < 0:
@@ -120,6 +121,9 @@ class SWBConfig:
         M = self.prior_velocity_components
         if not isinstance(M, int) or isinstance(M, bool) or M < 1:
             raise ValueError(f"prior_velocity_components must be an int >= 1, got {M!r}")
+        C = self.appearance_clock_dim
+        if not isinstance(C, int) or isinstance(C, bool) or C < 0:
+            raise ValueError(f"appearance_clock_dim must be an int >= 0, got {C!r}")
 
     def departures(self) -> dict:
         """The departures from the paper this config takes: ``{field: value}`` of the :data:`DEPARTURES`

@@ -459,16 +459,33 @@ class SampleStage:
         self.smoothing = fc.velocity_smoothing
         self.object_permanence, self.invisibility_counter = c.object_permanence, fc.invisibility_counter
         self.max_hidden_steps = fc.max_hidden_steps
+        self.clock = model.appearance_clock
 
     def priors(self, prior: FileStats, files: TensorDict) -> tuple[FileStats, FileStats | None]:
         """``(prior, prior_visible)``: the prior imagined files are drawn from (the appearance held
-        with ``imagination_keeps_appearance``) and the density of visible ones (the learned prior
-        when appearance is kept; with ``reentry_velocity_std`` its velocity std floored). A velocity
-        mixture passes through both unchanged but for the floor, applied to every component's std."""
+        with ``imagination_keeps_appearance``; `what` from the appearance clock when the model has
+        one) and the density of visible ones (the learned prior when either applies; with
+        ``reentry_velocity_std`` its velocity std floored). A velocity mixture passes through both
+        unchanged but for the floor, applied to every component's std."""
         prior_vis = self.prior_visible(prior, files)
-        if not self.keep_appearance:
+        imagined = self.keep_appearance_prior(prior, files) if self.keep_appearance else prior
+        if self.clock is not None:
+            imagined = self.clock_prior(imagined, files)
+        if imagined is prior:
             return prior, prior_vis
-        return self.keep_appearance_prior(prior, files), prior if prior_vis is None else prior_vis
+        return imagined, prior if prior_vis is None else prior_vis
+
+    def clock_prior(self, prior: FileStats, files: TensorDict) -> FileStats:
+        """For a file hidden at t − 1: `what` at the appearance clock's prediction from its state and
+        `what` of t − 1, std 1e-4; other dims and visible files unchanged."""
+        hidden = hidden_files(files).unsqueeze(-1)  # [*B, K, N, 1]
+        rest = prior.loc.shape[-1] - 5 - self.what_dim
+        what = self.clock.predict(files[keys.APPEARANCE_CLOCK], files[keys.WHAT])
+        loc = list(prior.loc.split((5, self.what_dim, rest), -1))
+        std = list(prior.scale.split((5, self.what_dim, rest), -1))
+        loc[1] = torch.where(hidden, what, loc[1])
+        std[1] = torch.where(hidden, torch.full_like(std[1], 1e-4), std[1])
+        return prior._replace(loc=torch.cat(loc, -1), scale=torch.cat(std, -1))
 
     def keep_appearance_prior(self, prior: FileStats, files: TensorDict) -> FileStats:
         """For a file hidden at t − 1: depth, scale and `what` at their values of t − 1 with std
@@ -537,6 +554,9 @@ class SampleStage:
         )
         if keys.VELOCITY_SMOOTH in files.keys():
             new[keys.VELOCITY_SMOOTH] = self.smoothed(files, s.velocity, visible, active)
+        if self.clock is not None:
+            new[keys.APPEARANCE_CLOCK] = self.clock.update(s.what, visible, files[keys.APPEARANCE_CLOCK],
+                                                           reset=ids == 0, active=active)
         return new, next_id
 
     def smoothed(self, files: TensorDict, velocity: torch.Tensor, visible: torch.Tensor,

@@ -45,6 +45,7 @@ __all__ = [
     "HIDDEN",
     "INVISIBLE_STEPS",
     "VELOCITY_SMOOTH",
+    "APPEARANCE_CLOCK",
     "FILE_FIELDS",
 ]
 
@@ -85,6 +86,10 @@ INVISIBLE_STEPS = "invisible_steps"
 #: Optional (``FilterConfig.velocity_smoothing`` > 0): the bias-corrected running mean of the file's
 #: velocity over consecutive visible steps, 3 values (β-weighted sum x, y and its weight; not in the paper).
 VELOCITY_SMOOTH = "velocity_smooth"
+
+#: Optional (``SWBConfig.appearance_clock_dim`` C > 0): the state of the file's appearance clock,
+#: C values (the recurrent predictor of a hidden file's `what`; not in the paper).
+APPEARANCE_CLOCK = "appearance_clock"
 
 #: Every field of an object file, in the order of the tree above.
 FILE_FIELDS: tuple[str, ...] = (

@@ -47,7 +47,7 @@ from .model import SWBWorldModel
 from .nn.dynamics import mixture_log_prob, velocity_mixture, wrap_coordinate
 
 __all__ = ["collect_visible_transitions", "prior_nll", "refit_prior", "collect_file_runs", "open_loop_anchors",
-           "open_loop_nll"]
+           "open_loop_nll", "with_appearance_clock", "clock_nll", "fit_appearance_clock"]
 
 #: a velocity step larger than this on an axis is a wrap or a re-binding, not motion
 MAX_STEP = 0.5
@@ -426,3 +426,146 @@ def open_loop_nll(model: SWBWorldModel, runs: TensorDict, anchors: torch.Tensor,
     if count == 0:
         return total
     return -total / count
+
+
+# --------------------------------------------------------------------------------------------
+# the appearance clock (SWBConfig.appearance_clock_dim > 0; not in the paper)
+# --------------------------------------------------------------------------------------------
+def with_appearance_clock(model: SWBWorldModel, hidden_dim: int = 64) -> SWBWorldModel:
+    """A copy of ``model`` with an (untrained) appearance clock of state size ``hidden_dim``: the
+    config's ``appearance_clock_dim`` set, every other weight and the filter config copied. A model
+    that already has a clock of that size is returned as a copy with its clock."""
+    if not isinstance(hidden_dim, int) or isinstance(hidden_dim, bool) or hidden_dim < 1:
+        raise ValueError(f"hidden_dim must be a positive int, got {hidden_dim!r}")
+    new = SWBWorldModel(model.config.replace(appearance_clock_dim=hidden_dim), model.filter_config)
+    weights = {k: v for k, v in model.state_dict().items()
+               if not k.startswith("appearance_clock.") or model.config.appearance_clock_dim == hidden_dim}
+    missing, unexpected = new.load_state_dict(weights, strict=False)
+    if unexpected or any(not k.startswith("appearance_clock.") for k in missing):
+        raise RuntimeError(f"with_appearance_clock: weights do not fit ({missing}, {unexpected})")
+    return new.to(model._device())
+
+
+def _clock_windows(runs: TensorDict, length: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """From :func:`collect_file_runs`' ``runs [E, T, N]``: every file's life from its birth, cut at
+    ``length`` steps: ``what [W, L, Dw]``, ``visible [W, L]`` and ``alive [W, L]`` (the same id as
+    at the birth; False after the life ends), one row per birth whose life lasts >= 2 steps."""
+    ids, vis, what = runs[keys.ID], runs[keys.VISIBLE], runs[keys.WHAT]
+    E, T, N = ids.shape
+    born = (ids > 0) & torch.cat((torch.ones_like(ids[:, :1], dtype=torch.bool), ids[:, 1:] != ids[:, :-1]), 1)
+    e, t, n = born.nonzero().unbind(-1)
+    L = min(length, T)
+    steps = t[:, None] + torch.arange(L)  # [W, L]
+    inside = steps < T
+    s = steps.clamp_max(T - 1)
+    alive = inside & (ids[e[:, None], s, n[:, None]] == ids[e, t, n][:, None])
+    alive = alive & alive.long().cumprod(1).bool()  # the first life only
+    keep = alive.sum(1) >= 2
+    return (what[e[:, None], s, n[:, None]][keep], vis[e[:, None], s, n[:, None]][keep] & alive[keep], alive[keep])
+
+
+def clock_nll(clock, what: torch.Tensor, visible: torch.Tensor, alive: torch.Tensor, hide_from: torch.Tensor,
+              hide_to: torch.Tensor) -> torch.Tensor:
+    """Mean nll (nats per `what` value) of an appearance clock on windows ``what [W, L, Dw]`` as the
+    filter runs it: the input at step t is the filter's `what` where the file is visible and
+    t is outside the span ``[hide_from, hide_to)`` (``[W]`` steps), else the clock's own prediction
+    with visible 0 (a hidden file). Scored: the prediction of every step t + 1 at which the file is
+    visible and alive (inside the span too: the filter saw it there, the clock did not)."""
+    W, L, D = what.shape
+    t_idx = torch.arange(L)
+    masked = (t_idx >= hide_from[:, None]) & (t_idx < hide_to[:, None])  # [W, L]
+    seen = visible & ~masked
+    state = what.new_zeros(W, clock.hidden_dim)
+    prev = what[:, 0]
+    total, count = what.new_zeros(()), what.new_zeros(())
+    for t in range(L - 1):
+        x = torch.where(seen[:, t, None], what[:, t], prev)
+        state = clock.cell(torch.cat((x, seen[:, t, None].to(x.dtype)), -1), state)
+        loc, scale = clock.stats(state, x)
+        m = (visible[:, t + 1] & alive[:, t + 1]).to(x.dtype)
+        nll = (0.5 * ((what[:, t + 1] - loc) / scale) ** 2 + scale.log() + 0.5 * math.log(2 * math.pi)).sum(-1)
+        total, count = total + (nll * m).sum(), count + m.sum()
+        prev = loc
+    return total / count.clamp_min(1.0) / D
+
+
+def fit_appearance_clock(model: SWBWorldModel, pixels, actions=None, *, iterations: int = 4000, window: int = 50,
+                         batch_size: int = 128, lr: float = 1e-3, holdout: float = 0.1, seed: int = 0,
+                         runs: TensorDict | None = None, progress: bool = True) -> dict:
+    """Fit ``model.appearance_clock`` (in place; everything else frozen) to the filter's `what` sequences.
+
+    The training episodes ``pixels [E, T, ...]`` are filtered with one particle
+    (:func:`collect_file_runs`; or pass ``runs``), each file's life from its birth is a window of up
+    to ``window`` steps, and the clock is run over it exactly as the filter runs it
+    (:func:`clock_nll`): teacher-forced on visible steps, open-loop over the steps the file is
+    hidden and over one random span ``[a, b)`` per window (a in [1, L − 1), b in (a, L]) that
+    plays a hidden phase while the targets are still seen. Adam with a cosine decay of ``lr``; the
+    last ``holdout`` share of the windows (whole episodes) measures ``before`` / ``after``.
+
+    Returns:
+        ``{"windows", "iterations", "before", "after", "seconds"}`` (held-out nats per `what` value).
+
+    Raises:
+        ValueError: without a clock (:func:`with_appearance_clock`), for ``iterations`` < 0,
+            ``window`` < 2, ``batch_size`` < 1 or ``holdout`` outside [0, 1).
+    """
+    import time
+
+    from tqdm.auto import tqdm
+
+    clock = model.appearance_clock
+    if clock is None:
+        raise ValueError("model has no appearance clock (SWBConfig.appearance_clock_dim = 0): "
+                         "make one with with_appearance_clock(model)")
+    for name, v, lo in (("iterations", iterations, 0), ("window", window, 2), ("batch_size", batch_size, 1)):
+        if not isinstance(v, int) or isinstance(v, bool) or v < lo:
+            raise ValueError(f"{name} must be an int >= {lo}, got {v!r}")
+    if not 0 <= holdout < 1:
+        raise ValueError(f"holdout must be in [0, 1), got {holdout!r}")
+    t0 = time.time()
+    g = torch.Generator().manual_seed(seed)
+    if runs is None:
+        runs = collect_file_runs(model, pixels, actions, generator=g, progress=progress)
+    E = runs.batch_size[0]
+    n_val = int(holdout * E)
+    fit_w = _clock_windows(runs[: E - n_val], window)
+    val_w = _clock_windows(runs[E - n_val:], window) if n_val else fit_w
+    if len(fit_w[0]) == 0:
+        raise ValueError("no file lives two steps in the episodes: nothing to fit the clock on")
+    dev = model._device()
+    fit_w, val_w = tuple(x.to(dev) for x in fit_w), tuple(x.to(dev) for x in val_w)
+    L = fit_w[0].shape[1]
+
+    def spans(n, gen):
+        a = 1 + (torch.rand(n, generator=gen) * (L - 2)).long()
+        b = a + 1 + (torch.rand(n, generator=gen) * (L - a).to(torch.float32)).long()
+        return a.to(dev), b.to(dev)
+
+    gv = torch.Generator().manual_seed(seed + 1)
+    val_spans = spans(len(val_w[0]), gv)
+    was = [p.requires_grad for p in model.parameters()]
+    for p in model.parameters():
+        p.requires_grad_(False)
+    for p in clock.parameters():
+        p.requires_grad_(True)
+    opt = torch.optim.Adam(clock.parameters(), lr=lr)
+    report = {"windows": len(fit_w[0]), "iterations": iterations}
+    try:
+        with torch.no_grad():
+            report["before"] = clock_nll(clock, *val_w, *val_spans).item()
+        for it in tqdm(range(iterations), desc="appearance clock", disable=not progress):
+            for group in opt.param_groups:
+                group["lr"] = lr * 0.5 * (1 + math.cos(math.pi * it / max(iterations, 1)))
+            i = torch.randint(len(fit_w[0]), (batch_size,), generator=g).to(dev)
+            loss = clock_nll(clock, *(x[i] for x in fit_w), *spans(batch_size, g))
+            opt.zero_grad()
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(clock.parameters(), 5.0)
+            opt.step()
+        with torch.no_grad():
+            report["after"] = clock_nll(clock, *val_w, *val_spans).item()
+    finally:
+        for p, r in zip(model.parameters(), was):
+            p.requires_grad_(r)
+    report["seconds"] = round(time.time() - t0, 1)
+    return report

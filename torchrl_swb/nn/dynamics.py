@@ -16,6 +16,13 @@ that produced it (posterior for visible files, prior for imagined ones). The vis
 z^vis is discrete and carries none; its log-probabilities (``log_q_vis``, ``log_ratio_vis``) do,
 for REINFORCE. IDs and counters are integers and carry none.
 
+Appearance clock (:class:`AppearanceClock`, ``SWBConfig.appearance_clock_dim`` > 0; not in the paper):
+a second, small recurrent state per file that reads the file's `what` and visibility at every step
+and predicts its next `what`; a hidden file's imagined `what` follows that prediction. It is fitted
+after pretraining (:func:`torchrl_swb.refit.fit_appearance_clock`) on the filter's own `what`
+sequences, so an appearance that changes on a schedule (a colour that alternates while nobody
+sees it) can be imagined; the file RNN's state h was measured to hold little of such a schedule.
+
 Mixture prior (``PriorHead(velocity_components=M)``, M > 1; not in the paper): the prior's velocity
 is a mixture of M diagonal Gaussians (:class:`MixtureFileStats`); its density is
 log Σ_m π_m N(v; μ_m, σ_m) (:func:`mixture_log_prob`), a prior draw picks the component from
@@ -50,6 +57,7 @@ __all__ = [
     "FileSample",
     "sample_files",
     "FileRNN",
+    "AppearanceClock",
     "assign_ids",
     "update_invisible_steps",
     "capacity_full",
@@ -811,6 +819,71 @@ class FileRNN(nn.Module):
         if active is not None:
             h = h.masked_fill(~active.unsqueeze(-1), 0.0)
         return h
+
+
+class AppearanceClock(nn.Module):
+    """A learned per-file predictor of the next `what`: c_t = GRUCell([what_t, visible_t], c_{t-1}),
+    what_{t+1} ~ N(what_t + μ(c_t, what_t), σ(c_t, what_t)) (not in the paper).
+
+    The filter gives a hidden file the mean :meth:`predict` as its `what` (std 1e-4) and feeds the
+    clock that imagined `what` with visible 0, so the state keeps running while nobody sees the
+    object; a visible file feeds the posterior's `what`. :func:`torchrl_swb.refit.fit_appearance_clock`
+    fits it on the filter's `what` sequences with open-loop spans (the filter's exact use).
+
+    Args:
+        what_dim: size of `what`.
+
+    Keyword Args:
+        hidden_dim: size C of the clock state (the config's ``appearance_clock_dim``).
+        mlp_dim: width of the prediction MLP.
+        min_std: floor of σ.
+
+    Example:
+        >>> _ = torch.manual_seed(0)
+        >>> clock = AppearanceClock(3, hidden_dim=4)
+        >>> what, state = torch.randn(2, 5, 3), torch.zeros(2, 5, 4)
+        >>> state = clock.update(what, torch.ones(2, 5, dtype=torch.bool), state)
+        >>> loc, scale = clock.stats(state, what)
+        >>> loc.shape, bool((scale > 0).all()), bool(torch.equal(clock.predict(state, what), loc))
+        (torch.Size([2, 5, 3]), True, True)
+    """
+
+    def __init__(self, what_dim: int, *, hidden_dim: int = 64, mlp_dim: int = 128, min_std: float = 1e-2) -> None:
+        super().__init__()
+        for name, v in (("what_dim", what_dim), ("hidden_dim", hidden_dim), ("mlp_dim", mlp_dim)):
+            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+                raise ValueError(f"{name} must be a positive int, got {v!r}")
+        self.what_dim, self.hidden_dim, self.min_std = what_dim, hidden_dim, float(min_std)
+        self.cell = nn.GRUCell(what_dim + 1, hidden_dim)
+        self.head = nn.Sequential(nn.Linear(hidden_dim + what_dim, mlp_dim), nn.CELU(), nn.Linear(mlp_dim, 2 * what_dim))
+
+    def update(self, what: torch.Tensor, visible: torch.Tensor, state: torch.Tensor, *,
+               reset: torch.Tensor | None = None, active: torch.Tensor | None = None) -> torch.Tensor:
+        """c_t from ``what [*B, N, Dw]``, ``visible [*B, N]`` and c_{t-1} ``state [*B, N, C]``;
+        ``reset`` (bool ``[*B, N]``): start from 0; ``active``: the others are set to 0."""
+        check_float("what", what)
+        dims = check_shape("what", what, (self.what_dim,), "[*B, N, Dw]")
+        _expect_shape("state", state, dims + (self.hidden_dim,), "[*B, N, C]")
+        _expect_tensor("visible", visible, torch.bool, dims, "[*B, N]")
+        for name, m in (("reset", reset), ("active", active)):
+            if m is not None:
+                _expect_tensor(name, m, torch.bool, dims, "[*B, N]")
+        if reset is not None:
+            state = state.masked_fill(reset.unsqueeze(-1), 0.0)
+        x = torch.cat((what, visible.unsqueeze(-1).to(what.dtype)), -1)
+        c = self.cell(x.reshape(-1, self.what_dim + 1), state.reshape(-1, self.hidden_dim)).view(*dims, self.hidden_dim)
+        if active is not None:
+            c = c.masked_fill(~active.unsqueeze(-1), 0.0)
+        return c
+
+    def stats(self, state: torch.Tensor, what: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(loc, scale)`` of what_{t+1} given c_t ``state [*B, N, C]`` and what_t ``what [*B, N, Dw]``."""
+        delta, raw = self.head(torch.cat((state, what), -1)).chunk(2, -1)
+        return what + delta, F.softplus(raw) + self.min_std
+
+    def predict(self, state: torch.Tensor, what: torch.Tensor) -> torch.Tensor:
+        """The imagined what_{t+1}: the mean of :meth:`stats`."""
+        return self.stats(state, what)[0]
 
 
 # --------------------------------------------------------------------------------------------
