@@ -125,7 +125,8 @@ def test_the_architecture_and_the_filter_share_no_field():
 DEPARTURE_VALUES = dict(slot_nms_radius=0.1, prior_velocity_max=0.2, prior_velocity_max_std=0.3,
                         background_posterior_reads_state=False, background_grid=2, visibility_signal="flip",
                         match_collision_penalty=4.0, match_collision_radius=0.1, new_id_log_prior=-7.0,
-                        match_exclusive=True, null_slot_invisible=True, prior_velocity_components=3)
+                        match_exclusive=True, null_slot_invisible=True, prior_velocity_components=3,
+                        appearance_clock_dim=8)
 
 
 def test_departures_value_table_covers_every_departure():

@@ -15,6 +15,7 @@ from torchrl_swb.model import SWBWorldModel
 
 @pytest.mark.parametrize("name, env_id, bound", [("branching_sprites", "swb/BranchingSprites-NoSpawn2-v0", 0.1),
                                                  ("branching_sprites_colour", "swb/BranchingSprites-NoSpawn2-v0", 0.1),
+                                                 ("branching_sprites_clock", "swb/BranchingSprites-NoSpawn2-v0", 0.1),
                                                  ("maze", "swb/Maze-v0", 0.1),
                                                  ("foodchase", "swb/FoodChase3D-v0", 0.2)])
 def test_shipped_model_tracks_visible_objects(name, env_id, bound):
@@ -51,6 +52,30 @@ def test_shipped_model_draws_its_objects_colours(world, name, env_id, bound):
     figures = colour_figures(model, episodes, palette, num_particles=4, seed=0)
     assert figures["num_visible_object_steps"] > 50
     assert figures["visible_colour_match"] > bound, figures
+
+
+# hidden colour match (the sprite's *current* colour; it alternates every 5 steps while hidden) on 30
+# held-out episodes, K = 10 (benchmarks/appearance.py, docs/experiments/appearance.md):
+# branching_sprites_clock 0.719, branching_sprites_colour (the same model without the clock) 0.318,
+# remembering the last colour seen 0.460. Here 4 episodes of 40 steps at K = 4 (115 hidden
+# object-steps; measured 0.609 against 0.310, last-seen 0.487): the clock must stay above 0.45 and
+# 0.15 above the model without it (about 3 binomial standard errors below the measured gap).
+def test_shipped_clock_model_imagines_the_current_colour_of_hidden_sprites():
+    import numpy as np
+
+    from torchrl_swb.appearance import colour_figures
+    from torchrl_swb.envs.branching_sprites import PALETTE
+
+    episodes = heldout_episodes("swb/BranchingSprites-NoSpawn2-v0", num_episodes=4, steps=40)
+    hidden = {}
+    for name in ("branching_sprites_colour", "branching_sprites_clock"):
+        torch.manual_seed(0)
+        model = SWBWorldModel.from_pretrained(name).eval()
+        figures = colour_figures(model, episodes, np.asarray(PALETTE), num_particles=4, seed=0)
+        assert figures["num_hidden_object_steps"] > 80
+        hidden[name] = figures["hidden_colour_match"]
+    assert hidden["branching_sprites_clock"] > 0.45, hidden
+    assert hidden["branching_sprites_clock"] > hidden["branching_sprites_colour"] + 0.15, hidden
 
 
 # The AESMC baselines beside the SWB models (same data and training budget as theirs; the planning

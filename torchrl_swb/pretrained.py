@@ -44,6 +44,9 @@ PRETRAINED: dict[str, Pretrained] = {p.name: p for p in (
     Pretrained("foodchase", "SWB", "foodchase", "swb/FoodChase3D-v0", "the Food Chase 3D world model"),
     Pretrained("branching_sprites_colour", "SWB", "sprites", _SPRITES,
                "Branching Sprites drawn in their colours (re-attachment 0.74 < 0.8; docs/experiments/appearance.md)"),
+    Pretrained("branching_sprites_clock", "SWB", "sprites", _SPRITES,
+               "branching_sprites_colour with a learned appearance clock: hidden sprites' current colour "
+               "imagined (docs/experiments/appearance.md)"),
     Pretrained("gswm_like_sprites", "SWB", "sprites", _SPRITES,
                "baseline: GSWM-like (no object permanence, K = 1 in training)"),
     Pretrained("ablation_no_match_interaction", "SWB", "sprites", _SPRITES,
