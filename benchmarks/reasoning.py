@@ -3,6 +3,8 @@
     python benchmarks/reasoning.py                      # SWB and AESMC (the shipped maze models), K = 1 / 3 / 5 / 10, 3 seeds
     python benchmarks/reasoning.py --swb FILE --aesmc FILE   # world models trained on the reasoning variant
     python benchmarks/reasoning.py --quick              # tiny untrained models, a smoke run
+    python benchmarks/reasoning.py --kinds swb --out A.json   # one model's rows (another process: --kinds aesmc)
+    python benchmarks/reasoning.py --merge A.json B.json      # join them into benchmarks/results/reasoning.json
 
 Every step of a reasoning episode is labelled with the total value of the objects on goal cells,
 visible or hidden (13 classes). For each world model and K, the training episodes (reset seeds
@@ -69,6 +71,29 @@ def score(train, test, eps_tr, eps_te, args, name: str) -> dict:
             "hidden_accuracy": float(np.mean(hid)), "majority_accuracy": r["majority_accuracy"]}
 
 
+SETTINGS = ("train_episodes", "test_episodes", "steps", "seeds", "iterations")
+
+
+def merge(paths, out) -> dict:
+    """Join the ``rows`` of several runs' result files into ``out``; refuses files whose settings
+    (episodes, steps, seeds, classifier iterations) differ, naming the first that does."""
+    import json
+
+    runs = [json.loads(Path(p).read_text()) for p in paths]
+    for p, r in zip(paths, runs):
+        if any(r.get(k) != runs[0].get(k) for k in SETTINGS):
+            raise ValueError(f"--merge: {p} was run with other settings than {paths[0]} "
+                             f"({ {k: r.get(k) for k in SETTINGS} } vs { {k: runs[0].get(k) for k in SETTINGS} })")
+    result = dict(runs[0])
+    result["rows"] = {k: v for r in runs for k, v in r["rows"].items()}
+    result["seconds"] = sum(r.get("seconds", 0.0) for r in runs)
+    result["merged_from"] = [str(p) for p in paths]
+    write(result, out)
+    for name, r in result["rows"].items():
+        print(f"{name:10s} {100 * r['accuracy']:5.1f} ± {100 * r['std']:.1f} %")
+    return result
+
+
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--swb", default=None, help="SWB model file (default: the shipped maze model)")
@@ -80,10 +105,17 @@ def main(argv=None) -> None:
     p.add_argument("--seeds", type=int, default=3)
     p.add_argument("--iterations", type=int, default=2000)
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--kinds", nargs="+", choices=("swb", "aesmc"), default=["swb", "aesmc"],
+                   help="the world models' rows to run (two processes can run one each; --merge joins them)")
+    p.add_argument("--merge", nargs="+", default=None, metavar="JSON",
+                   help="join the rows of earlier runs' files (same settings) into --out; runs nothing")
     p.add_argument("--quick", action="store_true")
     p.add_argument("--out", default=str(RESULTS / "reasoning.json"))
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
+    if args.merge:
+        merge(args.merge, args.out)
+        return
     if args.quick:
         import tempfile
 
@@ -102,7 +134,7 @@ def main(argv=None) -> None:
               "seeds": args.seeds, "iterations": args.iterations, "paper": PAPER, "rows": {},
               "hidden_step_share": float(eps_te["some_hidden"].float().mean())}
     result["rows"]["truth"] = score(truth_features(eps_tr), truth_features(eps_te), eps_tr, eps_te, args, "truth")
-    for kind in ("swb", "aesmc"):
+    for kind in args.kinds:
         for K in args.particles:
             t1 = time.time()
             tr = belief_dataset(models[kind], eps_tr["pixels"], num_particles=K, progress=not args.quick)

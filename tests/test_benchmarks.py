@@ -209,6 +209,27 @@ def test_reasoning_benchmark_quick(tmp_path):
     assert all(0 <= r["accuracy"] <= 1 for r in rows.values())
 
 
+def test_reasoning_benchmark_runs_one_kind_and_merges(tmp_path):
+    """--kinds runs one world model's rows; --merge joins two runs and refuses other settings."""
+    script = [sys.executable, str(ROOT / "benchmarks" / "reasoning.py")]
+    for kind in ("swb", "aesmc"):
+        res = subprocess.run(script + ["--quick", "--kinds", kind, "--out", str(tmp_path / f"{kind}.json")],
+                             capture_output=True, text=True, timeout=600)
+        assert res.returncode == 0, res.stderr[-3000:]
+    assert set(json.loads((tmp_path / "aesmc.json").read_text())["rows"]) == {"truth", "aesmc_K1", "aesmc_K2"}
+    res = subprocess.run(script + ["--merge", str(tmp_path / "swb.json"), str(tmp_path / "aesmc.json"), "--out",
+                                   str(tmp_path / "all.json")], capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr[-3000:]
+    rows = json.loads((tmp_path / "all.json").read_text())["rows"]
+    assert set(rows) == {"truth", "swb_K1", "swb_K2", "aesmc_K1", "aesmc_K2"}
+    other = json.loads((tmp_path / "aesmc.json").read_text())
+    other["seeds"] = 7
+    (tmp_path / "other.json").write_text(json.dumps(other))
+    res = subprocess.run(script + ["--merge", str(tmp_path / "swb.json"), str(tmp_path / "other.json"), "--out",
+                                   str(tmp_path / "bad.json")], capture_output=True, text=True, timeout=600)
+    assert res.returncode != 0 and "other settings" in res.stderr
+
+
 def test_scaling_benchmark_quick(tmp_path):
     """benchmarks/scaling.py --quick: pretraining on 1 and 2 torchrun ranks (tiny model), collection
     with 1 and 2 collector workers, and the projection, whose speedups follow its stated model."""
