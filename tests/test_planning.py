@@ -293,3 +293,14 @@ def test_load_reward_head_refuses_another_file(tiny, tmp_path):
     tiny.save(tmp_path / "model.pt")
     with pytest.raises(ValueError, match="not a reward head file"):
         load_reward_head(tmp_path / "model.pt")
+
+
+def test_imagination_env_runs_a_model_with_an_appearance_clock():
+    """The clock's state is part of the belief the imagination env carries: its specs pass and the
+    rollout holds the state."""
+    torch.manual_seed(0)
+    model = SWBWorldModel(SWBConfig.tiny(num_actions=A, appearance_clock_dim=4)).eval()
+    env = ImaginationEnv(model, RewardHead.for_model(model, A), num_actions=A, num_particles=2, seed=0)
+    check_env_specs(env)
+    td = env.rollout(3)
+    assert td["next", "belief", keys.FILES, keys.APPEARANCE_CLOCK].shape[-1] == 4

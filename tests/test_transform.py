@@ -46,6 +46,12 @@ def test_optional_file_fields_are_in_the_specs():
     td = env.rollout(4, break_when_any_done=False)
     assert td["belief", "files", "velocity_smooth"].shape == (4, K, 3, 3)
     assert td["belief", "background"].shape == (4, K, 32)
+    clock = SWBWorldModel(SWBConfig.tiny(appearance_clock_dim=5))  # the appearance clock's state
+    env = TransformedEnv(env_factory()(), SWBTransform(clock, num_particles=K, seed=0))
+    check_env_specs(env)
+    td = env.rollout(4, break_when_any_done=False)
+    assert td["belief", "files", "appearance_clock"].shape == (4, K, 3, 5)
+    assert td["belief", "files", "appearance_clock"].abs().sum() > 0  # it runs
 
 
 def test_single_env_specs_and_rollout(model):
