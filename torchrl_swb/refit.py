@@ -44,6 +44,7 @@ from . import keys
 from .belief import gather_particles
 from .filter import logit as _logit
 from .model import SWBWorldModel
+from .nn._checks import normal_log_prob
 from .nn.dynamics import mixture_log_prob, velocity_mixture, wrap_coordinate
 
 __all__ = ["collect_visible_transitions", "prior_nll", "refit_prior", "collect_file_runs", "open_loop_anchors",
@@ -472,7 +473,7 @@ def clock_nll(clock, what: torch.Tensor, visible: torch.Tensor, alive: torch.Ten
     with visible 0 (a hidden file). Scored: the prediction of every step t + 1 at which the file is
     visible and alive (inside the span too: the filter saw it there, the clock did not)."""
     W, L, D = what.shape
-    t_idx = torch.arange(L)
+    t_idx = torch.arange(L, device=what.device)
     masked = (t_idx >= hide_from[:, None]) & (t_idx < hide_to[:, None])  # [W, L]
     seen = visible & ~masked
     state = what.new_zeros(W, clock.hidden_dim)
@@ -480,10 +481,10 @@ def clock_nll(clock, what: torch.Tensor, visible: torch.Tensor, alive: torch.Ten
     total, count = what.new_zeros(()), what.new_zeros(())
     for t in range(L - 1):
         x = torch.where(seen[:, t, None], what[:, t], prev)
-        state = clock.cell(torch.cat((x, seen[:, t, None].to(x.dtype)), -1), state)
+        state = clock.update(x, seen[:, t], state)
         loc, scale = clock.stats(state, x)
         m = (visible[:, t + 1] & alive[:, t + 1]).to(x.dtype)
-        nll = (0.5 * ((what[:, t + 1] - loc) / scale) ** 2 + scale.log() + 0.5 * math.log(2 * math.pi)).sum(-1)
+        nll = -normal_log_prob(what[:, t + 1], loc, scale).sum(-1)
         total, count = total + (nll * m).sum(), count + m.sum()
         prev = loc
     return total / count.clamp_min(1.0) / D
