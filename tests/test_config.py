@@ -126,7 +126,7 @@ DEPARTURE_VALUES = dict(slot_nms_radius=0.1, prior_velocity_max=0.2, prior_veloc
                         background_posterior_reads_state=False, background_grid=2, visibility_signal="flip",
                         match_collision_penalty=4.0, match_collision_radius=0.1, new_id_log_prior=-7.0,
                         match_exclusive=True, null_slot_invisible=True, prior_velocity_components=3,
-                        appearance_clock_dim=8)
+                        appearance_clock_dim=8, branch_motion=4)
 
 
 def test_departures_value_table_covers_every_departure():

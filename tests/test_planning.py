@@ -304,3 +304,13 @@ def test_imagination_env_runs_a_model_with_an_appearance_clock():
     check_env_specs(env)
     td = env.rollout(3)
     assert td["next", "belief", keys.FILES, keys.APPEARANCE_CLOCK].shape[-1] == 4
+
+
+def test_imagination_env_runs_a_model_with_a_branch_motion_prior():
+    """The branch motion's state is part of the belief the imagination env carries."""
+    torch.manual_seed(0)
+    model = SWBWorldModel(SWBConfig.tiny(num_actions=A, branch_motion=2, branch_motion_dim=3)).eval()
+    env = ImaginationEnv(model, RewardHead.for_model(model, A), num_actions=A, num_particles=2, seed=0)
+    check_env_specs(env)
+    td = env.rollout(3)
+    assert td["next", "belief", keys.FILES, keys.BRANCH_MOTION].shape[-2:] == (2, 3 + 3)

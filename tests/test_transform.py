@@ -52,6 +52,12 @@ def test_optional_file_fields_are_in_the_specs():
     td = env.rollout(4, break_when_any_done=False)
     assert td["belief", "files", "appearance_clock"].shape == (4, K, 3, 5)
     assert td["belief", "files", "appearance_clock"].abs().sum() > 0  # it runs
+    motion = SWBWorldModel(SWBConfig.tiny(branch_motion=3, branch_motion_dim=4))  # the branch motion's state
+    env = TransformedEnv(env_factory()(), SWBTransform(motion, num_particles=K, seed=0))
+    check_env_specs(env)
+    td = env.rollout(4, break_when_any_done=False)
+    assert td["belief", "files", "branch_motion"].shape == (4, K, 3, 3, 4 + 3)
+    assert td["belief", "files", "branch_motion"].abs().sum() > 0
 
 
 def test_single_env_specs_and_rollout(model):

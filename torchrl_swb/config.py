@@ -28,6 +28,7 @@ DEPARTURES = (
     "slot_nms_radius", "prior_velocity_max", "prior_velocity_max_std", "background_posterior_reads_state", "background_grid",
     "visibility_signal", "match_collision_penalty", "match_collision_radius", "new_id_log_prior",
     "match_exclusive", "null_slot_invisible", "prior_velocity_components", "appearance_clock_dim",
+    "branch_motion",
 )
 
 
@@ -91,6 +92,8 @@ class SWBConfig:
     null_slot_invisible: bool = False  #: a file matched to the null slot is invisible, q(z^vis=1 | m=0) = 0
     prior_velocity_components: int = 1  #: M: the prior's velocity is a mixture of M diagonal Gaussians, learned by the ELBO (1: the paper's single Gaussian); M > 1 lets K particles of a hidden file split at a branch
     appearance_clock_dim: int = 0  #: > 0: a hidden file's `what` follows a learned per-file recurrent predictor of this state size (:class:`~torchrl_swb.nn.dynamics.AppearanceClock`, fitted after pretraining by :func:`~torchrl_swb.refit.fit_appearance_clock`); 0: the paper's prior
+    branch_motion: int = 0  #: B > 0: a hidden file's position follows one of B learned recurrent trajectories, its branch drawn once per hidden phase (:class:`~torchrl_swb.nn.dynamics.BranchMotion`, fitted after pretraining by :func:`~torchrl_swb.refit.fit_branch_motion`); 0: the file prior imagines the position (the paper)
+    branch_motion_dim: int = 64  #: C: the state size of each branch of :class:`~torchrl_swb.nn.dynamics.BranchMotion` (used when ``branch_motion`` > 0)
 
     def __post_init__(self) -> None:
         if not isinstance(self.background_grid, int) or self.background_grid < 0:
@@ -124,6 +127,10 @@ class SWBConfig:
         C = self.appearance_clock_dim
         if not isinstance(C, int) or isinstance(C, bool) or C < 0:
             raise ValueError(f"appearance_clock_dim must be an int >= 0, got {C!r}")
+        for name, lo in (("branch_motion", 0), ("branch_motion_dim", 1)):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < lo:
+                raise ValueError(f"{name} must be an int >= {lo}, got {v!r}")
 
     def departures(self) -> dict:
         """The departures from the paper this config takes: ``{field: value}`` of the :data:`DEPARTURES`

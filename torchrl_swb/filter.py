@@ -460,6 +460,7 @@ class SampleStage:
         self.object_permanence, self.invisibility_counter = c.object_permanence, fc.invisibility_counter
         self.max_hidden_steps = fc.max_hidden_steps
         self.clock = model.appearance_clock
+        self.motion = model.branch_motion
 
     def priors(self, prior: FileStats, files: TensorDict) -> tuple[FileStats, FileStats | None]:
         """``(prior, prior_visible)``: the prior imagined files are drawn from (the appearance held
@@ -471,6 +472,8 @@ class SampleStage:
         imagined = self.keep_appearance_prior(prior, files) if self.keep_appearance else prior
         if self.clock is not None:
             imagined = self.clock_prior(imagined, files)
+        if self.motion is not None:
+            imagined = self.motion_prior(imagined, files)
         if imagined is prior:
             return prior, prior_vis
         return imagined, prior if prior_vis is None else prior_vis
@@ -486,6 +489,28 @@ class SampleStage:
         loc[1] = torch.where(hidden, what, loc[1])
         std[1] = torch.where(hidden, torch.full_like(std[1], 1e-4), std[1])
         return prior._replace(loc=torch.cat(loc, -1), scale=torch.cat(std, -1))
+
+    def motion_prior(self, prior: FileStats, files: TensorDict) -> MixtureFileStats:
+        """For a file hidden at t − 1: the velocity of the branch motion's mixture over the next
+        position, v^b = μ^b_t − p_{t−1} (x the shortest way round with ``wrap_x``) and σ^b_t, weights
+        the branches' posterior (:class:`~torchrl_swb.nn.dynamics.BranchMotion`); other dims and
+        visible files unchanged. The result is a mixture of max(M, B) components for every file
+        (M = 1 for a single-Gaussian prior): the smaller side is padded with copies of its first
+        component at weight 0."""
+        log_r, loc, scale = self.motion.next_position(files[keys.BRANCH_MOTION], wrap_x=self.wrap_x)
+        v = loc - files[keys.POSITION].unsqueeze(-2)  # [*B, K, N, Bm, 2]
+        if self.wrap_x:
+            v = torch.cat((wrap_coordinate(v[..., :1]), v[..., 1:]), -1)
+        mix = velocity_mixture(prior)
+        if mix is None:  # the single Gaussian as a one-component mixture
+            mix = (torch.zeros_like(prior.vis_logits).unsqueeze(-1), prior.loc[..., None, 3:5], prior.scale[..., None, 3:5])
+        size = max(mix[0].shape[-1], log_r.shape[-1])
+        (p_logits, p_loc, p_scale), (m_logits, m_loc, m_scale) = (_pad_mixture(*mix, size),
+                                                                  _pad_mixture(log_r, v, scale, size))
+        hidden = hidden_files(files)[..., None]  # [*B, K, N, 1]
+        out = MixtureFileStats(prior.loc, prior.scale, prior.vis_logits, torch.where(hidden, m_logits, p_logits),
+                               torch.where(hidden[..., None], m_loc, p_loc), torch.where(hidden[..., None], m_scale, p_scale))
+        return with_mixture_moments(out)
 
     def keep_appearance_prior(self, prior: FileStats, files: TensorDict) -> FileStats:
         """For a file hidden at t − 1: depth, scale and `what` at their values of t − 1 with std
@@ -557,6 +582,11 @@ class SampleStage:
         if self.clock is not None:
             new[keys.APPEARANCE_CLOCK] = self.clock.update(s.what, visible, files[keys.APPEARANCE_CLOCK],
                                                            reset=ids == 0, active=active)
+        if self.motion is not None:
+            was_visible = files[keys.VISIBLE] & (ids > 0)
+            new[keys.BRANCH_MOTION] = self.motion.update(
+                s.position, visible, files[keys.BRANCH_MOTION], was_visible=was_visible,
+                was_hidden=hidden_files(files), active=active, wrap_x=self.wrap_x)
         return new, next_id
 
     def smoothed(self, files: TensorDict, velocity: torch.Tensor, visible: torch.Tensor,
@@ -679,6 +709,18 @@ class RenderWeighStage:
         return log_lik + own.sum(-1) + log_ratio_bg.unsqueeze(-1)
 
 
+def _pad_mixture(logits: torch.Tensor, loc: torch.Tensor, scale: torch.Tensor, size: int):
+    """A mixture ``(logits [.., M], loc, scale [.., M, 2])`` as ``size`` >= M components: the extra
+    ones are copies of component 0 with logit −inf (weight 0; an inverse-CDF draw never picks them
+    but at a rounding edge, and then it draws component 0's Gaussian)."""
+    extra = size - logits.shape[-1]
+    if extra == 0:
+        return logits, loc, scale
+    pad = lambda t: t[..., :1, :].expand(*t.shape[:-2], extra, t.shape[-1])  # noqa: E731
+    return (torch.cat((logits, logits.new_full((*logits.shape[:-1], extra), float("-inf"))), -1),
+            torch.cat((loc, pad(loc)), -2), torch.cat((scale, pad(scale)), -2))
+
+
 def _grow_stats(f, R: int):
     """File stats ``[*B, K, N, ...]`` repeated over R sets: ``[*B, K, R, N, ...]`` (a velocity mixture too)."""
     def grow(t: torch.Tensor, trailing: int) -> torch.Tensor:  # [*B, K, N, *X] -> [*B, K, R, N, *X]
@@ -746,7 +788,7 @@ class BeliefFilter:
             eps = torch.randn(prior.loc.shape, generator=generator, dtype=prior.loc.dtype, device=prior.loc.device)
             uniform = torch.rand(prior.vis_logits.shape, generator=generator, dtype=prior.loc.dtype,
                                  device=prior.loc.device)
-            if velocity_mixture(prior) is not None:
+            if velocity_mixture(prior) is not None or self.sample.motion is not None:
                 mix_uniform = torch.rand(prior.vis_logits.shape, generator=generator, dtype=prior.loc.dtype,
                                          device=prior.loc.device)
         prior, prior_vis = self.sample.priors(prior, files)

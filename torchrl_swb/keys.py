@@ -46,6 +46,7 @@ __all__ = [
     "INVISIBLE_STEPS",
     "VELOCITY_SMOOTH",
     "APPEARANCE_CLOCK",
+    "BRANCH_MOTION",
     "FILE_FIELDS",
 ]
 
@@ -90,6 +91,10 @@ VELOCITY_SMOOTH = "velocity_smooth"
 #: Optional (``SWBConfig.appearance_clock_dim`` C > 0): the state of the file's appearance clock,
 #: C values (the recurrent predictor of a hidden file's `what`; not in the paper).
 APPEARANCE_CLOCK = "appearance_clock"
+
+#: Optional (``SWBConfig.branch_motion`` B > 0): the state of the file's branch motion prior,
+#: ``[B, C + 3]`` (per branch: its recurrent state, mean position and log weight; not in the paper).
+BRANCH_MOTION = "branch_motion"
 
 #: Every field of an object file, in the order of the tree above.
 FILE_FIELDS: tuple[str, ...] = (

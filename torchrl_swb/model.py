@@ -42,7 +42,7 @@ from .filter import (  # noqa: F401  (shape_match_logits, exclusive_matches, Ste
     shape_match_logits,
 )
 from .nn.background import Background
-from .nn.dynamics import (AppearanceClock, FileInteraction, FileRNN, PosteriorHead, PriorHead, file_features,
+from .nn.dynamics import (AppearanceClock, BranchMotion, FileInteraction, FileRNN, PosteriorHead, PriorHead, file_features,
                           file_state_dim)
 from .nn.encoder import GridCells, GridEncoder, Slots, SpaceLoss
 from .nn.glimpse import GlimpseEncoder, GlimpseProposal
@@ -212,6 +212,8 @@ class SWBWorldModel(nn.Module):
         # built last, so a model without it draws the same initial weights as before it existed
         self.appearance_clock = AppearanceClock(c.what_dim, hidden_dim=c.appearance_clock_dim, mlp_dim=c.mlp_dim) \
             if c.appearance_clock_dim > 0 else None
+        self.branch_motion = BranchMotion(c.branch_motion, hidden_dim=c.branch_motion_dim, mlp_dim=c.mlp_dim) \
+            if c.branch_motion > 0 else None
         self.filter_config = FilterConfig() if filter_config is None else filter_config
 
     def __setattr__(self, name, value):
@@ -263,7 +265,7 @@ class SWBWorldModel(nn.Module):
         K and N default to the config's; both may differ at test time (the paper runs K up to 30
         and N 4 -> 8 with a model trained at K = 10, N = 4). With ``velocity_smoothing`` in the
         filter config (default ``model.filter_config``) the files carry ``velocity_smooth`` too, and with
-        ``appearance_clock_dim`` in the model's config ``appearance_clock``.
+        ``appearance_clock_dim`` in the model's config ``appearance_clock`` (``branch_motion``: ``branch_motion``).
 
         Returns a TensorDict of batch ``[*batch_shape, K]`` (see :mod:`torchrl_swb.keys`).
         """
@@ -287,6 +289,8 @@ class SWBWorldModel(nn.Module):
             files[keys.VELOCITY_SMOOTH] = z(3)
         if c.appearance_clock_dim > 0:
             files[keys.APPEARANCE_CLOCK] = z(c.appearance_clock_dim)
+        if c.branch_motion > 0:
+            files[keys.BRANCH_MOTION] = z(c.branch_motion, c.branch_motion_dim + 3)
         belief = TensorDict(
             {keys.FILES: files, keys.LOG_WEIGHTS: torch.full(B + (K,), -math.log(K), device=dev),
              NEXT_ID: torch.ones(B + (K,), dtype=torch.long, device=dev)},

@@ -570,3 +570,184 @@ def fit_appearance_clock(model: SWBWorldModel, pixels, actions=None, *, iteratio
             p.requires_grad_(r)
     report["seconds"] = round(time.time() - t0, 1)
     return report
+
+
+# ------------------------------------------------------------------ the branch motion prior
+def with_branch_motion(model: SWBWorldModel, branches: int = 4, hidden_dim: int = 64) -> SWBWorldModel:
+    """A copy of ``model`` with an (untrained) branch motion prior of ``branches`` B and state size
+    ``hidden_dim``: the config's ``branch_motion`` / ``branch_motion_dim`` set, every other weight
+    and the filter config copied. A model with a prior of those sizes keeps its weights."""
+    for name, v in (("branches", branches), ("hidden_dim", hidden_dim)):
+        if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+            raise ValueError(f"{name} must be a positive int, got {v!r}")
+    c = model.config
+    same = (c.branch_motion, c.branch_motion_dim) == (branches, hidden_dim)
+    new = SWBWorldModel(c.replace(branch_motion=branches, branch_motion_dim=hidden_dim), model.filter_config)
+    weights = {k: v for k, v in model.state_dict().items() if not k.startswith("branch_motion.") or same}
+    missing, unexpected = new.load_state_dict(weights, strict=False)
+    if unexpected or any(not k.startswith("branch_motion.") for k in missing):
+        raise RuntimeError(f"with_branch_motion: weights do not fit ({missing}, {unexpected})")
+    return new.to(model._device())
+
+
+def motion_windows(runs: TensorDict, length: int, *, bridge: int = 3, wrap_x: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+    """From :func:`collect_file_runs`' ``runs [E, T, N]``: every stretch over which a file is seen
+    with one id, cut at ``length`` steps: ``position [W, L, 2]`` and ``alive [W, L]`` (contiguous
+    from the start), one row per stretch of >= 3 steps. Gaps of at most ``bridge`` steps inside a
+    stretch (the one-particle filter often loses a visible sprite for a step or two) are filled by
+    linear interpolation between the positions around them (x the shortest way with ``wrap_x``)
+    and count as seen; a longer gap ends the stretch."""
+    ids, vis, pos = runs[keys.ID].cpu(), runs[keys.VISIBLE].cpu(), runs[keys.POSITION].cpu()
+    E, T, N = ids.shape
+    L = min(length, T)
+    out_p, out_a = [], []
+    seen = (vis & (ids > 0)).tolist()
+    idl = ids.tolist()
+    for e in range(E):
+        for n in range(N):
+            stretch: list[int] = []
+            for t in range(T):
+                if not seen[e][t][n]:
+                    continue
+                if stretch and idl[e][t][n] == idl[e][stretch[-1]][n] and t - stretch[-1] - 1 <= bridge:
+                    stretch.append(t)
+                    continue
+                if stretch:
+                    _add_stretch(pos[e, :, n], stretch, L, wrap_x, out_p, out_a)
+                stretch = [t]
+            if stretch:
+                _add_stretch(pos[e, :, n], stretch, L, wrap_x, out_p, out_a)
+    if not out_p:
+        return pos.new_zeros(0, L, 2), torch.zeros(0, L, dtype=torch.bool)
+    return torch.stack(out_p), torch.stack(out_a)
+
+
+def _add_stretch(track: torch.Tensor, stretch: list, L: int, wrap_x: bool, out_p: list, out_a: list) -> None:
+    """One window from the seen steps ``stretch`` of ``track [T, 2]``: gaps interpolated, cut at L."""
+    t0 = stretch[0]
+    steps = [t for t in stretch if t - t0 < L]
+    n = steps[-1] - t0 + 1
+    if n < 3:
+        return
+    p = track.new_zeros(L, 2)
+    for a, b in zip(steps, steps[1:] + [None]):
+        p[a - t0] = track[a]
+        if b is not None and b > a + 1:
+            d = track[b] - track[a]
+            if wrap_x:
+                d = torch.cat((wrap_coordinate(d[:1]), d[1:]))
+            for k in range(1, b - a):
+                q = track[a] + d * (k / (b - a))
+                p[a - t0 + k] = torch.cat((wrap_coordinate(q[:1]), q[1:])) if wrap_x else q
+    alive = torch.zeros(L, dtype=torch.bool)
+    alive[:n] = True
+    out_p.append(p)
+    out_a.append(alive)
+
+
+def motion_nll(motion, position: torch.Tensor, alive: torch.Tensor, hide_at: torch.Tensor, *,
+               wrap_x: bool = False) -> torch.Tensor:
+    """Mean nll (nats per scored coordinate) of a branch motion prior on windows ``position
+    [W, L, 2]`` / ``alive [W, L]`` played as the filter runs it: the file is seen up to step
+    ``hide_at [W]`` (exclusive), hidden from it on (its position there is the target, as the
+    file prior's draw stands near it), and every later alive step is a target the prior does
+    not see. The states are updated by ``motion.update`` itself, whose log weights after the span
+    are log π_b + Σ_k log N(y_k; μ^b_k, σ^b_k); the window's likelihood is their logsumexp over
+    the branches (exact, no sampling)."""
+    W, L, _ = position.shape
+    B = motion.branches
+    state = position.new_zeros(W, B, motion.state_dim)
+    was_vis = torch.zeros(W, dtype=torch.bool, device=position.device)
+    was_hid = torch.zeros_like(was_vis)
+    on = torch.ones_like(was_vis)
+    scored = position.new_zeros(())
+    for t in range(L):
+        live = alive[:, t]
+        vis = hide_at > t
+        new = motion.update(position[:, t], vis, state, was_visible=was_vis, was_hidden=was_hid, active=on,
+                            wrap_x=wrap_x)
+        state = torch.where(live[:, None, None], new, state)
+        scored = scored + (live & (hide_at < t)).sum()
+        was_vis, was_hid = torch.where(live, vis, was_vis), torch.where(live, ~vis, was_hid)
+    return -torch.logsumexp(state[..., -1], -1).sum() / (2 * scored.clamp_min(1))
+
+
+def fit_branch_motion(model: SWBWorldModel, pixels, actions=None, *, iterations: int = 3000, window: int = 30,
+                      bridge: int = 3, batch_size: int = 128, lr: float = 1e-3, holdout: float = 0.1, seed: int = 0,
+                      runs: TensorDict | None = None, progress: bool = True) -> dict:
+    """Fit ``model.branch_motion`` (in place; everything else frozen) to the filter's positions.
+
+    The training episodes ``pixels [E, T, ...]`` are filtered with one particle
+    (:func:`collect_file_runs`; or pass ``runs``); every visible run of a file is a window of up
+    to ``window`` steps (:func:`motion_windows`, gaps of <= ``bridge`` steps filled), and each window plays a hidden phase from a
+    random step ``a`` in [1, len − 2] to its end while the targets are still seen
+    (:func:`motion_nll`; the filter's exact use, the branches summed out). Adam with a cosine decay
+    of ``lr``; the last ``holdout`` share of the episodes measures ``before`` / ``after`` (nats per
+    coordinate, fixed spans).
+
+    Returns:
+        ``{"windows", "iterations", "before", "after", "seconds"}``.
+
+    Raises:
+        ValueError: without a branch motion prior (:func:`with_branch_motion`), for ``iterations``
+            < 0, ``window`` < 3, ``batch_size`` < 1 or ``holdout`` outside [0, 1).
+    """
+    import time
+
+    from tqdm.auto import tqdm
+
+    motion = model.branch_motion
+    if motion is None:
+        raise ValueError("model has no branch motion prior (SWBConfig.branch_motion = 0): "
+                         "make one with with_branch_motion(model)")
+    for name, v, lo in (("iterations", iterations, 0), ("window", window, 3), ("batch_size", batch_size, 1)):
+        if not isinstance(v, int) or isinstance(v, bool) or v < lo:
+            raise ValueError(f"{name} must be an int >= {lo}, got {v!r}")
+    if not 0 <= holdout < 1:
+        raise ValueError(f"holdout must be in [0, 1), got {holdout!r}")
+    t0 = time.time()
+    g = torch.Generator().manual_seed(seed)
+    if runs is None:
+        runs = collect_file_runs(model, pixels, actions, generator=g, progress=progress)
+    E = runs.batch_size[0]
+    n_val = int(holdout * E)
+    wrap = model.filter_config.wrap_x
+    fit_w = motion_windows(runs[: E - n_val], window, bridge=bridge, wrap_x=wrap)
+    val_w = motion_windows(runs[E - n_val:], window, bridge=bridge, wrap_x=wrap) if n_val else fit_w
+    if len(fit_w[0]) == 0:
+        raise ValueError("no file is seen for three steps in a row in the episodes: nothing to fit the motion on")
+    dev = model._device()
+    fit_w, val_w = tuple(x.to(dev) for x in fit_w), tuple(x.to(dev) for x in val_w)
+
+    def spans(alive, gen):  # a in [1, len - 2]
+        length = alive.sum(1).cpu()
+        return (1 + (torch.rand(len(length), generator=gen) * (length - 2).to(torch.float32)).long()).to(dev)
+
+    val_spans = spans(val_w[1], torch.Generator().manual_seed(seed + 1))
+    was = [p.requires_grad for p in model.parameters()]
+    for p in model.parameters():
+        p.requires_grad_(False)
+    for p in motion.parameters():
+        p.requires_grad_(True)
+    opt = torch.optim.Adam(motion.parameters(), lr=lr)
+    report = {"windows": len(fit_w[0]), "iterations": iterations}
+    try:
+        with torch.no_grad():
+            report["before"] = motion_nll(motion, *val_w, val_spans, wrap_x=wrap).item()
+        for it in tqdm(range(iterations), desc="branch motion", disable=not progress):
+            for group in opt.param_groups:
+                group["lr"] = lr * 0.5 * (1 + math.cos(math.pi * it / max(iterations, 1)))
+            i = torch.randint(len(fit_w[0]), (batch_size,), generator=g).to(dev)
+            batch = tuple(x[i] for x in fit_w)
+            loss = motion_nll(motion, *batch, spans(batch[1], g), wrap_x=wrap)
+            opt.zero_grad()
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(motion.parameters(), 5.0)
+            opt.step()
+        with torch.no_grad():
+            report["after"] = motion_nll(motion, *val_w, val_spans, wrap_x=wrap).item()
+    finally:
+        for p, r in zip(model.parameters(), was):
+            p.requires_grad_(r)
+    report["seconds"] = round(time.time() - t0, 1)
+    return report

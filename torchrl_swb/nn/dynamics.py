@@ -28,6 +28,12 @@ is a mixture of M diagonal Gaussians (:class:`MixtureFileStats`); its density is
 log Σ_m π_m N(v; μ_m, σ_m) (:func:`mixture_log_prob`), a prior draw picks the component from
 Categorical(π) with a uniform (no gradient through the choice) and reparameterises the velocity
 from the chosen component. M = 1 is the paper's single Gaussian (:class:`FileStats`), unchanged.
+
+Branch motion (:class:`BranchMotion`, ``SWBConfig.branch_motion`` B > 0; not in the paper): a hidden
+file's position follows one of B learned recurrent trajectories, the branch drawn once per hidden
+phase (each step's draw is from the branches' posterior given the file's own imagined path, which
+is the same thing); fitted after pretraining (:func:`torchrl_swb.refit.fit_branch_motion`) by the
+exact likelihood, summed over the branches, of open-loop spans of the filter's own positions.
 """
 from __future__ import annotations
 
@@ -58,6 +64,7 @@ __all__ = [
     "sample_files",
     "FileRNN",
     "AppearanceClock",
+    "BranchMotion",
     "assign_ids",
     "update_invisible_steps",
     "capacity_full",
@@ -884,6 +891,136 @@ class AppearanceClock(nn.Module):
     def predict(self, state: torch.Tensor, what: torch.Tensor) -> torch.Tensor:
         """The imagined what_{t+1}: the mean of :meth:`stats`."""
         return self.stats(state, what)[0]
+
+
+class BranchMotion(nn.Module):
+    """A learned multi-modal motion prior for hidden files: a discrete branch latent per hidden
+    phase, each branch a recurrent trajectory of the position (not in the paper).
+
+    While a file is visible, one GRU state reads its positions (teacher-forced):
+    m_t = GRUCell([p_t, 1, 0_B], m_{t-1}), from 0 at its birth; a file seen again after a hidden
+    phase goes on from the state of its branch of highest weight. At the first hidden step (the position drawn by the file prior) the
+    state reads [p_t, 0, 0_B] and gives the branch prior π = softmax(W m_t) over B branches; each
+    branch b then rolls its own copy of the state on its own mean, with no observation:
+    μ^b_{t+1} = μ^b_t + Δ(m^b_t, e_b), σ^b_{t+1} = softplus(·) + ``min_std``,
+    m^b_{t+1} = GRUCell([μ^b_{t+1}, 0, e_b], m^b_t). The hidden file's position is
+    p_t ~ Σ_b r^b_t N(μ^b_t, σ^b_t) with r^b_t ∝ π_b Π_{j<t} N(p_j; μ^b_j, σ^b_j), the branch's
+    posterior given the file's own imagined path: drawing each step from that mixture is exact
+    ancestral sampling of "b ~ π once, then p_t ~ N(μ^b_t, σ^b_t) at every hidden step", so a
+    particle stays on the branch it drew once the branches have parted, and K particles split
+    over the branches. Fitted after pretraining by :func:`torchrl_swb.refit.fit_branch_motion`,
+    by the exact marginal likelihood over the branches of open-loop spans (no sampling).
+
+    The per-file state (``keys.BRANCH_MOTION``) is ``[.., B, C + 3]``: per branch the GRU state
+    (C), the mean position μ^b (2) and log π_b + Σ log N (1).
+
+    Args:
+        branches: B.
+
+    Keyword Args:
+        hidden_dim: C.
+        mlp_dim: width of the step MLP.
+        min_std: floor of σ.
+        init_spread: the branches' step in y starts spread evenly over ±this (a learned offset per
+            branch added to the MLP's step), so that they can specialise.
+        init_std: σ at the start (the same offsets), narrow enough that a span picks its branch.
+
+    Example:
+        >>> _ = torch.manual_seed(0)
+        >>> motion = BranchMotion(3, hidden_dim=8)
+        >>> state = torch.zeros(2, 4, 3, 8 + 3)
+        >>> p, on = torch.rand(2, 4, 2), torch.ones(2, 4, dtype=torch.bool)
+        >>> state = motion.update(p, on, state, was_visible=~on, was_hidden=~on, active=on)   # born visible
+        >>> state = motion.update(p, ~on, state, was_visible=on, was_hidden=~on, active=on)   # just hidden
+        >>> logits, loc, scale = motion.next_position(state)
+        >>> logits.shape, loc.shape, bool(torch.allclose(logits.logsumexp(-1), torch.zeros(2, 4), atol=1e-6))
+        (torch.Size([2, 4, 3]), torch.Size([2, 4, 3, 2]), True)
+    """
+
+    def __init__(self, branches: int, *, hidden_dim: int = 64, mlp_dim: int = 128, min_std: float = 5e-3,
+                 init_spread: float = 0.02, init_std: float = 0.05) -> None:
+        super().__init__()
+        for name, v in (("branches", branches), ("hidden_dim", hidden_dim), ("mlp_dim", mlp_dim)):
+            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+                raise ValueError(f"{name} must be a positive int, got {v!r}")
+        self.branches, self.hidden_dim, self.min_std = branches, hidden_dim, float(min_std)
+        self.cell = nn.GRUCell(3 + branches, hidden_dim)
+        self.branch_head = nn.Linear(hidden_dim, branches)
+        self.step_head = nn.Sequential(nn.Linear(hidden_dim + branches, mlp_dim), nn.CELU(), nn.Linear(mlp_dim, 4))
+        # per-branch step offsets, starting spread in y over (-spread, spread): the branches start apart, so
+        # a span that turns is explained by one of them and they specialise (identical branches stay identical)
+        offset = torch.zeros(branches, 4)
+        offset[:, 2:] = math.log(math.expm1(init_std))  # σ starts near init_std (softplus(0) = 0.69 would blur every branch)
+        if branches > 1:
+            offset[:, 1] = init_spread * torch.linspace(-1.0, 1.0, branches)
+        self.branch_offset = nn.Parameter(offset)
+
+    @property
+    def state_dim(self) -> int:
+        """C + 3: the last dim of the per-file state ``[.., B, C + 3]``."""
+        return self.hidden_dim + 3
+
+    def _split(self, state: torch.Tensor):
+        _expect_shape("state", state, tuple(state.shape[:-2]) + (self.branches, self.state_dim), "[.., B, C + 3]")
+        return state[..., : self.hidden_dim], state[..., self.hidden_dim: self.hidden_dim + 2], state[..., -1]
+
+    def _cell(self, x: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
+        return self.cell(x.reshape(-1, x.shape[-1]), h.reshape(-1, self.hidden_dim)).view(*h.shape)
+
+    def next_position(self, state: torch.Tensor, *, wrap_x: bool = False) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``(log r [.., B], μ [.., B, 2], σ [.., B, 2])`` of the next position of a hidden file from
+        its state ``[.., B, C + 3]``: the branches' normalised log posterior weights and each
+        branch's Gaussian (x wrapped into [-1, 1) with ``wrap_x``)."""
+        h, mean, logw = self._split(state)
+        eye = torch.eye(self.branches, dtype=h.dtype, device=h.device).expand(*h.shape[:-1], self.branches)
+        delta, raw = (self.step_head(torch.cat((h, eye), -1)) + self.branch_offset).chunk(2, -1)
+        loc = mean + delta
+        if wrap_x:
+            loc = torch.cat((wrap_coordinate(loc[..., :1]), loc[..., 1:]), -1)
+        return logw.log_softmax(-1), loc, F.softplus(raw) + self.min_std
+
+    def branch_log_prior(self, h: torch.Tensor) -> torch.Tensor:
+        """log π ``[.., B]`` from the state ``h [.., C]`` of the first hidden step."""
+        return self.branch_head(h).log_softmax(-1)
+
+    def update(self, position: torch.Tensor, visible: torch.Tensor, state: torch.Tensor, *, was_visible: torch.Tensor,
+               was_hidden: torch.Tensor, active: torch.Tensor, wrap_x: bool = False) -> torch.Tensor:
+        """The state after step t from the file's drawn ``position [.., 2]``, ``visible [..]`` (bool),
+        the state of t − 1 ``[.., B, C + 3]`` and the file's flags at t − 1 (``was_visible``: active
+        and visible; ``was_hidden``: active and hidden, so its position now came from this prior);
+        ``active`` [..]: the others are set to 0."""
+        check_float("position", position)
+        dims = check_shape("position", position, (2,), "[.., 2]")
+        for name, m in (("visible", visible), ("was_visible", was_visible), ("was_hidden", was_hidden),
+                        ("active", active)):
+            _expect_tensor(name, m, torch.bool, dims, "[..]")
+        h, mean, logw = self._split(state)
+        _expect_shape("state", state, dims + (self.branches, self.state_dim), "[.., B, C + 3]")
+        B, dt = self.branches, position.dtype
+        # the visible (or just hidden) path: one state reading the position, continuing the visible
+        # state, or on a return the state of the branch of highest weight; a new file starts at 0
+        best = logw.argmax(-1)[..., None, None].expand(*dims, 1, self.hidden_dim)
+        back = h.gather(-2, best).squeeze(-2)
+        base = torch.where(was_visible[..., None], h[..., 0, :],
+                           torch.where(was_hidden[..., None], back, torch.zeros_like(back)))
+        flag = visible.unsqueeze(-1).to(dt)
+        shared = self._cell(torch.cat((position, flag, position.new_zeros(*dims, B)), -1), base)  # [.., C]
+        # the open-loop path: every branch on its own mean
+        log_r, loc, scale = self.next_position(state, wrap_x=wrap_x)
+        diff = position.unsqueeze(-2) - loc
+        if wrap_x:
+            diff = torch.cat((wrap_coordinate(diff[..., :1]), diff[..., 1:]), -1)
+        lp = normal_log_prob(diff, torch.zeros_like(diff), scale).sum(-1)  # [.., B]
+        eye = torch.eye(B, dtype=dt, device=position.device).expand(*dims, B, B)
+        rolled = self._cell(torch.cat((loc, torch.zeros_like(loc[..., :1]), eye), -1), h)  # [.., B, C]
+        hidden = ~visible
+        cont = (was_hidden & hidden)[..., None]
+        new_h = torch.where(cont[..., None], rolled, shared.unsqueeze(-2).expand_as(h))
+        new_mean = torch.where(cont[..., None], loc, position.unsqueeze(-2).expand_as(loc))
+        start = self.branch_log_prior(shared)
+        new_logw = torch.where(cont, logw + lp, torch.where((hidden & ~was_hidden)[..., None], start, torch.zeros_like(start)))
+        out = torch.cat((new_h, new_mean, new_logw.unsqueeze(-1)), -1)
+        return out.masked_fill(~active[..., None, None], 0.0)
 
 
 # --------------------------------------------------------------------------------------------
