@@ -197,6 +197,33 @@ def fit_clock(model, dataset, clock: DictConfig, seed: int, out: Path, *, progre
     return model
 
 
+def fit_motion(model, dataset, motion: DictConfig, seed: int, out: Path, *, progress: bool):
+    """Give ``model`` a branch motion prior (``motion.branches`` × ``motion.hidden_dim``; its other
+    weights kept), fit it on the positions of ``motion.episodes`` training episodes, switch the
+    hand-set imagination off in its filter settings (the prior imagines hidden files), save
+    ``out/model.pt``, report."""
+    import dataclasses
+
+    from torchrl_swb.refit import fit_branch_motion, with_branch_motion
+
+    t1 = time.time()
+    E = min(int(motion.episodes), dataset.batch_size[0])
+    actions = previous_actions(dataset["action"][:E]) if model.config.num_actions > 0 else None
+    model = with_branch_motion(model, int(motion.branches), int(motion.hidden_dim))
+    model.filter_config = dataclasses.replace(model.filter_config, imagination_velocity_std=(0.0, 0.0),
+                                              velocity_smoothing=0.0)
+    report = fit_branch_motion(model, dataset["pixels"][:E], actions, iterations=int(motion.iterations),
+                               window=int(motion.window), bridge=int(motion.bridge), outlier=float(motion.outlier),
+                               seed=seed, progress=progress)
+    report["seconds"] = round(time.time() - t1, 1)
+    model.save(out / "model.pt")
+    (out / "motion.json").write_text(json.dumps(report, indent=2))
+    print(f"branch motion fitted on {report['windows']} visible stretches of {E} episodes in {report['seconds']:.0f} s: "
+          f"held-out nll {report['before']:.3f} -> {report['after']:.3f} nats per coordinate; hand-set imagination "
+          f"off; wrote {out / 'model.pt'}")
+    return model
+
+
 def with_test_overrides(filter_config: FilterConfig, test_overrides: dict) -> FilterConfig:
     """``filter_config`` with the yaml's ``test_overrides`` (FilterConfig fields); a field that is
     not one (an architecture field, a typo, a removed switch) is refused naming ``test_overrides``."""
@@ -276,9 +303,10 @@ def run(cfg: DictConfig, rank: int = 0, size: int = 1) -> None:
         print(f"model.kind=aesmc: no SPACE curriculum (train.space_iterations {tcfg.space_iterations} -> 0)")
         tcfg = TrainConfig(**{**OmegaConf.to_container(cfg.train), "space_iterations": 0})
     refit = cfg.get("refit", {})
-    if cfg.get("clock", {}).get("iterations", 0) > 0 and (kind != "swb" or config.background):
-        raise ValueError("clock.iterations > 0 needs model.kind=swb and a model without the background module "
-                         "(the clock's sequences come from one-particle runs, collect_file_runs)")
+    for stage in ("clock", "motion"):
+        if cfg.get(stage, {}).get("iterations", 0) > 0 and (kind != "swb" or config.background):
+            raise ValueError(f"{stage}.iterations > 0 needs model.kind=swb and a model without the background module "
+                             f"(its sequences come from one-particle runs, collect_file_runs)")
     if cfg.resume and not refit.get("checkpoint"):  # other settings than the run's: refused now, before any work
         state_path = out / "train_state.pt"
         if not state_path.exists():
@@ -346,6 +374,9 @@ def run(cfg: DictConfig, rank: int = 0, size: int = 1) -> None:
     clock = cfg.get("clock", {})
     if kind == "swb" and clock.get("iterations", 0) > 0:
         model = fit_clock(model, dataset, clock, tcfg.seed, out, progress=cfg.progress)
+    motion = cfg.get("motion", {})
+    if kind == "swb" and motion.get("iterations", 0) > 0:
+        model = fit_motion(model, dataset, motion, tcfg.seed, out, progress=cfg.progress)
     if kind == "aesmc":
         fit_aesmc_probe(model, dataset, cfg, out)
         return

@@ -65,6 +65,16 @@ clock:                           # after the refit: fit an appearance clock (a h
   hidden_dim: 64                 # its state size (SWBConfig.appearance_clock_dim)
   episodes: 300                  # training episodes filtered (K = 1) for the `what` sequences
   window: 50                     # steps of each file's life from its birth
+motion:                          # after the clock: fit a branch motion prior (a hidden file's position follows one of
+                                 # B learned trajectories; torchrl_swb.refit.fit_branch_motion; not in the paper).
+                                 # It switches the hand-set imagination (imagination_velocity_std, velocity_smoothing) off
+  iterations: 0                  # Adam steps; 0 = off (no motion prior in the model)
+  branches: 4                    # B (SWBConfig.branch_motion)
+  hidden_dim: 64                 # each branch's state size (SWBConfig.branch_motion_dim)
+  episodes: 1000                 # training episodes filtered (K = 1) for the positions
+  window: 30                     # steps of each visible stretch
+  bridge: 3                      # gaps of <= this many steps inside a stretch are interpolated
+  outlier: 0.05                  # > 0: each fitted step scored under (1 - e) N + e / 4 (the filter's rare jumps)
 probe:                           # model.kind=aesmc only: the supervised position read-out
   episodes: 200
   iterations: 2000
@@ -112,6 +122,7 @@ hydra:
         train.max_minutes=M       wall-clock cap (checkpointed) [${train.max_minutes}]
         refit.iterations=N        prior refit steps after training (0: off) [${refit.iterations}]
         clock.iterations=N        appearance-clock steps after the refit (0: off) [${clock.iterations}]
+        motion.iterations=N       branch-motion steps after the clock (0: off) [${motion.iterations}]
         eval.every_minutes=M      held-out figures and belief picture every M min [${eval.every_minutes}]
         eval.pictures=BOOL        belief pictures to the logger [${eval.pictures}]
         logger=KIND               csv | tensorboard | wandb | none [${logger}]

@@ -160,8 +160,15 @@ def test_pretrain_example_smoke(tmp_path):
     # refit alone, of the model just trained: no training, the model's other weights unchanged
     out = run("pretrain.py", "model.preset=tiny", f"data.path={tmp_path}/ds", "refit.iterations=2", "refit.episodes=2",
               f"refit.checkpoint={tmp_path}/run/model.pt", "eval.episodes=0", f"out={tmp_path}/refit_only",
+              "motion.iterations=2", "motion.episodes=2", "motion.branches=2", "motion.hidden_dim=4", "motion.bridge=8",
               "progress=false", f"hydra.run.dir={tmp_path}/hydra_refit", cwd=tmp_path)
     assert "trained" not in out and "refit the prior on" in out
+    # ... then the branch motion stage: the prior in the file, the hand-set imagination off
+    assert "branch motion fitted on" in out and "hand-set imagination off" in out
+    moved = SWBWorldModel.load(tmp_path / "refit_only" / "model.pt")
+    assert (moved.config.branch_motion, moved.config.branch_motion_dim) == (2, 4)
+    assert moved.filter_config.imagination_velocity_std == (0.0, 0.0) and moved.filter_config.velocity_smoothing == 0.0
+    assert json.loads((tmp_path / "refit_only" / "motion.json").read_text())["iterations"] == 2
     a, b = (SWBWorldModel.load(p).state_dict() for p in (tmp_path / "run" / "model.pt", tmp_path / "refit_only" / "model.pt"))
     assert all(torch.equal(a[k], b[k]) for k in a if not k.startswith("prior."))
     model = SWBWorldModel.load(tmp_path / "run" / "model.pt")

@@ -646,7 +646,7 @@ def _add_stretch(track: torch.Tensor, stretch: list, L: int, wrap_x: bool, out_p
 
 
 def motion_nll(motion, position: torch.Tensor, alive: torch.Tensor, hide_at: torch.Tensor, *,
-               wrap_x: bool = False) -> torch.Tensor:
+               wrap_x: bool = False, outlier: float = 0.0) -> torch.Tensor:
     """Mean nll (nats per scored coordinate) of a branch motion prior on windows ``position
     [W, L, 2]`` / ``alive [W, L]`` played as the filter runs it: the file is seen up to step
     ``hide_at [W]`` (exclusive), hidden from it on (its position there is the target, as the
@@ -665,7 +665,7 @@ def motion_nll(motion, position: torch.Tensor, alive: torch.Tensor, hide_at: tor
         live = alive[:, t]
         vis = hide_at > t
         new = motion.update(position[:, t], vis, state, was_visible=was_vis, was_hidden=was_hid, active=on,
-                            wrap_x=wrap_x)
+                            wrap_x=wrap_x, outlier=outlier)
         state = torch.where(live[:, None, None], new, state)
         scored = scored + (live & (hide_at < t)).sum()
         was_vis, was_hid = torch.where(live, vis, was_vis), torch.where(live, ~vis, was_hid)
@@ -673,7 +673,7 @@ def motion_nll(motion, position: torch.Tensor, alive: torch.Tensor, hide_at: tor
 
 
 def fit_branch_motion(model: SWBWorldModel, pixels, actions=None, *, iterations: int = 3000, window: int = 30,
-                      bridge: int = 3, batch_size: int = 128, lr: float = 1e-3, holdout: float = 0.1, seed: int = 0,
+                      bridge: int = 3, outlier: float = 0.05, batch_size: int = 128, lr: float = 1e-3, holdout: float = 0.1, seed: int = 0,
                       runs: TensorDict | None = None, progress: bool = True) -> dict:
     """Fit ``model.branch_motion`` (in place; everything else frozen) to the filter's positions.
 
@@ -681,7 +681,8 @@ def fit_branch_motion(model: SWBWorldModel, pixels, actions=None, *, iterations:
     (:func:`collect_file_runs`; or pass ``runs``); every visible run of a file is a window of up
     to ``window`` steps (:func:`motion_windows`, gaps of <= ``bridge`` steps filled), and each window plays a hidden phase from a
     random step ``a`` in [1, len − 2] to its end while the targets are still seen
-    (:func:`motion_nll`; the filter's exact use, the branches summed out). Adam with a cosine decay
+    (:func:`motion_nll`; the filter's exact use, the branches summed out; ``outlier`` ε > 0 scores
+    each step under (1 − ε) N + ε / 4, so that the filter's rare jumps do not widen σ). Adam with a cosine decay
     of ``lr``; the last ``holdout`` share of the episodes measures ``before`` / ``after`` (nats per
     coordinate, fixed spans).
 
@@ -733,19 +734,19 @@ def fit_branch_motion(model: SWBWorldModel, pixels, actions=None, *, iterations:
     report = {"windows": len(fit_w[0]), "iterations": iterations}
     try:
         with torch.no_grad():
-            report["before"] = motion_nll(motion, *val_w, val_spans, wrap_x=wrap).item()
+            report["before"] = motion_nll(motion, *val_w, val_spans, wrap_x=wrap, outlier=outlier).item()
         for it in tqdm(range(iterations), desc="branch motion", disable=not progress):
             for group in opt.param_groups:
                 group["lr"] = lr * 0.5 * (1 + math.cos(math.pi * it / max(iterations, 1)))
             i = torch.randint(len(fit_w[0]), (batch_size,), generator=g).to(dev)
             batch = tuple(x[i] for x in fit_w)
-            loss = motion_nll(motion, *batch, spans(batch[1], g), wrap_x=wrap)
+            loss = motion_nll(motion, *batch, spans(batch[1], g), wrap_x=wrap, outlier=outlier)
             opt.zero_grad()
             loss.backward()
             torch.nn.utils.clip_grad_norm_(motion.parameters(), 5.0)
             opt.step()
         with torch.no_grad():
-            report["after"] = motion_nll(motion, *val_w, val_spans, wrap_x=wrap).item()
+            report["after"] = motion_nll(motion, *val_w, val_spans, wrap_x=wrap, outlier=outlier).item()
     finally:
         for p, r in zip(model.parameters(), was):
             p.requires_grad_(r)

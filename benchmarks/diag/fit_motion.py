@@ -35,6 +35,7 @@ def main() -> None:
     p.add_argument("--hidden-dim", type=int, default=64)
     p.add_argument("--window", type=int, default=30)
     p.add_argument("--bridge", type=int, default=3)
+    p.add_argument("--outlier", type=float, default=0.05)
     p.add_argument("--threads", type=int, default=1)
     args = p.parse_args()
     torch.set_num_threads(args.threads)
@@ -53,7 +54,7 @@ def main() -> None:
             cache.parent.mkdir(parents=True, exist_ok=True)
             torch.save({k: runs[k] for k in FIELDS}, cache)
     report = fit_branch_motion(model, None, runs=runs, iterations=args.iterations, window=args.window,
-                               bridge=args.bridge)
+                               bridge=args.bridge, outlier=args.outlier)
     print(json.dumps(report))
     print("wrote", model.save(Path(args.out)))
 

@@ -984,11 +984,14 @@ class BranchMotion(nn.Module):
         return self.branch_head(h).log_softmax(-1)
 
     def update(self, position: torch.Tensor, visible: torch.Tensor, state: torch.Tensor, *, was_visible: torch.Tensor,
-               was_hidden: torch.Tensor, active: torch.Tensor, wrap_x: bool = False) -> torch.Tensor:
+               was_hidden: torch.Tensor, active: torch.Tensor, wrap_x: bool = False,
+               outlier: float = 0.0) -> torch.Tensor:
         """The state after step t from the file's drawn ``position [.., 2]``, ``visible [..]`` (bool),
         the state of t − 1 ``[.., B, C + 3]`` and the file's flags at t − 1 (``was_visible``: active
         and visible; ``was_hidden``: active and hidden, so its position now came from this prior);
-        ``active`` [..]: the others are set to 0."""
+        ``active`` [..]: the others are set to 0. ``outlier`` ε > 0 (fitting only): each hidden
+        step's density in the log weights is (1 − ε) N + ε / 4 (uniform over the image), so a rare
+        jump of the filter's target does not widen σ; the filter uses 0."""
         check_float("position", position)
         dims = check_shape("position", position, (2,), "[.., 2]")
         for name, m in (("visible", visible), ("was_visible", was_visible), ("was_hidden", was_hidden),
@@ -1011,6 +1014,8 @@ class BranchMotion(nn.Module):
         if wrap_x:
             diff = torch.cat((wrap_coordinate(diff[..., :1]), diff[..., 1:]), -1)
         lp = normal_log_prob(diff, torch.zeros_like(diff), scale).sum(-1)  # [.., B]
+        if outlier > 0:
+            lp = torch.logaddexp(lp + math.log1p(-outlier), torch.full_like(lp, math.log(outlier / 4)))
         eye = torch.eye(B, dtype=dt, device=position.device).expand(*dims, B, B)
         rolled = self._cell(torch.cat((loc, torch.zeros_like(loc[..., :1]), eye), -1), h)  # [.., B, C]
         hidden = ~visible
