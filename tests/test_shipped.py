@@ -17,6 +17,7 @@ from torchrl_swb.model import SWBWorldModel
                                                  ("branching_sprites_colour", "swb/BranchingSprites-NoSpawn2-v0", 0.1),
                                                  ("branching_sprites_clock", "swb/BranchingSprites-NoSpawn2-v0", 0.1),
                                                  ("branching_sprites_clock_motion", "swb/BranchingSprites-NoSpawn2-v0", 0.1),
+                                                 ("branching_sprites_motion", "swb/BranchingSprites-NoSpawn2-v0", 0.1),
                                                  ("maze", "swb/Maze-v0", 0.1),
                                                  ("foodchase", "swb/FoodChase3D-v0", 0.2)])
 def test_shipped_model_tracks_visible_objects(name, env_id, bound):
@@ -80,24 +81,25 @@ def test_shipped_clock_model_imagines_the_current_colour_of_hidden_sprites():
 
 
 # imagination hit rate (a hidden sprite has a file of some particle within 0.15) on 50 held-out
-# episodes (benchmarks/tracking_quick.py, docs/experiments/imagination.md): branching_sprites_clock_motion
-# 0.829 at K = 10 and 0.329 at K = 1, with no hand-set imagination switch; its weights without the
-# branch motion prior (branching_sprites_clock, switches off) 0.34-0.39 on validation episodes. Here 6
-# episodes of 50 steps (212 hidden object-steps) at K = 4 (measured 0.618, K = 1 0.292, without the
-# prior 0.212): the prior must stay above 0.45 and 0.25 above the file prior alone (about 5 binomial
-# standard errors below the measured gap), and above K = 1 by 0.15.
-def test_shipped_motion_model_imagines_hidden_sprites_without_the_hand_set_walk():
+# episodes (benchmarks/tracking_quick.py, docs/experiments/imagination.md), with no hand-set imagination
+# switch: branching_sprites_motion 0.835 at K = 10 and 0.251 at K = 1, branching_sprites_clock_motion
+# 0.829 / 0.329; their weights without the branch motion prior (branching_sprites / _clock, switches
+# off) 0.34-0.39 on validation episodes. Here 6 episodes of 50 steps (212 hidden object-steps) at K = 4
+# (measured: motion 0.708 / clock_motion 0.618; K = 1 0.184 / 0.292; without the prior 0.184 / 0.212):
+# the prior must stay above 0.45, 0.25 above the file prior alone (about 5 binomial standard errors
+# below the smaller measured gap) and 0.15 above K = 1.
+@pytest.mark.parametrize("name, base", [("branching_sprites_motion", "branching_sprites"),
+                                        ("branching_sprites_clock_motion", "branching_sprites_clock")])
+def test_shipped_motion_model_imagines_hidden_sprites_without_the_hand_set_walk(name, base):
     import dataclasses
 
     episodes = heldout_episodes("swb/BranchingSprites-NoSpawn2-v0", num_episodes=6, steps=50)
-    model = SWBWorldModel.from_pretrained("branching_sprites_clock_motion").eval()
-    fc = model.filter_config
+    fc = SWBWorldModel.from_pretrained(name).filter_config
     assert fc.imagination_velocity_std == (0.0, 0.0) and fc.velocity_smoothing == 0.0
     rate = {}
-    for label, name, K in (("motion", "branching_sprites_clock_motion", 4), ("motion K=1", "branching_sprites_clock_motion", 1),
-                           ("file prior", "branching_sprites_clock", 4)):
+    for label, file, K in (("motion", name, 4), ("motion K=1", name, 1), ("file prior", base, 4)):
         torch.manual_seed(0)
-        m = SWBWorldModel.from_pretrained(name).eval()
+        m = SWBWorldModel.from_pretrained(file).eval()
         m.filter_config = dataclasses.replace(m.filter_config, imagination_velocity_std=(0.0, 0.0), velocity_smoothing=0.0)
         rate[label] = tracking_figures(m, episodes, num_particles=K, seed=0)["imagination_hit_rate"]
     assert rate["motion"] > 0.45, rate

@@ -47,6 +47,9 @@ PRETRAINED: dict[str, Pretrained] = {p.name: p for p in (
     Pretrained("branching_sprites_clock", "SWB", "sprites", _SPRITES,
                "branching_sprites_colour with a learned appearance clock: hidden sprites' current colour "
                "imagined (docs/experiments/appearance.md)"),
+    Pretrained("branching_sprites_motion", "SWB", "sprites", _SPRITES,
+               "branching_sprites with a learned branch motion prior instead of the hand-set walk (grey; "
+               "docs/experiments/imagination.md)"),
     Pretrained("branching_sprites_clock_motion", "SWB", "sprites", _SPRITES,
                "branching_sprites_clock with a learned branch motion prior: hidden sprites imagined without "
                "the hand-set walk (docs/experiments/imagination.md)"),
