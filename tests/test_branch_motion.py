@@ -140,7 +140,7 @@ def fitted(branches: int, runs: TensorDict) -> tuple[SWBWorldModel, dict]:
     torch.manual_seed(0)
     model = with_branch_motion(SWBWorldModel(CFG), branches, 16)
     report = fit_branch_motion(model, None, runs=runs, iterations=250, window=20, batch_size=64, lr=3e-3,
-                               progress=False)
+                               outlier=0.0, progress=False)  # the synthetic runs hold no jumps
     return model, report
 
 
