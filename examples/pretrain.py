@@ -209,7 +209,9 @@ def fit_motion(model, dataset, motion: DictConfig, seed: int, out: Path, *, prog
     t1 = time.time()
     E = min(int(motion.episodes), dataset.batch_size[0])
     actions = previous_actions(dataset["action"][:E]) if model.config.num_actions > 0 else None
-    model = with_branch_motion(model, int(motion.branches), int(motion.hidden_dim))
+    model = with_branch_motion(model, int(motion.branches), int(motion.hidden_dim), kind=str(motion.get("kind", "phase")),
+                               context=int(motion.get("context", 0)), context_size=float(motion.get("context_size", 0.5)),
+                               what=bool(motion.get("what", False)))
     model.filter_config = dataclasses.replace(model.filter_config, imagination_velocity_std=(0.0, 0.0),
                                               velocity_smoothing=0.0)
     report = fit_branch_motion(model, dataset["pixels"][:E], actions, iterations=int(motion.iterations),
@@ -304,9 +306,17 @@ def run(cfg: DictConfig, rank: int = 0, size: int = 1) -> None:
         tcfg = TrainConfig(**{**OmegaConf.to_container(cfg.train), "space_iterations": 0})
     refit = cfg.get("refit", {})
     for stage in ("clock", "motion"):
-        if cfg.get(stage, {}).get("iterations", 0) > 0 and (kind != "swb" or config.background):
-            raise ValueError(f"{stage}.iterations > 0 needs model.kind=swb and a model without the background module "
-                             f"(its sequences come from one-particle runs, collect_file_runs)")
+        if cfg.get(stage, {}).get("iterations", 0) > 0 and kind != "swb":
+            raise ValueError(f"{stage}.iterations > 0 needs model.kind=swb (its sequences come from the SWB filter's "
+                             f"one-particle runs, collect_file_runs)")
+    motion_cfg = cfg.get("motion", {})
+    if motion_cfg.get("iterations", 0) > 0:  # refused now, not after training
+        if motion_cfg.get("kind", "phase") not in ("phase", "step"):
+            raise ValueError(f"motion.kind must be 'phase' or 'step', got {motion_cfg.get('kind')!r}")
+        if motion_cfg.get("context", 0) and not (config.background and motion_cfg.get("kind") == "step"):
+            raise ValueError("motion.context > 0 needs motion.kind=step and a model with the background module")
+        if motion_cfg.get("what", False) and motion_cfg.get("kind") != "step":
+            raise ValueError("motion.what=true needs motion.kind=step")
     if cfg.resume and not refit.get("checkpoint"):  # other settings than the run's: refused now, before any work
         state_path = out / "train_state.pt"
         if not state_path.exists():

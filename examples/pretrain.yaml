@@ -75,6 +75,11 @@ motion:                          # after the clock: fit a branch motion prior (a
   window: 30                     # steps of each visible stretch
   bridge: 3                      # gaps of <= this many steps inside a stretch are interpolated
   outlier: 0.05                  # > 0: each fitted step scored under (1 - e) N + e / 4 (the filter's rare jumps)
+  kind: phase                    # phase: one branch drawn per hidden phase (BranchMotion); step: a mixture of B moves at
+                                 # every hidden step (StepMotion), for objects that choose again at every junction
+  context: 0                     # step only: the side in pixels of the background crop around the file it reads (0: none)
+  context_size: 0.5              # that crop's side as a fraction of the image
+  what: false                    # step only: the motion also reads the file's what (objects that look different move differently)
 probe:                           # model.kind=aesmc only: the supervised position read-out
   episodes: 200
   iterations: 2000

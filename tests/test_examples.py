@@ -215,6 +215,18 @@ def test_pretrain_refuses_a_test_override_that_is_not_a_filter_setting_before_an
         assert not (tmp_path / "ds").exists()  # refused before recording
 
 
+def test_pretrain_refuses_a_motion_context_without_the_background_before_any_work(tmp_path):
+    """motion.context > 0 reads the background image: the sprite config (no background module) is
+    refused when the job starts, naming motion.context, before data is recorded."""
+    cmd = [sys.executable, str(ROOT / "examples" / "pretrain.py"), "motion.iterations=5", "motion.kind=step",
+           "motion.context=8", f"data.path={tmp_path}/ds", f"out={tmp_path}/run", "logger=none", "progress=false",
+           f"hydra.run.dir={tmp_path}/hydra"]
+    res = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    assert res.returncode != 0
+    assert "motion.context > 0 needs motion.kind=step and a model with the background module" in res.stderr, res.stderr[-2000:]
+    assert not (tmp_path / "ds").exists()
+
+
 def test_plan_example_plans_and_draws_the_imagined_futures(tmp_path):
     """examples/plan.py with a tiny model and a reward head that pays for action 2: every step takes it,
     the GIF shows the futures over the frames, the summary holds the returns."""

@@ -94,6 +94,10 @@ class SWBConfig:
     appearance_clock_dim: int = 0  #: > 0: a hidden file's `what` follows a learned per-file recurrent predictor of this state size (:class:`~torchrl_swb.nn.dynamics.AppearanceClock`, fitted after pretraining by :func:`~torchrl_swb.refit.fit_appearance_clock`); 0: the paper's prior
     branch_motion: int = 0  #: B > 0: a hidden file's position follows one of B learned recurrent trajectories, its branch drawn once per hidden phase (:class:`~torchrl_swb.nn.dynamics.BranchMotion`, fitted after pretraining by :func:`~torchrl_swb.refit.fit_branch_motion`); 0: the file prior imagines the position (the paper)
     branch_motion_dim: int = 64  #: C: the state size of each branch of :class:`~torchrl_swb.nn.dynamics.BranchMotion` (used when ``branch_motion`` > 0)
+    branch_motion_kind: str = "phase"  #: "phase": :class:`~torchrl_swb.nn.dynamics.BranchMotion` (B branches, one drawn per hidden phase); "step": :class:`~torchrl_swb.nn.dynamics.StepMotion` (a mixture of B components over every hidden step's move)
+    branch_motion_context: int = 0  #: "step" only: g > 0 feeds the motion a g × g crop of the background image around the file (needs ``background``); 0: positions only
+    branch_motion_context_size: float = 0.5  #: the side of that crop as a fraction of the image
+    branch_motion_what: bool = False  #: "step" only: the motion also reads the file's `what` at every step (so objects that look different can move differently)
 
     def __post_init__(self) -> None:
         if not isinstance(self.background_grid, int) or self.background_grid < 0:
@@ -127,10 +131,20 @@ class SWBConfig:
         C = self.appearance_clock_dim
         if not isinstance(C, int) or isinstance(C, bool) or C < 0:
             raise ValueError(f"appearance_clock_dim must be an int >= 0, got {C!r}")
-        for name, lo in (("branch_motion", 0), ("branch_motion_dim", 1)):
+        for name, lo in (("branch_motion", 0), ("branch_motion_dim", 1), ("branch_motion_context", 0)):
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < lo:
                 raise ValueError(f"{name} must be an int >= {lo}, got {v!r}")
+        if self.branch_motion_kind not in ("phase", "step"):
+            raise ValueError(f"branch_motion_kind must be 'phase' or 'step', got {self.branch_motion_kind!r}")
+        if self.branch_motion_what and self.branch_motion_kind != "step":
+            raise ValueError("branch_motion_what needs branch_motion_kind='step' (BranchMotion reads positions only)")
+        if self.branch_motion_context and self.branch_motion_kind != "step":
+            raise ValueError("branch_motion_context > 0 needs branch_motion_kind='step' (BranchMotion reads no context)")
+        if self.branch_motion_context and not self.background:
+            raise ValueError("branch_motion_context > 0 needs background=True (the context is a crop of the background image)")
+        if not 0 < self.branch_motion_context_size <= 2:
+            raise ValueError(f"branch_motion_context_size must be in (0, 2], got {self.branch_motion_context_size!r}")
 
     def departures(self) -> dict:
         """The departures from the paper this config takes: ``{field: value}`` of the :data:`DEPARTURES`

@@ -497,7 +497,8 @@ class SampleStage:
         visible files unchanged. The result is a mixture of max(M, B) components for every file
         (M = 1 for a single-Gaussian prior): the smaller side is padded with copies of its first
         component at weight 0."""
-        log_r, loc, scale = self.motion.next_position(files[keys.BRANCH_MOTION], wrap_x=self.wrap_x)
+        log_r, loc, scale = self.motion.next_position(files[keys.BRANCH_MOTION], position=files[keys.POSITION],
+                                                      wrap_x=self.wrap_x)
         v = loc - files[keys.POSITION].unsqueeze(-2)  # [*B, K, N, Bm, 2]
         if self.wrap_x:
             v = torch.cat((wrap_coordinate(v[..., :1]), v[..., 1:]), -1)
@@ -508,6 +509,8 @@ class SampleStage:
         (p_logits, p_loc, p_scale), (m_logits, m_loc, m_scale) = (_pad_mixture(*mix, size),
                                                                   _pad_mixture(log_r, v, scale, size))
         hidden = hidden_files(files)[..., None]  # [*B, K, N, 1]
+        if self.motion.predicts_first_hidden_step:  # every active file: the mixture draws a vanishing file too
+            hidden = (files[keys.ID] > 0)[..., None]
         out = MixtureFileStats(prior.loc, prior.scale, prior.vis_logits, torch.where(hidden, m_logits, p_logits),
                                torch.where(hidden[..., None], m_loc, p_loc), torch.where(hidden[..., None], m_scale, p_scale))
         return with_mixture_moments(out)
@@ -548,9 +551,11 @@ class SampleStage:
                             eps=eps, uniform=uniform, generator=generator, prior_visible=prior_visible,
                             wrap_x=self.wrap_x, clamp_position=self.clamp_position, mix_uniform=mix_uniform)
 
-    def commit(self, files: TensorDict, s, next_id: torch.Tensor, dynamics_state=None) -> tuple[TensorDict, torch.Tensor]:
+    def commit(self, files: TensorDict, s, next_id: torch.Tensor, dynamics_state=None,
+               background: torch.Tensor | None = None) -> tuple[TensorDict, torch.Tensor]:
         """Ids, the deletion rules and the RNN update after a sample. Inactive files (id 0 after the
-        rules) are reset to the initial state.
+        rules) are reset to the initial state. ``background`` ``[*B, K, C, H, W]``: the step's
+        background image, which a motion prior with a context reads around each new position.
 
         ``max_hidden_steps`` H > 0 (not in the paper): a file invisible now whose counter of
         invisible steps before this step is >= H (so it would be hidden for H + 1 steps) is
@@ -584,9 +589,14 @@ class SampleStage:
                                                            reset=ids == 0, active=active)
         if self.motion is not None:
             was_visible = files[keys.VISIBLE] & (ids > 0)
+            context = None
+            if self.motion.reads_context:
+                if self.motion.context and background is None:
+                    raise ValueError("the motion prior reads the background image: commit(..., background=image)")
+                context = self.motion.crop_context(background, s.position, what=s.what)
             new[keys.BRANCH_MOTION] = self.motion.update(
                 s.position, visible, files[keys.BRANCH_MOTION], was_visible=was_visible,
-                was_hidden=hidden_files(files), active=active, wrap_x=self.wrap_x)
+                was_hidden=hidden_files(files), active=active, wrap_x=self.wrap_x, context=context)
         return new, next_id
 
     def smoothed(self, files: TensorDict, velocity: torch.Tensor, visible: torch.Tensor,
@@ -794,7 +804,7 @@ class BeliefFilter:
         prior, prior_vis = self.sample.priors(prior, files)
         s = self.sample.draw(prior, post, position_prev, eps=eps, uniform=uniform, generator=generator,
                              prior_visible=prior_vis, mix_uniform=mix_uniform)
-        new_files, next_id = self.sample.commit(files, s, prev[NEXT_ID])
+        new_files, next_id = self.sample.commit(files, s, prev[NEXT_ID], background=None if bg is None else bg.image)
         # 8. render and weigh
         bg_image = None if bg is None else bg.image
         if render:
@@ -832,7 +842,7 @@ class BeliefFilter:
         e = self.dynamics.embed(state, files, bg, action)
         prior, prior_vis = self.sample.priors(self.dynamics.prior(e, files), files)
         s = self.sample.draw(prior, None, files[keys.POSITION], generator=generator, prior_visible=prior_vis)
-        new_files, next_id = self.sample.commit(files, s, belief[NEXT_ID])
+        new_files, next_id = self.sample.commit(files, s, belief[NEXT_ID], background=None if bg is None else bg.image)
         frame = self.weigh.render(new_files, None if bg is None else bg.image) if render else None
         out = belief.clone(False)
         out[keys.FILES], out[NEXT_ID] = new_files, next_id

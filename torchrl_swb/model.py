@@ -42,7 +42,7 @@ from .filter import (  # noqa: F401  (shape_match_logits, exclusive_matches, Ste
     shape_match_logits,
 )
 from .nn.background import Background
-from .nn.dynamics import (AppearanceClock, BranchMotion, FileInteraction, FileRNN, PosteriorHead, PriorHead, file_features,
+from .nn.dynamics import (AppearanceClock, BranchMotion, StepMotion, FileInteraction, FileRNN, PosteriorHead, PriorHead, file_features,
                           file_state_dim)
 from .nn.encoder import GridCells, GridEncoder, Slots, SpaceLoss
 from .nn.glimpse import GlimpseEncoder, GlimpseProposal
@@ -212,8 +212,13 @@ class SWBWorldModel(nn.Module):
         # built last, so a model without it draws the same initial weights as before it existed
         self.appearance_clock = AppearanceClock(c.what_dim, hidden_dim=c.appearance_clock_dim, mlp_dim=c.mlp_dim) \
             if c.appearance_clock_dim > 0 else None
-        self.branch_motion = BranchMotion(c.branch_motion, hidden_dim=c.branch_motion_dim, mlp_dim=c.mlp_dim) \
-            if c.branch_motion > 0 else None
+        self.branch_motion = None
+        if c.branch_motion > 0 and c.branch_motion_kind == "step":
+            self.branch_motion = StepMotion(c.branch_motion, hidden_dim=c.branch_motion_dim, mlp_dim=c.mlp_dim,
+                                            context=c.branch_motion_context, context_size=c.branch_motion_context_size,
+                                            channels=3, what_dim=c.what_dim if c.branch_motion_what else 0)
+        elif c.branch_motion > 0:
+            self.branch_motion = BranchMotion(c.branch_motion, hidden_dim=c.branch_motion_dim, mlp_dim=c.mlp_dim)
         self.filter_config = FilterConfig() if filter_config is None else filter_config
 
     def __setattr__(self, name, value):
@@ -290,7 +295,7 @@ class SWBWorldModel(nn.Module):
         if c.appearance_clock_dim > 0:
             files[keys.APPEARANCE_CLOCK] = z(c.appearance_clock_dim)
         if c.branch_motion > 0:
-            files[keys.BRANCH_MOTION] = z(c.branch_motion, c.branch_motion_dim + 3)
+            files[keys.BRANCH_MOTION] = z(*self.branch_motion.state_shape)
         belief = TensorDict(
             {keys.FILES: files, keys.LOG_WEIGHTS: torch.full(B + (K,), -math.log(K), device=dev),
              NEXT_ID: torch.ones(B + (K,), dtype=torch.long, device=dev)},

@@ -47,6 +47,9 @@ from .model import SWBWorldModel
 from .nn._checks import normal_log_prob
 from .nn.dynamics import mixture_log_prob, velocity_mixture, wrap_coordinate
 
+#: the runs' field of a context-reading motion prior's background crops (:func:`collect_file_runs`)
+MOTION_CONTEXT = "motion_context"
+
 __all__ = ["collect_visible_transitions", "prior_nll", "refit_prior", "collect_file_runs", "open_loop_anchors",
            "open_loop_nll", "with_appearance_clock", "clock_nll", "fit_appearance_clock"]
 
@@ -179,6 +182,8 @@ def refit_prior(model: SWBWorldModel, pixels, actions=None, *, iterations: int =
     report = {"transitions": P, "iterations": iterations}
     ol = None
     if horizon > 0:
+        if model.background is not None:
+            raise NotImplementedError("the open-loop refit does not roll a background state (a model with background=True)")
         runs = collect_file_runs(model, pixels, actions, generator=g, progress=progress)
         anchors = open_loop_anchors(runs)
         if len(anchors) == 0:
@@ -227,17 +232,24 @@ def refit_prior(model: SWBWorldModel, pixels, actions=None, *, iterations: int =
 # ------------------------------------------------------------------ the open-loop (multi-step) refit
 @torch.no_grad()
 def collect_file_runs(model: SWBWorldModel, pixels, actions=None, *, batch_episodes: int = 20,
-                      generator: torch.Generator | None = None, progress: bool = True) -> TensorDict:
+                      generator: torch.Generator | None = None, progress: bool = True, motion=None) -> TensorDict:
     """Filter ``pixels [E, T, ...]`` with one particle (eval mode) and keep every step's files:
     a TensorDict ``[E, T, N]`` (the files after step t). One particle has no resampling, so each
     episode's files form one chain: a file's later states are its own (the open-loop refit's
-    targets). ``actions [E, T]`` (a_{t-1} with x_t, as the filter reads them) are not stored."""
+    targets). ``actions [E, T]`` (a_{t-1} with x_t, as the filter reads them) are not stored.
+    When ``motion`` (default: the model's motion prior) reads a context
+    (:class:`~torchrl_swb.nn.dynamics.StepMotion` with ``context`` or ``what_dim`` > 0), the runs
+    also hold ``MOTION_CONTEXT`` ``[E, T, N, F]`` (float16): its ``crop_context`` of the step (the
+    rendered background around each file's position, the file's `what`), so that a model without
+    the prior can filter the runs a new prior is fitted on."""
     from tqdm.auto import tqdm
 
     if not isinstance(pixels, torch.Tensor) or pixels.dim() < 5:
         raise ValueError(f"pixels must be a tensor [E, T, ...] of episodes, got {getattr(pixels, 'shape', pixels)!r}")
-    if model.background is not None:
-        raise NotImplementedError("the open-loop refit does not roll a background state (a model with background=True)")
+    motion = model.branch_motion if motion is None else motion
+    with_context = motion is not None and motion.reads_context
+    if with_context and motion.context and model.background is None:
+        raise ValueError("a context-reading motion prior needs a model with the background module (background=True)")
     was_training = model.training
     model.eval()
     out = []
@@ -250,7 +262,13 @@ def collect_file_runs(model: SWBWorldModel, pixels, actions=None, *, batch_episo
             for t in range(T):
                 a = None if actions is None else actions[b0:b0 + batch_episodes, t]
                 belief, _ = model.filter_step(belief, px[:, t], a, generator=generator)
-                steps.append(belief[keys.FILES][:, 0])  # [E_b, N]
+                files = belief[keys.FILES][:, 0]  # [E_b, N]
+                if with_context:
+                    image = model.background.render(belief[keys.BACKGROUND]) if motion.context else None  # [E_b, 1, C, H, W]
+                    files = files.clone(False)
+                    files[MOTION_CONTEXT] = motion.crop_context(image, belief[keys.FILES, keys.POSITION],
+                                                                what=belief[keys.FILES, keys.WHAT])[:, 0].half()
+                steps.append(files)
             out.append(torch.stack(steps, 1))  # [E_b, T, N]
     finally:
         model.train(was_training)
@@ -573,16 +591,24 @@ def fit_appearance_clock(model: SWBWorldModel, pixels, actions=None, *, iteratio
 
 
 # ------------------------------------------------------------------ the branch motion prior
-def with_branch_motion(model: SWBWorldModel, branches: int = 4, hidden_dim: int = 64) -> SWBWorldModel:
-    """A copy of ``model`` with an (untrained) branch motion prior of ``branches`` B and state size
-    ``hidden_dim``: the config's ``branch_motion`` / ``branch_motion_dim`` set, every other weight
-    and the filter config copied. A model with a prior of those sizes keeps its weights."""
+def with_branch_motion(model: SWBWorldModel, branches: int = 4, hidden_dim: int = 64, *, kind: str = "phase",
+                       context: int = 0, context_size: float = 0.5, what: bool = False) -> SWBWorldModel:
+    """A copy of ``model`` with an (untrained) motion prior of ``branches`` B and state size
+    ``hidden_dim``: the config's ``branch_motion`` / ``branch_motion_dim`` / ``branch_motion_kind``
+    / ``branch_motion_context`` / ``branch_motion_context_size`` set (``kind="step"``:
+    :class:`~torchrl_swb.nn.dynamics.StepMotion`, B mixture components, reading a ``context`` ×
+    ``context`` crop of the background, and with ``what`` the file's `what`:
+    ``branch_motion_what``), every other weight and the filter config copied. A model with a prior
+    of those settings keeps its weights."""
     for name, v in (("branches", branches), ("hidden_dim", hidden_dim)):
         if not isinstance(v, int) or isinstance(v, bool) or v < 1:
             raise ValueError(f"{name} must be a positive int, got {v!r}")
     c = model.config
-    same = (c.branch_motion, c.branch_motion_dim) == (branches, hidden_dim)
-    new = SWBWorldModel(c.replace(branch_motion=branches, branch_motion_dim=hidden_dim), model.filter_config)
+    settings = dict(branch_motion=branches, branch_motion_dim=hidden_dim, branch_motion_kind=kind,
+                    branch_motion_context=context, branch_motion_context_size=float(context_size),
+                    branch_motion_what=bool(what))
+    same = all(getattr(c, k) == v for k, v in settings.items())
+    new = SWBWorldModel(c.replace(**settings), model.filter_config)
     weights = {k: v for k, v in model.state_dict().items() if not k.startswith("branch_motion.") or same}
     missing, unexpected = new.load_state_dict(weights, strict=False)
     if unexpected or any(not k.startswith("branch_motion.") for k in missing):
@@ -590,45 +616,72 @@ def with_branch_motion(model: SWBWorldModel, branches: int = 4, hidden_dim: int 
     return new.to(model._device())
 
 
-def motion_windows(runs: TensorDict, length: int, *, bridge: int = 3, wrap_x: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+def motion_windows(runs: TensorDict, length: int, *, bridge: int = 3, wrap_x: bool = False,
+                   min_hidden: int = 0) -> tuple[torch.Tensor, ...]:
     """From :func:`collect_file_runs`' ``runs [E, T, N]``: every stretch over which a file is seen
     with one id, cut at ``length`` steps: ``position [W, L, 2]`` and ``alive [W, L]`` (contiguous
     from the start), one row per stretch of >= 3 steps. Gaps of at most ``bridge`` steps inside a
     stretch (the one-particle filter often loses a visible sprite for a step or two) are filled by
     linear interpolation between the positions around them (x the shortest way with ``wrap_x``)
-    and count as seen; a longer gap ends the stretch."""
+    and count as seen; a longer gap ends the stretch. Runs with ``MOTION_CONTEXT`` also give the
+    context of every window step ``[W, L, F]`` (float32; a filled gap takes the step before it).
+    ``min_hidden`` H > 0 keeps only the stretches of ids that are hidden for >= H steps in a row
+    somewhere in their episode: the prior is for objects that vanish, and one that never does
+    (the maze's agent, whose blocked moves stand still) would teach it motions hidden objects
+    do not make."""
     ids, vis, pos = runs[keys.ID].cpu(), runs[keys.VISIBLE].cpu(), runs[keys.POSITION].cpu()
+    ctx = runs[MOTION_CONTEXT].cpu() if MOTION_CONTEXT in runs.keys() else None
     E, T, N = ids.shape
     L = min(length, T)
-    out_p, out_a = [], []
+    out_p, out_a, out_c = [], [], ([] if ctx is not None else None)
     seen = (vis & (ids > 0)).tolist()
     idl = ids.tolist()
+    hidden = (~vis & (ids > 0)).tolist()
     for e in range(E):
+        vanishing = None
+        if min_hidden > 0:  # the ids hidden for >= min_hidden steps in a row in this episode
+            vanishing, run = set(), {}
+            for t in range(T):
+                for n in range(N):
+                    key = (n, idl[e][t][n])
+                    run[key] = run.get(key, 0) + 1 if hidden[e][t][n] else 0
+                    if run[key] >= min_hidden:
+                        vanishing.add(key)
         for n in range(N):
             stretch: list[int] = []
             for t in range(T):
-                if not seen[e][t][n]:
+                if not seen[e][t][n] or (vanishing is not None and (n, idl[e][t][n]) not in vanishing):
                     continue
                 if stretch and idl[e][t][n] == idl[e][stretch[-1]][n] and t - stretch[-1] - 1 <= bridge:
                     stretch.append(t)
                     continue
                 if stretch:
-                    _add_stretch(pos[e, :, n], stretch, L, wrap_x, out_p, out_a)
+                    _add_stretch(pos[e, :, n], stretch, L, wrap_x, out_p, out_a,
+                                 None if ctx is None else ctx[e, :, n], out_c)
                 stretch = [t]
             if stretch:
-                _add_stretch(pos[e, :, n], stretch, L, wrap_x, out_p, out_a)
+                _add_stretch(pos[e, :, n], stretch, L, wrap_x, out_p, out_a, None if ctx is None else ctx[e, :, n], out_c)
     if not out_p:
-        return pos.new_zeros(0, L, 2), torch.zeros(0, L, dtype=torch.bool)
-    return torch.stack(out_p), torch.stack(out_a)
+        empty = (pos.new_zeros(0, L, 2), torch.zeros(0, L, dtype=torch.bool))
+        return empty if ctx is None else empty + (pos.new_zeros(0, L, ctx.shape[-1]),)
+    out = (torch.stack(out_p), torch.stack(out_a))
+    return out if ctx is None else out + (torch.stack(out_c),)
 
 
-def _add_stretch(track: torch.Tensor, stretch: list, L: int, wrap_x: bool, out_p: list, out_a: list) -> None:
-    """One window from the seen steps ``stretch`` of ``track [T, 2]``: gaps interpolated, cut at L."""
+def _add_stretch(track: torch.Tensor, stretch: list, L: int, wrap_x: bool, out_p: list, out_a: list,
+                 context: torch.Tensor | None = None, out_c: list | None = None) -> None:
+    """One window from the seen steps ``stretch`` of ``track [T, 2]``: gaps interpolated, cut at L
+    (``context [T, F]``: a gap step takes the seen step's before it)."""
     t0 = stretch[0]
     steps = [t for t in stretch if t - t0 < L]
     n = steps[-1] - t0 + 1
     if n < 3:
         return
+    if context is not None:
+        c = context.new_zeros(L, context.shape[-1], dtype=torch.float32)
+        for a, b in zip(steps, steps[1:] + [steps[-1] + 1]):
+            c[a - t0: b - t0] = context[a].float()
+        out_c.append(c)
     p = track.new_zeros(L, 2)
     for a, b in zip(steps, steps[1:] + [None]):
         p[a - t0] = track[a]
@@ -646,17 +699,19 @@ def _add_stretch(track: torch.Tensor, stretch: list, L: int, wrap_x: bool, out_p
 
 
 def motion_nll(motion, position: torch.Tensor, alive: torch.Tensor, hide_at: torch.Tensor, *,
-               wrap_x: bool = False, outlier: float = 0.0) -> torch.Tensor:
+               wrap_x: bool = False, outlier: float = 0.0, context: torch.Tensor | None = None) -> torch.Tensor:
     """Mean nll (nats per scored coordinate) of a branch motion prior on windows ``position
     [W, L, 2]`` / ``alive [W, L]`` played as the filter runs it: the file is seen up to step
     ``hide_at [W]`` (exclusive), hidden from it on (its position there is the target, as the
     file prior's draw stands near it), and every later alive step is a target the prior does
     not see. The states are updated by ``motion.update`` itself, whose log weights after the span
     are log π_b + Σ_k log N(y_k; μ^b_k, σ^b_k); the window's likelihood is their logsumexp over
-    the branches (exact, no sampling)."""
+    the branches (exact, no sampling). A :class:`~torchrl_swb.nn.dynamics.StepMotion` is scored
+    the same way, teacher-forced (its state reads the window's positions and ``context [W, L, F]``),
+    its first hidden step scored too (it draws that step)."""
     W, L, _ = position.shape
-    B = motion.branches
-    state = position.new_zeros(W, B, motion.state_dim)
+    state = position.new_zeros(W, *motion.state_shape)
+    first = getattr(motion, "predicts_first_hidden_step", False)  # the vanishing step is the prior's too
     was_vis = torch.zeros(W, dtype=torch.bool, device=position.device)
     was_hid = torch.zeros_like(was_vis)
     on = torch.ones_like(was_vis)
@@ -665,22 +720,23 @@ def motion_nll(motion, position: torch.Tensor, alive: torch.Tensor, hide_at: tor
         live = alive[:, t]
         vis = hide_at > t
         new = motion.update(position[:, t], vis, state, was_visible=was_vis, was_hidden=was_hid, active=on,
-                            wrap_x=wrap_x, outlier=outlier)
+                            wrap_x=wrap_x, outlier=outlier, context=None if context is None else context[:, t])
         state = torch.where(live[:, None, None], new, state)
-        scored = scored + (live & (hide_at < t)).sum()
+        scored = scored + (live & ((hide_at <= t) if first else (hide_at < t))).sum()
         was_vis, was_hid = torch.where(live, vis, was_vis), torch.where(live, ~vis, was_hid)
     return -torch.logsumexp(state[..., -1], -1).sum() / (2 * scored.clamp_min(1))
 
 
 def fit_branch_motion(model: SWBWorldModel, pixels, actions=None, *, iterations: int = 3000, window: int = 30,
-                      bridge: int = 3, outlier: float = 0.05, batch_size: int = 128, lr: float = 1e-3, holdout: float = 0.1, seed: int = 0,
+                      bridge: int = 3, outlier: float = 0.05, min_hidden: int = 0, batch_size: int = 128, lr: float = 1e-3, holdout: float = 0.1, seed: int = 0,
                       runs: TensorDict | None = None, progress: bool = True) -> dict:
     """Fit ``model.branch_motion`` (in place; everything else frozen) to the filter's positions.
 
     The training episodes ``pixels [E, T, ...]`` are filtered with one particle
     (:func:`collect_file_runs`; or pass ``runs``); every visible run of a file is a window of up
     to ``window`` steps (:func:`motion_windows`, gaps of <= ``bridge`` steps filled), and each window plays a hidden phase from a
-    random step ``a`` in [1, len − 2] to its end while the targets are still seen
+    random step ``a`` in [1, len − 2] to its end while the targets are still seen (with
+    ``min_hidden`` > 0 only the windows of ids that vanish, :func:`motion_windows`)
     (:func:`motion_nll`; the filter's exact use, the branches summed out; ``outlier`` ε > 0 scores
     each step under (1 − ε) N + ε / 4, so that the filter's rare jumps do not widen σ). Adam with a cosine decay
     of ``lr``; the last ``holdout`` share of the episodes measures ``before`` / ``after`` (nats per
@@ -713,8 +769,8 @@ def fit_branch_motion(model: SWBWorldModel, pixels, actions=None, *, iterations:
     E = runs.batch_size[0]
     n_val = int(holdout * E)
     wrap = model.filter_config.wrap_x
-    fit_w = motion_windows(runs[: E - n_val], window, bridge=bridge, wrap_x=wrap)
-    val_w = motion_windows(runs[E - n_val:], window, bridge=bridge, wrap_x=wrap) if n_val else fit_w
+    fit_w = motion_windows(runs[: E - n_val], window, bridge=bridge, wrap_x=wrap, min_hidden=min_hidden)
+    val_w = motion_windows(runs[E - n_val:], window, bridge=bridge, wrap_x=wrap, min_hidden=min_hidden) if n_val else fit_w
     if len(fit_w[0]) == 0:
         raise ValueError("no file is seen for three steps in a row in the episodes: nothing to fit the motion on")
     dev = model._device()
@@ -723,6 +779,10 @@ def fit_branch_motion(model: SWBWorldModel, pixels, actions=None, *, iterations:
     def spans(alive, gen):  # a in [1, len - 2]
         length = alive.sum(1).cpu()
         return (1 + (torch.rand(len(length), generator=gen) * (length - 2).to(torch.float32)).long()).to(dev)
+
+    def nll(w, hide_at):
+        return motion_nll(motion, w[0], w[1], hide_at, wrap_x=wrap, outlier=outlier,
+                          context=w[2] if len(w) > 2 else None)
 
     val_spans = spans(val_w[1], torch.Generator().manual_seed(seed + 1))
     was = [p.requires_grad for p in model.parameters()]
@@ -734,19 +794,19 @@ def fit_branch_motion(model: SWBWorldModel, pixels, actions=None, *, iterations:
     report = {"windows": len(fit_w[0]), "iterations": iterations}
     try:
         with torch.no_grad():
-            report["before"] = motion_nll(motion, *val_w, val_spans, wrap_x=wrap, outlier=outlier).item()
+            report["before"] = nll(val_w, val_spans).item()
         for it in tqdm(range(iterations), desc="branch motion", disable=not progress):
             for group in opt.param_groups:
                 group["lr"] = lr * 0.5 * (1 + math.cos(math.pi * it / max(iterations, 1)))
             i = torch.randint(len(fit_w[0]), (batch_size,), generator=g).to(dev)
             batch = tuple(x[i] for x in fit_w)
-            loss = motion_nll(motion, *batch, spans(batch[1], g), wrap_x=wrap, outlier=outlier)
+            loss = nll(batch, spans(batch[1], g))
             opt.zero_grad()
             loss.backward()
             torch.nn.utils.clip_grad_norm_(motion.parameters(), 5.0)
             opt.step()
         with torch.no_grad():
-            report["after"] = motion_nll(motion, *val_w, val_spans, wrap_x=wrap, outlier=outlier).item()
+            report["after"] = nll(val_w, val_spans).item()
     finally:
         for p, r in zip(model.parameters(), was):
             p.requires_grad_(r)

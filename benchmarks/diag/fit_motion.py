@@ -2,6 +2,8 @@
 
     python benchmarks/diag/fit_motion.py branching_sprites_clock --out outputs/motion/b4.pt
     python benchmarks/diag/fit_motion.py branching_sprites_clock --out /tmp/m.pt --episodes 4 --iterations 5   # a smoke run
+    python benchmarks/diag/fit_motion.py maze --data data/maze_train --kind step --branches 5 --context 16 \
+        --what --bridge 0 --window 40 --runs outputs/motion/maze_runs.pt --out outputs/motion/maze_step.pt
 
 The model's other weights are kept; its filter settings too, but for the hand-set imagination
 switches (``imagination_velocity_std``, ``velocity_smoothing``), which are switched off: the prior
@@ -17,8 +19,8 @@ from tensordict import TensorDict
 
 from common import add_model_arg, load_model, make_parser
 from torchrl_swb import keys
-from torchrl_swb.data import load_dataset
-from torchrl_swb.refit import collect_file_runs, fit_branch_motion, with_branch_motion
+from torchrl_swb.data import load_dataset, previous_actions
+from torchrl_swb.refit import MOTION_CONTEXT, collect_file_runs, fit_branch_motion, with_branch_motion
 
 FIELDS = (keys.ID, keys.VISIBLE, keys.POSITION)
 
@@ -36,25 +38,39 @@ def main() -> None:
     p.add_argument("--window", type=int, default=30)
     p.add_argument("--bridge", type=int, default=3)
     p.add_argument("--outlier", type=float, default=0.05)
+    p.add_argument("--min-hidden", type=int, default=0,
+                   help="> 0: fit only on the ids hidden for this many steps in a row somewhere (objects that vanish)")
+    p.add_argument("--kind", choices=("phase", "step"), default="phase",
+                   help="phase: one branch per hidden phase (BranchMotion); step: a mixture at every step (StepMotion)")
+    p.add_argument("--context", type=int, default=0, help="step only: the background crop's side in pixels (0: none)")
+    p.add_argument("--context-size", type=float, default=0.5, help="the crop's side as a fraction of the image")
+    p.add_argument("--what", action="store_true", help="step only: the motion also reads the file's what")
     p.add_argument("--threads", type=int, default=1)
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     base = load_model(args.model)
     fc = dataclasses.replace(base.filter_config, imagination_velocity_std=(0.0, 0.0), velocity_smoothing=0.0)
-    model = with_branch_motion(base, args.branches, args.hidden_dim)
+    model = with_branch_motion(base, args.branches, args.hidden_dim, kind=args.kind, context=args.context,
+                               context_size=args.context_size, what=args.what)
     model.filter_config = fc
     cache = None if args.runs is None else Path(args.runs)
     if cache is not None and cache.is_file():
         d = torch.load(cache, weights_only=True)
         runs = TensorDict(d, batch_size=d[keys.ID].shape)[: args.episodes]
     else:
-        px = torch.as_tensor(load_dataset(args.data)["pixels"][: args.episodes])
-        runs = collect_file_runs(base, px, generator=torch.Generator().manual_seed(0))
+        data = load_dataset(args.data)
+        px = torch.as_tensor(data["pixels"][: args.episodes])
+        actions = None
+        if base.config.num_actions > 0:  # the filter reads a_{t-1} with x_t
+            actions = previous_actions(torch.as_tensor(data["action"][: args.episodes]))
+        # the model as it was filters; a context prior's runs keep its crops
+        runs = collect_file_runs(base, px, actions, generator=torch.Generator().manual_seed(0),
+                                 motion=model.branch_motion)
         if cache is not None:
             cache.parent.mkdir(parents=True, exist_ok=True)
-            torch.save({k: runs[k] for k in FIELDS}, cache)
+            torch.save({k: runs[k] for k in FIELDS + ((MOTION_CONTEXT,) if model.branch_motion.reads_context else ())}, cache)
     report = fit_branch_motion(model, None, runs=runs, iterations=args.iterations, window=args.window,
-                               bridge=args.bridge, outlier=args.outlier)
+                               bridge=args.bridge, outlier=args.outlier, min_hidden=args.min_hidden)
     print(json.dumps(report))
     print("wrote", model.save(Path(args.out)))
 

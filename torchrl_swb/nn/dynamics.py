@@ -34,6 +34,12 @@ file's position follows one of B learned recurrent trajectories, the branch draw
 phase (each step's draw is from the branches' posterior given the file's own imagined path, which
 is the same thing); fitted after pretraining (:func:`torchrl_swb.refit.fit_branch_motion`) by the
 exact likelihood, summed over the branches, of open-loop spans of the filter's own positions.
+
+Step motion (:class:`StepMotion`, ``SWBConfig.branch_motion_kind = "step"``; not in the paper): the
+same place in the filter, but a mixture over the *next step* at every hidden step, from a recurrent
+state that reads the file's own (imagined) path and, with ``branch_motion_context`` > 0, a crop of
+the background image around it; a world whose objects choose again at every junction (the maze's
+corridors) needs the choice per step, not once per hidden phase.
 """
 from __future__ import annotations
 
@@ -46,6 +52,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from ._checks import check_float, check_shape, normal_log_prob
+from .glimpse import crop
 
 __all__ = [
     "file_state_dim",
@@ -65,6 +72,7 @@ __all__ = [
     "FileRNN",
     "AppearanceClock",
     "BranchMotion",
+    "StepMotion",
     "assign_ids",
     "update_invisible_steps",
     "capacity_full",
@@ -960,6 +968,15 @@ class BranchMotion(nn.Module):
         """C + 3: the last dim of the per-file state ``[.., B, C + 3]``."""
         return self.hidden_dim + 3
 
+    @property
+    def state_shape(self) -> tuple[int, int]:
+        """``(B, C + 3)``: the per-file state's trailing shape."""
+        return (self.branches, self.state_dim)
+
+    context = 0  #: reads no background context (the interface of :class:`StepMotion`)
+    reads_context = False
+    predicts_first_hidden_step = False  #: the file prior draws the step a file vanishes at (π needs that step)
+
     def _split(self, state: torch.Tensor):
         _expect_shape("state", state, tuple(state.shape[:-2]) + (self.branches, self.state_dim), "[.., B, C + 3]")
         return state[..., : self.hidden_dim], state[..., self.hidden_dim: self.hidden_dim + 2], state[..., -1]
@@ -967,10 +984,12 @@ class BranchMotion(nn.Module):
     def _cell(self, x: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
         return self.cell(x.reshape(-1, x.shape[-1]), h.reshape(-1, self.hidden_dim)).view(*h.shape)
 
-    def next_position(self, state: torch.Tensor, *, wrap_x: bool = False) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def next_position(self, state: torch.Tensor, *, position: torch.Tensor | None = None,
+                      wrap_x: bool = False) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """``(log r [.., B], μ [.., B, 2], σ [.., B, 2])`` of the next position of a hidden file from
         its state ``[.., B, C + 3]``: the branches' normalised log posterior weights and each
-        branch's Gaussian (x wrapped into [-1, 1) with ``wrap_x``)."""
+        branch's Gaussian (x wrapped into [-1, 1) with ``wrap_x``). ``position`` is not read (each
+        branch rolls on its own mean; the argument is :class:`StepMotion`'s interface)."""
         h, mean, logw = self._split(state)
         eye = torch.eye(self.branches, dtype=h.dtype, device=h.device).expand(*h.shape[:-1], self.branches)
         delta, raw = (self.step_head(torch.cat((h, eye), -1)) + self.branch_offset).chunk(2, -1)
@@ -985,13 +1004,13 @@ class BranchMotion(nn.Module):
 
     def update(self, position: torch.Tensor, visible: torch.Tensor, state: torch.Tensor, *, was_visible: torch.Tensor,
                was_hidden: torch.Tensor, active: torch.Tensor, wrap_x: bool = False,
-               outlier: float = 0.0) -> torch.Tensor:
+               outlier: float = 0.0, context: torch.Tensor | None = None) -> torch.Tensor:
         """The state after step t from the file's drawn ``position [.., 2]``, ``visible [..]`` (bool),
         the state of t − 1 ``[.., B, C + 3]`` and the file's flags at t − 1 (``was_visible``: active
         and visible; ``was_hidden``: active and hidden, so its position now came from this prior);
         ``active`` [..]: the others are set to 0. ``outlier`` ε > 0 (fitting only): each hidden
         step's density in the log weights is (1 − ε) N + ε / 4 (uniform over the image), so a rare
-        jump of the filter's target does not widen σ; the filter uses 0."""
+        jump of the filter's target does not widen σ; the filter uses 0. ``context`` is not read."""
         check_float("position", position)
         dims = check_shape("position", position, (2,), "[.., 2]")
         for name, m in (("visible", visible), ("was_visible", was_visible), ("was_hidden", was_hidden),
@@ -1025,6 +1044,191 @@ class BranchMotion(nn.Module):
         start = self.branch_log_prior(shared)
         new_logw = torch.where(cont, logw + lp, torch.where((hidden & ~was_hidden)[..., None], start, torch.zeros_like(start)))
         out = torch.cat((new_h, new_mean, new_logw.unsqueeze(-1)), -1)
+        return out.masked_fill(~active[..., None, None], 0.0)
+
+
+class StepMotion(nn.Module):
+    """A learned autoregressive motion prior for hidden files: at every hidden step a mixture of M
+    Gaussians over the next step, from a recurrent state of the file's path and the background
+    around it (not in the paper).
+
+    At every step an active file's state reads its position, its visibility and (with
+    ``context`` g > 0) a g × g crop of the background image centred on the position, of side
+    ``context_size`` (a fraction of the image; the walls around it) and (with ``what_dim`` > 0) its
+    `what`: m_t = GRUCell([p_t, z^vis_t, f(crop_t), what_t], m_{t-1}), from 0 at its birth, the file's own state
+    continuing through a hidden phase and back (no reset on a return). A hidden file's next
+    position is p_{t+1} ~ Σ_j π_j N(p_t + Δ_j, σ_j) with (π, Δ, σ) = MLP(m_t): the mixture is
+    drawn again at every step from the state that read the file's own imagined path, so K
+    particles of a hidden file spread over the ways it may have taken (a corridor walk turns at
+    every junction; :class:`BranchMotion` draws its branch once per hidden phase). The mixture
+    also draws the step at which a file vanishes (from the state of its last visible step), so
+    the imagined path starts where the object was, not where the file prior's broad step lands. Fitted after
+    pretraining by :func:`torchrl_swb.refit.fit_branch_motion` on the same open-loop spans,
+    teacher-forced (the state reads the filter's positions of the span; each hidden step is
+    scored under the mixture of the step before).
+
+    The per-file state (``keys.BRANCH_MOTION``) is ``[.., 1, C + 3]``: the GRU state (C), the
+    position it last read (2) and the log density of the hidden steps so far (1), the layout
+    :class:`BranchMotion` uses with one branch, so that :func:`torchrl_swb.refit.motion_nll`
+    scores either.
+
+    Args:
+        components: M.
+
+    Keyword Args:
+        hidden_dim: C.
+        mlp_dim: width of the step MLP and of the context encoder.
+        min_std: floor of σ.
+        context: g, the crop side in pixels (0: no context; the model needs a background image).
+        context_size: the crop's side as a fraction of the image (1 = the whole image).
+        channels: the background image's channels.
+        what_dim: > 0: the state also reads the file's `what` of this size at every step.
+        init_spread: the components' means start evenly on a circle of this radius (so that
+            they can specialise).
+        init_std: σ at the start.
+
+    Example:
+        >>> _ = torch.manual_seed(0)
+        >>> motion = StepMotion(4, hidden_dim=8, context=4)
+        >>> state = torch.zeros(2, 3, *motion.state_shape)
+        >>> p, on = torch.rand(2, 3, 2) * 2 - 1, torch.ones(2, 3, dtype=torch.bool)
+        >>> bg = torch.rand(2, 3, 64, 64)   # [*B, C, H, W]: one background image per batch element
+        >>> ctx = motion.crop_context(bg, p)   # [2, 3, 3 * 4 * 4]
+        >>> state = motion.update(p, on, state, was_visible=~on, was_hidden=~on, active=on, context=ctx)
+        >>> logits, loc, scale = motion.next_position(state, position=p)
+        >>> logits.shape, loc.shape, bool(torch.allclose(logits.logsumexp(-1), torch.zeros(2, 3), atol=1e-6))
+        (torch.Size([2, 3, 4]), torch.Size([2, 3, 4, 2]), True)
+    """
+
+    def __init__(self, components: int, *, hidden_dim: int = 64, mlp_dim: int = 128, min_std: float = 5e-3,
+                 context: int = 0, context_size: float = 0.5, channels: int = 3, what_dim: int = 0,
+                 init_spread: float = 0.05, init_std: float = 0.05) -> None:
+        super().__init__()
+        for name, v, lo in (("components", components, 1), ("hidden_dim", hidden_dim, 1), ("mlp_dim", mlp_dim, 1),
+                            ("context", context, 0), ("channels", channels, 1), ("what_dim", what_dim, 0)):
+            if not isinstance(v, int) or isinstance(v, bool) or v < lo:
+                raise ValueError(f"{name} must be an int >= {lo}, got {v!r}")
+        if not 0 < context_size <= 2:
+            raise ValueError(f"context_size must be in (0, 2], got {context_size!r}")
+        self.components, self.hidden_dim, self.min_std = components, hidden_dim, float(min_std)
+        self.context, self.context_size, self.channels = context, float(context_size), channels
+        self.what_dim = what_dim
+        self.branches = 1  # the state layout of a one-branch BranchMotion
+        self.predicts_first_hidden_step = True  # the mixture also draws the step a file vanishes at
+        ctx_dim = 0
+        if context:
+            ctx_dim = 32
+            self.context_encoder = nn.Sequential(nn.Linear(channels * context * context, mlp_dim), nn.CELU(),
+                                                 nn.Linear(mlp_dim, ctx_dim))
+        self.cell = nn.GRUCell(3 + ctx_dim + what_dim, hidden_dim)
+        self.step_head = nn.Sequential(nn.Linear(hidden_dim, mlp_dim), nn.CELU(), nn.Linear(mlp_dim, 5 * components))
+        offset = torch.zeros(components, 5)
+        angle = 2 * math.pi * torch.arange(components) / components
+        if components > 1:
+            offset[:, 1], offset[:, 2] = init_spread * angle.cos(), init_spread * angle.sin()
+        offset[:, 3:] = math.log(math.expm1(init_std))
+        self.component_offset = nn.Parameter(offset)
+
+    @property
+    def state_dim(self) -> int:
+        """C + 3: the last dim of the per-file state ``[.., 1, C + 3]``."""
+        return self.hidden_dim + 3
+
+    @property
+    def state_shape(self) -> tuple[int, int]:
+        """``(1, C + 3)``: the per-file state's trailing shape."""
+        return (1, self.state_dim)
+
+    @property
+    def context_features(self) -> int:
+        """C_bg · g · g + D_what: the size of :meth:`crop_context`'s output (0: it reads nothing)."""
+        return self.channels * self.context * self.context + self.what_dim
+
+    @property
+    def reads_context(self) -> bool:
+        """Whether :meth:`update` needs ``context`` (a background crop, the file's `what`, or both)."""
+        return self.context_features > 0
+
+    def crop_context(self, image: torch.Tensor | None, position: torch.Tensor,
+                     what: torch.Tensor | None = None) -> torch.Tensor:
+        """What :meth:`update` reads besides the position, ``[*B, *S, C g g + D_what]``: the
+        flattened background crop around each ``position [*B, *S, 2]`` from ``image
+        [*B, C, H, W]`` (one image per leading index, the crops of any ``*S`` files; zeros
+        outside the image; with ``context`` > 0), then the file's ``what [*B, *S, D_what]``
+        (with ``what_dim`` > 0: the object's appearance, so that the prior can move a file by
+        what it is)."""
+        if not self.reads_context:
+            raise ValueError("this StepMotion reads no context (context = 0 and what_dim = 0)")
+        check_float("position", position)
+        parts = []
+        if self.context:
+            if image is None:
+                raise ValueError("this StepMotion reads a background crop: image must be given")
+            check_float("image", image)
+            size = position.new_full(position.shape, self.context_size)
+            parts.append(crop(image, torch.cat((position, size), -1), self.context).flatten(-3))  # [*B, *S, C g g]
+        if self.what_dim:
+            if what is None:
+                raise ValueError("this StepMotion reads the file's what: what must be given")
+            _expect_shape("what", what, tuple(position.shape[:-1]) + (self.what_dim,), "[*B, *S, D_what]")
+            parts.append(what)
+        return torch.cat(parts, -1)
+
+    def _split(self, state: torch.Tensor):
+        _expect_shape("state", state, tuple(state.shape[:-2]) + self.state_shape, "[.., 1, C + 3]")
+        s = state[..., 0, :]
+        return s[..., : self.hidden_dim], s[..., self.hidden_dim: self.hidden_dim + 2], s[..., -1]
+
+    def next_position(self, state: torch.Tensor, *, position: torch.Tensor | None = None,
+                      wrap_x: bool = False) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``(log π [.., M], μ [.., M, 2], σ [.., M, 2])`` of the next position of a hidden file:
+        μ_j = p + Δ_j from ``position`` p ``[.., 2]`` (default: the position the state last read)."""
+        h, last, _ = self._split(state)
+        p = last if position is None else position
+        out = self.step_head(h).view(*h.shape[:-1], self.components, 5) + self.component_offset
+        loc = p.unsqueeze(-2) + out[..., 1:3]
+        if wrap_x:
+            loc = torch.cat((wrap_coordinate(loc[..., :1]), loc[..., 1:]), -1)
+        return out[..., 0].log_softmax(-1), loc, F.softplus(out[..., 3:]) + self.min_std
+
+    def update(self, position: torch.Tensor, visible: torch.Tensor, state: torch.Tensor, *, was_visible: torch.Tensor,
+               was_hidden: torch.Tensor, active: torch.Tensor, wrap_x: bool = False, outlier: float = 0.0,
+               context: torch.Tensor | None = None) -> torch.Tensor:
+        """The state after step t from the file's ``position [.., 2]``, ``visible [..]``, the state
+        of t − 1 ``[.., 1, C + 3]``, its flags at t − 1 (as :meth:`BranchMotion.update`) and, with
+        a context, :meth:`crop_context` at the position ``[.., C g g]``. A file hidden now adds
+        log [(1 − ε) Σ_j π_j N(p_t; μ_j, σ_j) + ε / 4] (``outlier`` ε, fitting only) to the
+        state's log density, which starts at the first hidden step (that step is the prior's
+        too: the filter draws a file that vanishes from this mixture, not the file prior)."""
+        check_float("position", position)
+        dims = check_shape("position", position, (2,), "[.., 2]")
+        for name, m in (("visible", visible), ("was_visible", was_visible), ("was_hidden", was_hidden),
+                        ("active", active)):
+            _expect_tensor(name, m, torch.bool, dims, "[..]")
+        _expect_shape("state", state, dims + self.state_shape, "[.., 1, C + 3]")
+        if self.reads_context:
+            if context is None:
+                raise ValueError("this StepMotion reads a background context: pass context=crop_context(image, position)")
+            _expect_shape("context", context, dims + (self.context_features,), "[.., C g g + D_what]")
+        h, _, logw = self._split(state)
+        log_pi, loc, scale = self.next_position(state, wrap_x=wrap_x)
+        diff = position.unsqueeze(-2) - loc
+        if wrap_x:
+            diff = torch.cat((wrap_coordinate(diff[..., :1]), diff[..., 1:]), -1)
+        lp = (log_pi + normal_log_prob(diff, torch.zeros_like(diff), scale).sum(-1)).logsumexp(-1)  # [..]
+        if outlier > 0:
+            lp = torch.logaddexp(lp + math.log1p(-outlier), torch.full_like(lp, math.log(outlier / 4)))
+        hidden = ~visible
+        logw = torch.where(hidden & was_hidden, logw + lp, torch.where(hidden & was_visible, lp, torch.zeros_like(lp)))
+        base = torch.where((was_visible | was_hidden)[..., None], h, torch.zeros_like(h))
+        x = [position, visible.unsqueeze(-1).to(position.dtype)]
+        if self.context:
+            x.append(self.context_encoder(context[..., : self.context_features - self.what_dim]))
+        if self.what_dim:
+            x.append(context[..., self.context_features - self.what_dim:])
+        x = torch.cat(x, -1)
+        new_h = self.cell(x.reshape(-1, x.shape[-1]), base.reshape(-1, self.hidden_dim)).view(*base.shape)
+        out = torch.cat((new_h, position, logw.unsqueeze(-1)), -1).unsqueeze(-2)
         return out.masked_fill(~active[..., None, None], 0.0)
 
 
