@@ -11,6 +11,7 @@ import torch
 
 from torchrl_swb.evaluate import heldout_episodes, tracking_figures
 from torchrl_swb.model import SWBWorldModel
+from torchrl_swb.nn.dynamics import StepMotion
 
 
 @pytest.mark.parametrize("name, env_id, bound", [("branching_sprites", "swb/BranchingSprites-NoSpawn2-v0", 0.1),
@@ -105,6 +106,23 @@ def test_shipped_motion_model_imagines_hidden_sprites_without_the_hand_set_walk(
     assert rate["motion"] > 0.45, rate
     assert rate["motion"] > rate["file prior"] + 0.25, rate
     assert rate["motion"] > rate["motion K=1"] + 0.15, rate
+
+
+# The maze's step motion prior (docs/experiments/imagination.md): held-out imagination (100-step
+# episodes, K = 10) MAZE_MOTION_HELDOUT against the shipped maze file's 0.083. Here 6 episodes of
+# 100 steps (633 hidden object-steps) at K = 10 (measured: motion 0.202, K = 1 0.030, the maze file
+# alone 0.093): the prior must beat the file prior by 0.05 (about 2.5 standard errors of the
+# difference below the measured gap) and K = 1 by 0.1.
+def test_shipped_maze_motion_model_imagines_hidden_enemies_along_the_corridors():
+    episodes = heldout_episodes("swb/Maze-v0", num_episodes=6, steps=100)
+    rate = {}
+    for label, file, K in (("motion", "maze_motion", 10), ("motion K=1", "maze_motion", 1), ("file prior", "maze", 10)):
+        torch.manual_seed(0)
+        m = SWBWorldModel.from_pretrained(file).eval()
+        rate[label] = tracking_figures(m, episodes, num_particles=K, seed=0)["imagination_hit_rate"]
+    assert isinstance(SWBWorldModel.from_pretrained("maze_motion").branch_motion, StepMotion)
+    assert rate["motion"] > rate["file prior"] + 0.05, rate
+    assert rate["motion"] > rate["motion K=1"] + 0.1, rate
 
 
 # The AESMC baselines beside the SWB models (same data and training budget as theirs; the planning

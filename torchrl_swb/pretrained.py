@@ -53,6 +53,9 @@ PRETRAINED: dict[str, Pretrained] = {p.name: p for p in (
     Pretrained("branching_sprites_clock_motion", "SWB", "sprites", _SPRITES,
                "branching_sprites_clock with a learned branch motion prior: hidden sprites imagined without "
                "the hand-set walk (docs/experiments/imagination.md)"),
+    Pretrained("maze_motion", "SWB", "maze", "swb/Maze-v0",
+               "maze with a learned step motion prior (the walls around a hidden enemy, its what): hidden "
+               "enemies imagined along the corridors (docs/experiments/imagination.md)"),
     Pretrained("gswm_like_sprites", "SWB", "sprites", _SPRITES,
                "baseline: GSWM-like (no object permanence, K = 1 in training)"),
     Pretrained("ablation_no_match_interaction", "SWB", "sprites", _SPRITES,
