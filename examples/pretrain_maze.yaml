@@ -31,4 +31,14 @@ test_overrides:                  # pretrain.yaml's sprite switches that do not h
   match_unclaimed_bonus: 5.0     # hidden and free files propose the slots no visible file explains
   imagination_velocity_std: 0.0  # the learned prior imagines a hidden enemy (no constant-velocity walk)
   max_hidden_steps: 80           # hidden phases last 25-40 steps (docs/reliability.md)
+motion:                          # motion.iterations=6000: the step motion prior of checkpoints/maze_motion.pt (hidden
+                                 # enemies imagined along the corridors; docs/experiments/imagination.md), ~30 min more
+  kind: step                     # a mixture over every hidden step (the enemies turn at every junction)
+  branches: 5                    # mixture components
+  context: 16                    # a 16 x 16 crop of the rendered background around the file ...
+  context_size: 0.35             # ... 0.35 of the image wide (about two cells)
+  what: true                     # and the file's what (the agent, which stands still on blocked moves, looks different)
+  episodes: 500
+  window: 40
+  bridge: 0                      # an enemy jumps a cell a step: no interpolated gaps (they would cut through walls)
 out: outputs/pretrain_maze

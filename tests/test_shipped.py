@@ -109,10 +109,10 @@ def test_shipped_motion_model_imagines_hidden_sprites_without_the_hand_set_walk(
 
 
 # The maze's step motion prior (docs/experiments/imagination.md): held-out imagination (100-step
-# episodes, K = 10) MAZE_MOTION_HELDOUT against the shipped maze file's 0.083. Here 6 episodes of
-# 100 steps (633 hidden object-steps) at K = 10 (measured: motion 0.202, K = 1 0.030, the maze file
-# alone 0.093): the prior must beat the file prior by 0.05 (about 2.5 standard errors of the
-# difference below the measured gap) and K = 1 by 0.1.
+# episodes, K = 10) 0.353 against the shipped maze file's 0.083. Here 6 episodes of 100 steps (633
+# hidden object-steps) at K = 10 (measured: motion 0.272, K = 1 0.104, the maze file alone 0.093):
+# the prior must beat the file prior by 0.1 and K = 1 by 0.08 (each about 3.5 standard errors of the
+# difference below the measured gap).
 def test_shipped_maze_motion_model_imagines_hidden_enemies_along_the_corridors():
     episodes = heldout_episodes("swb/Maze-v0", num_episodes=6, steps=100)
     rate = {}
@@ -121,8 +121,8 @@ def test_shipped_maze_motion_model_imagines_hidden_enemies_along_the_corridors()
         m = SWBWorldModel.from_pretrained(file).eval()
         rate[label] = tracking_figures(m, episodes, num_particles=K, seed=0)["imagination_hit_rate"]
     assert isinstance(SWBWorldModel.from_pretrained("maze_motion").branch_motion, StepMotion)
-    assert rate["motion"] > rate["file prior"] + 0.05, rate
-    assert rate["motion"] > rate["motion K=1"] + 0.1, rate
+    assert rate["motion"] > rate["file prior"] + 0.1, rate
+    assert rate["motion"] > rate["motion K=1"] + 0.08, rate
 
 
 # The AESMC baselines beside the SWB models (same data and training budget as theirs; the planning

@@ -3,7 +3,8 @@
     python benchmarks/diag/fit_motion.py branching_sprites_clock --out outputs/motion/b4.pt
     python benchmarks/diag/fit_motion.py branching_sprites_clock --out /tmp/m.pt --episodes 4 --iterations 5   # a smoke run
     python benchmarks/diag/fit_motion.py maze --data data/maze_train --kind step --branches 5 --context 16 \
-        --what --bridge 0 --window 40 --runs outputs/motion/maze_runs.pt --out outputs/motion/maze_step.pt
+        --context-size 0.35 --what --bridge 0 --window 40 --iterations 6000 \
+        --runs outputs/motion/maze_runs_what035.pt --out outputs/motion/maze_step.pt
 
 The model's other weights are kept; its filter settings too, but for the hand-set imagination
 switches (``imagination_velocity_std``, ``velocity_smoothing``), which are switched off: the prior

@@ -2,7 +2,7 @@
 windows of its fit (the last tenth of the runs), per hidden step: all steps, steps where the object
 moves (> 0.05) and where it stands still. The runs are fit_motion.py's --runs cache.
 
-    python benchmarks/diag/motion_next_step.py outputs/motion/maze_step5w.pt outputs/motion/maze_runs_what.pt
+    python benchmarks/diag/motion_next_step.py outputs/motion/maze_step5w035.pt outputs/motion/maze_runs_what035.pt
     python benchmarks/diag/motion_next_step.py FILE RUNS --hide 3 --min-length 10 --radius 0.05
 """
 import argparse
