@@ -450,6 +450,57 @@ def open_loop_nll(model: SWBWorldModel, runs: TensorDict, anchors: torch.Tensor,
 # --------------------------------------------------------------------------------------------
 # the appearance clock (SWBConfig.appearance_clock_dim > 0; not in the paper)
 # --------------------------------------------------------------------------------------------
+def _fit_submodule(model, module, batch_loss, val_loss, *, iterations: int, lr: float, desc: str,
+                   progress: bool) -> dict:
+    """Adam on ``batch_loss()`` for ``module``'s parameters alone (the rest of ``model`` frozen, its
+    flags restored after), a cosine decay of ``lr``, gradients clipped at 5; ``{"before",
+    "after"}``: ``val_loss()`` around the fit."""
+    from tqdm.auto import tqdm
+
+    was = [p.requires_grad for p in model.parameters()]
+    for p in model.parameters():
+        p.requires_grad_(False)
+    for p in module.parameters():
+        p.requires_grad_(True)
+    opt = torch.optim.Adam(module.parameters(), lr=lr)
+    out = {}
+    try:
+        with torch.no_grad():
+            out["before"] = val_loss().item()
+        for it in tqdm(range(iterations), desc=desc, disable=not progress):
+            for group in opt.param_groups:
+                group["lr"] = lr * 0.5 * (1 + math.cos(math.pi * it / max(iterations, 1)))
+            loss = batch_loss()
+            opt.zero_grad()
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(module.parameters(), 5.0)
+            opt.step()
+        with torch.no_grad():
+            out["after"] = val_loss().item()
+    finally:
+        for p, r in zip(model.parameters(), was):
+            p.requires_grad_(r)
+    return out
+
+
+def _check_fit_sizes(iterations, window, min_window: int, batch_size, holdout) -> None:
+    """The argument checks the clock's and the motion prior's fits share."""
+    for name, v, lo in (("iterations", iterations, 0), ("window", window, min_window), ("batch_size", batch_size, 1)):
+        if not isinstance(v, int) or isinstance(v, bool) or v < lo:
+            raise ValueError(f"{name} must be an int >= {lo}, got {v!r}")
+    if not 0 <= holdout < 1:
+        raise ValueError(f"holdout must be in [0, 1), got {holdout!r}")
+
+
+def _fit_runs(model, pixels, actions, runs, holdout: float, g: torch.Generator, progress: bool):
+    """``(runs, E, n_val)``: the given runs, or the one-particle runs of ``pixels``, with the size of
+    the held-out tail (the last ``holdout`` share of the episodes)."""
+    if runs is None:
+        runs = collect_file_runs(model, pixels, actions, generator=g, progress=progress)
+    E = runs.batch_size[0]
+    return runs, E, int(holdout * E)
+
+
 def with_appearance_clock(model: SWBWorldModel, hidden_dim: int = 64) -> SWBWorldModel:
     """A copy of ``model`` with an (untrained) appearance clock of state size ``hidden_dim``: the
     config's ``appearance_clock_dim`` set, every other weight and the filter config copied. A model
@@ -530,23 +581,14 @@ def fit_appearance_clock(model: SWBWorldModel, pixels, actions=None, *, iteratio
     """
     import time
 
-    from tqdm.auto import tqdm
-
     clock = model.appearance_clock
     if clock is None:
         raise ValueError("model has no appearance clock (SWBConfig.appearance_clock_dim = 0): "
                          "make one with with_appearance_clock(model)")
-    for name, v, lo in (("iterations", iterations, 0), ("window", window, 2), ("batch_size", batch_size, 1)):
-        if not isinstance(v, int) or isinstance(v, bool) or v < lo:
-            raise ValueError(f"{name} must be an int >= {lo}, got {v!r}")
-    if not 0 <= holdout < 1:
-        raise ValueError(f"holdout must be in [0, 1), got {holdout!r}")
+    _check_fit_sizes(iterations, window, 2, batch_size, holdout)
     t0 = time.time()
     g = torch.Generator().manual_seed(seed)
-    if runs is None:
-        runs = collect_file_runs(model, pixels, actions, generator=g, progress=progress)
-    E = runs.batch_size[0]
-    n_val = int(holdout * E)
+    runs, E, n_val = _fit_runs(model, pixels, actions, runs, holdout, g, progress)
     fit_w = _clock_windows(runs[: E - n_val], window)
     val_w = _clock_windows(runs[E - n_val:], window) if n_val else fit_w
     if len(fit_w[0]) == 0:
@@ -562,30 +604,14 @@ def fit_appearance_clock(model: SWBWorldModel, pixels, actions=None, *, iteratio
 
     gv = torch.Generator().manual_seed(seed + 1)
     val_spans = spans(len(val_w[0]), gv)
-    was = [p.requires_grad for p in model.parameters()]
-    for p in model.parameters():
-        p.requires_grad_(False)
-    for p in clock.parameters():
-        p.requires_grad_(True)
-    opt = torch.optim.Adam(clock.parameters(), lr=lr)
+
+    def batch_loss():
+        i = torch.randint(len(fit_w[0]), (batch_size,), generator=g).to(dev)
+        return clock_nll(clock, *(x[i] for x in fit_w), *spans(batch_size, g))
+
     report = {"windows": len(fit_w[0]), "iterations": iterations}
-    try:
-        with torch.no_grad():
-            report["before"] = clock_nll(clock, *val_w, *val_spans).item()
-        for it in tqdm(range(iterations), desc="appearance clock", disable=not progress):
-            for group in opt.param_groups:
-                group["lr"] = lr * 0.5 * (1 + math.cos(math.pi * it / max(iterations, 1)))
-            i = torch.randint(len(fit_w[0]), (batch_size,), generator=g).to(dev)
-            loss = clock_nll(clock, *(x[i] for x in fit_w), *spans(batch_size, g))
-            opt.zero_grad()
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(clock.parameters(), 5.0)
-            opt.step()
-        with torch.no_grad():
-            report["after"] = clock_nll(clock, *val_w, *val_spans).item()
-    finally:
-        for p, r in zip(model.parameters(), was):
-            p.requires_grad_(r)
+    report.update(_fit_submodule(model, clock, batch_loss, lambda: clock_nll(clock, *val_w, *val_spans),
+                                 iterations=iterations, lr=lr, desc="appearance clock", progress=progress))
     report["seconds"] = round(time.time() - t0, 1)
     return report
 
@@ -751,23 +777,14 @@ def fit_branch_motion(model: SWBWorldModel, pixels, actions=None, *, iterations:
     """
     import time
 
-    from tqdm.auto import tqdm
-
     motion = model.branch_motion
     if motion is None:
         raise ValueError("model has no branch motion prior (SWBConfig.branch_motion = 0): "
                          "make one with with_branch_motion(model)")
-    for name, v, lo in (("iterations", iterations, 0), ("window", window, 3), ("batch_size", batch_size, 1)):
-        if not isinstance(v, int) or isinstance(v, bool) or v < lo:
-            raise ValueError(f"{name} must be an int >= {lo}, got {v!r}")
-    if not 0 <= holdout < 1:
-        raise ValueError(f"holdout must be in [0, 1), got {holdout!r}")
+    _check_fit_sizes(iterations, window, 3, batch_size, holdout)
     t0 = time.time()
     g = torch.Generator().manual_seed(seed)
-    if runs is None:
-        runs = collect_file_runs(model, pixels, actions, generator=g, progress=progress)
-    E = runs.batch_size[0]
-    n_val = int(holdout * E)
+    runs, E, n_val = _fit_runs(model, pixels, actions, runs, holdout, g, progress)
     wrap = model.filter_config.wrap_x
     fit_w = motion_windows(runs[: E - n_val], window, bridge=bridge, wrap_x=wrap, min_hidden=min_hidden)
     val_w = motion_windows(runs[E - n_val:], window, bridge=bridge, wrap_x=wrap, min_hidden=min_hidden) if n_val else fit_w
@@ -785,30 +802,14 @@ def fit_branch_motion(model: SWBWorldModel, pixels, actions=None, *, iterations:
                           context=w[2] if len(w) > 2 else None)
 
     val_spans = spans(val_w[1], torch.Generator().manual_seed(seed + 1))
-    was = [p.requires_grad for p in model.parameters()]
-    for p in model.parameters():
-        p.requires_grad_(False)
-    for p in motion.parameters():
-        p.requires_grad_(True)
-    opt = torch.optim.Adam(motion.parameters(), lr=lr)
+
+    def batch_loss():
+        i = torch.randint(len(fit_w[0]), (batch_size,), generator=g).to(dev)
+        batch = tuple(x[i] for x in fit_w)
+        return nll(batch, spans(batch[1], g))
+
     report = {"windows": len(fit_w[0]), "iterations": iterations}
-    try:
-        with torch.no_grad():
-            report["before"] = nll(val_w, val_spans).item()
-        for it in tqdm(range(iterations), desc="branch motion", disable=not progress):
-            for group in opt.param_groups:
-                group["lr"] = lr * 0.5 * (1 + math.cos(math.pi * it / max(iterations, 1)))
-            i = torch.randint(len(fit_w[0]), (batch_size,), generator=g).to(dev)
-            batch = tuple(x[i] for x in fit_w)
-            loss = nll(batch, spans(batch[1], g))
-            opt.zero_grad()
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(motion.parameters(), 5.0)
-            opt.step()
-        with torch.no_grad():
-            report["after"] = nll(val_w, val_spans).item()
-    finally:
-        for p, r in zip(model.parameters(), was):
-            p.requires_grad_(r)
+    report.update(_fit_submodule(model, motion, batch_loss, lambda: nll(val_w, val_spans),
+                                 iterations=iterations, lr=lr, desc="branch motion", progress=progress))
     report["seconds"] = round(time.time() - t0, 1)
     return report
