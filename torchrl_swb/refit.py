@@ -642,19 +642,14 @@ def with_branch_motion(model: SWBWorldModel, branches: int = 4, hidden_dim: int 
     return new.to(model._device())
 
 
-def motion_windows(runs: TensorDict, length: int, *, bridge: int = 3, wrap_x: bool = False,
-                   min_hidden: int = 0) -> tuple[torch.Tensor, ...]:
+def motion_windows(runs: TensorDict, length: int, *, bridge: int = 3, wrap_x: bool = False) -> tuple[torch.Tensor, ...]:
     """From :func:`collect_file_runs`' ``runs [E, T, N]``: every stretch over which a file is seen
     with one id, cut at ``length`` steps: ``position [W, L, 2]`` and ``alive [W, L]`` (contiguous
     from the start), one row per stretch of >= 3 steps. Gaps of at most ``bridge`` steps inside a
     stretch (the one-particle filter often loses a visible sprite for a step or two) are filled by
     linear interpolation between the positions around them (x the shortest way with ``wrap_x``)
     and count as seen; a longer gap ends the stretch. Runs with ``MOTION_CONTEXT`` also give the
-    context of every window step ``[W, L, F]`` (float32; a filled gap takes the step before it).
-    ``min_hidden`` H > 0 keeps only the stretches of ids that are hidden for >= H steps in a row
-    somewhere in their episode: the prior is for objects that vanish, and one that never does
-    (the maze's agent, whose blocked moves stand still) would teach it motions hidden objects
-    do not make."""
+    context of every window step ``[W, L, F]`` (float32; a filled gap takes the step before it)."""
     ids, vis, pos = runs[keys.ID].cpu(), runs[keys.VISIBLE].cpu(), runs[keys.POSITION].cpu()
     ctx = runs[MOTION_CONTEXT].cpu() if MOTION_CONTEXT in runs.keys() else None
     E, T, N = ids.shape
@@ -662,21 +657,11 @@ def motion_windows(runs: TensorDict, length: int, *, bridge: int = 3, wrap_x: bo
     out_p, out_a, out_c = [], [], ([] if ctx is not None else None)
     seen = (vis & (ids > 0)).tolist()
     idl = ids.tolist()
-    hidden = (~vis & (ids > 0)).tolist()
     for e in range(E):
-        vanishing = None
-        if min_hidden > 0:  # the ids hidden for >= min_hidden steps in a row in this episode
-            vanishing, run = set(), {}
-            for t in range(T):
-                for n in range(N):
-                    key = (n, idl[e][t][n])
-                    run[key] = run.get(key, 0) + 1 if hidden[e][t][n] else 0
-                    if run[key] >= min_hidden:
-                        vanishing.add(key)
         for n in range(N):
             stretch: list[int] = []
             for t in range(T):
-                if not seen[e][t][n] or (vanishing is not None and (n, idl[e][t][n]) not in vanishing):
+                if not seen[e][t][n]:
                     continue
                 if stretch and idl[e][t][n] == idl[e][stretch[-1]][n] and t - stretch[-1] - 1 <= bridge:
                     stretch.append(t)
@@ -754,15 +739,14 @@ def motion_nll(motion, position: torch.Tensor, alive: torch.Tensor, hide_at: tor
 
 
 def fit_branch_motion(model: SWBWorldModel, pixels, actions=None, *, iterations: int = 3000, window: int = 30,
-                      bridge: int = 3, outlier: float = 0.05, min_hidden: int = 0, batch_size: int = 128, lr: float = 1e-3, holdout: float = 0.1, seed: int = 0,
+                      bridge: int = 3, outlier: float = 0.05, batch_size: int = 128, lr: float = 1e-3, holdout: float = 0.1, seed: int = 0,
                       runs: TensorDict | None = None, progress: bool = True) -> dict:
     """Fit ``model.branch_motion`` (in place; everything else frozen) to the filter's positions.
 
     The training episodes ``pixels [E, T, ...]`` are filtered with one particle
     (:func:`collect_file_runs`; or pass ``runs``); every visible run of a file is a window of up
     to ``window`` steps (:func:`motion_windows`, gaps of <= ``bridge`` steps filled), and each window plays a hidden phase from a
-    random step ``a`` in [1, len − 2] to its end while the targets are still seen (with
-    ``min_hidden`` > 0 only the windows of ids that vanish, :func:`motion_windows`)
+    random step ``a`` in [1, len − 2] to its end while the targets are still seen
     (:func:`motion_nll`; the filter's exact use, the branches summed out; ``outlier`` ε > 0 scores
     each step under (1 − ε) N + ε / 4, so that the filter's rare jumps do not widen σ). Adam with a cosine decay
     of ``lr``; the last ``holdout`` share of the episodes measures ``before`` / ``after`` (nats per
@@ -786,8 +770,8 @@ def fit_branch_motion(model: SWBWorldModel, pixels, actions=None, *, iterations:
     g = torch.Generator().manual_seed(seed)
     runs, E, n_val = _fit_runs(model, pixels, actions, runs, holdout, g, progress)
     wrap = model.filter_config.wrap_x
-    fit_w = motion_windows(runs[: E - n_val], window, bridge=bridge, wrap_x=wrap, min_hidden=min_hidden)
-    val_w = motion_windows(runs[E - n_val:], window, bridge=bridge, wrap_x=wrap, min_hidden=min_hidden) if n_val else fit_w
+    fit_w = motion_windows(runs[: E - n_val], window, bridge=bridge, wrap_x=wrap)
+    val_w = motion_windows(runs[E - n_val:], window, bridge=bridge, wrap_x=wrap) if n_val else fit_w
     if len(fit_w[0]) == 0:
         raise ValueError("no file is seen for three steps in a row in the episodes: nothing to fit the motion on")
     dev = model._device()

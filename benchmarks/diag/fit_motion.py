@@ -39,8 +39,6 @@ def main() -> None:
     p.add_argument("--window", type=int, default=30)
     p.add_argument("--bridge", type=int, default=3)
     p.add_argument("--outlier", type=float, default=0.05)
-    p.add_argument("--min-hidden", type=int, default=0,
-                   help="> 0: fit only on the ids hidden for this many steps in a row somewhere (objects that vanish)")
     p.add_argument("--kind", choices=("phase", "step"), default="phase",
                    help="phase: one branch per hidden phase (BranchMotion); step: a mixture at every step (StepMotion)")
     p.add_argument("--context", type=int, default=0, help="step only: the background crop's side in pixels (0: none)")
@@ -71,7 +69,7 @@ def main() -> None:
             cache.parent.mkdir(parents=True, exist_ok=True)
             torch.save({k: runs[k] for k in FIELDS + ((MOTION_CONTEXT,) if model.branch_motion.reads_context else ())}, cache)
     report = fit_branch_motion(model, None, runs=runs, iterations=args.iterations, window=args.window,
-                               bridge=args.bridge, outlier=args.outlier, min_hidden=args.min_hidden)
+                               bridge=args.bridge, outlier=args.outlier)
     print(json.dumps(report))
     print("wrote", model.save(Path(args.out)))
 

@@ -901,6 +901,16 @@ class AppearanceClock(nn.Module):
         return self.stats(state, what)[0]
 
 
+def _check_motion_inputs(position: torch.Tensor, **flags: torch.Tensor) -> tuple[int, ...]:
+    """The checks of a motion prior's ``update``: ``position [.., 2]`` float, each flag bool ``[..]``;
+    returns ``[..]``."""
+    check_float("position", position)
+    dims = check_shape("position", position, (2,), "[.., 2]")
+    for name, m in flags.items():
+        _expect_tensor(name, m, torch.bool, dims, "[..]")
+    return dims
+
+
 class BranchMotion(nn.Module):
     """A learned multi-modal motion prior for hidden files: a discrete branch latent per hidden
     phase, each branch a recurrent trajectory of the position (not in the paper).
@@ -1011,11 +1021,8 @@ class BranchMotion(nn.Module):
         ``active`` [..]: the others are set to 0. ``outlier`` ε > 0 (fitting only): each hidden
         step's density in the log weights is (1 − ε) N + ε / 4 (uniform over the image), so a rare
         jump of the filter's target does not widen σ; the filter uses 0. ``context`` is not read."""
-        check_float("position", position)
-        dims = check_shape("position", position, (2,), "[.., 2]")
-        for name, m in (("visible", visible), ("was_visible", was_visible), ("was_hidden", was_hidden),
-                        ("active", active)):
-            _expect_tensor(name, m, torch.bool, dims, "[..]")
+        dims = _check_motion_inputs(position, visible=visible, was_visible=was_visible, was_hidden=was_hidden,
+                                    active=active)
         h, mean, logw = self._split(state)
         _expect_shape("state", state, dims + (self.branches, self.state_dim), "[.., B, C + 3]")
         B, dt = self.branches, position.dtype
@@ -1113,8 +1120,6 @@ class StepMotion(nn.Module):
         self.components, self.hidden_dim, self.min_std = components, hidden_dim, float(min_std)
         self.context, self.context_size, self.channels = context, float(context_size), channels
         self.what_dim = what_dim
-        self.branches = 1  # the state layout of a one-branch BranchMotion
-        self.predicts_first_hidden_step = True  # the mixture also draws the step a file vanishes at
         ctx_dim = 0
         if context:
             ctx_dim = 32
@@ -1128,6 +1133,8 @@ class StepMotion(nn.Module):
             offset[:, 1], offset[:, 2] = init_spread * angle.cos(), init_spread * angle.sin()
         offset[:, 3:] = math.log(math.expm1(init_std))
         self.component_offset = nn.Parameter(offset)
+
+    predicts_first_hidden_step = True  #: the mixture also draws the step a file vanishes at
 
     @property
     def state_dim(self) -> int:
@@ -1200,11 +1207,8 @@ class StepMotion(nn.Module):
         log [(1 − ε) Σ_j π_j N(p_t; μ_j, σ_j) + ε / 4] (``outlier`` ε, fitting only) to the
         state's log density, which starts at the first hidden step (that step is the prior's
         too: the filter draws a file that vanishes from this mixture, not the file prior)."""
-        check_float("position", position)
-        dims = check_shape("position", position, (2,), "[.., 2]")
-        for name, m in (("visible", visible), ("was_visible", was_visible), ("was_hidden", was_hidden),
-                        ("active", active)):
-            _expect_tensor(name, m, torch.bool, dims, "[..]")
+        dims = _check_motion_inputs(position, visible=visible, was_visible=was_visible, was_hidden=was_hidden,
+                                    active=active)
         _expect_shape("state", state, dims + self.state_shape, "[.., 1, C + 3]")
         if self.reads_context:
             if context is None:
