@@ -196,6 +196,95 @@ def test_space_loss_kl_weight_scales_the_cells_kl_only(beta):
         enc.space_loss(x, kl_weight=1.5)
 
 
+class _ConstantGlimpse(torch.nn.Module):
+    """A decoder stub: every glimpse is one colour at one alpha, ``[*S, 4, g, g]``."""
+
+    def __init__(self, rgb, alpha, g=8):
+        super().__init__()
+        self.what_dim, self.g = 8, g
+        self.value = torch.nn.Parameter(torch.tensor([*rgb, alpha]))
+
+    def forward(self, what):
+        return self.value.view(4, 1, 1).expand(*what.shape[:-1], 4, self.g, self.g)
+
+
+def test_own_window_term_is_each_cell_drawn_alone_over_the_background_in_its_box():
+    """Closed form: a cell whose box is exactly a g x g pixel block scores
+    −Σ (α c + (1 − α) bg − x)² / (2σ²) over that block (scale box pixels / g² = 1); a box of
+    twice the side crops the block's 2x2 average and weighs 4x."""
+    enc = _small_encoder(image_size=16, grid_size=4, decoder=_ConstantGlimpse((0.2, 0.4, 0.9), 0.7))
+    gen = torch.Generator().manual_seed(0)
+    x, bg = torch.rand(1, 3, 16, 16, generator=gen), torch.rand(1, 3, 16, 16, generator=gen)
+    c, a = torch.tensor([0.2, 0.4, 0.9]).view(3, 1, 1), 0.7
+    what = torch.zeros(1, 2, 8)
+    position = torch.tensor([[[-0.5, -0.5], [0.5, 0.5]]])  # blocks [0:8, 0:8] and [8:16, 8:16]
+    size = torch.full((1, 2, 2), 0.5)
+    got = enc._own_window_log_likelihood(x, what, position, size, bg)
+    drawn = a * c + (1 - a) * bg
+    want = -((drawn - x)[..., :8, :8].square().sum() + (drawn - x)[..., 8:, 8:].square().sum()) / (2 * enc.sigma**2)
+    torch.testing.assert_close(got, want.view(1))
+    # one box over the whole image: the 8 x 8 crop averages 2 x 2 pixel blocks, 256 pixels / 64
+    pooled = lambda t: torch.nn.functional.avg_pool2d(t, 2)  # noqa: E731
+    whole = enc._own_window_log_likelihood(x, what[:, :1], torch.zeros(1, 1, 2), torch.ones(1, 1, 2), bg)
+    want = -4 * (a * c + (1 - a) * pooled(bg) - pooled(x)).square().sum() / (2 * enc.sigma**2)
+    torch.testing.assert_close(whole, want.view(1))
+    # no background: the glimpse over black
+    black = enc._own_window_log_likelihood(x, what[:, :1], torch.zeros(1, 1, 2), torch.ones(1, 1, 2), None)
+    torch.testing.assert_close(black, (-4 * (a * c - pooled(x)).square().sum() / (2 * enc.sigma**2)).view(1))
+
+
+def test_own_window_term_teaches_colour_not_alpha_and_its_cell_sample_is_unbiased():
+    """The glimpse's alpha gets no gradient from the term (only its colour does); the estimate
+    from ``cells`` random cells per image, averaged over 400 draws, is the sum over all 16 cells
+    within 3 standard errors of that average."""
+    enc = _small_encoder(image_size=16, grid_size=4, decoder=_ConstantGlimpse((0.2, 0.4, 0.9), 0.7))
+    gen = torch.Generator().manual_seed(1)
+    x, bg = torch.rand(2, 3, 16, 16, generator=gen), torch.rand(2, 3, 16, 16, generator=gen)
+    what = torch.zeros(2, 16, 8)
+    position = torch.rand(2, 16, 2, generator=gen) * 1.6 - 0.8
+    size = torch.rand(2, 16, 2, generator=gen) * 0.4 + 0.1
+    full = enc._own_window_log_likelihood(x, what, position, size, bg, cells=None)
+    full.sum().backward()
+    grad = enc.decoder.value.grad
+    assert grad[:3].abs().min() > 0 and grad[3] == 0, grad
+    with torch.no_grad():
+        draws = torch.stack([enc._own_window_log_likelihood(x, what, position, size, bg, gen, cells=4)
+                             for _ in range(400)])  # [400, 2]
+    se = draws.std(0) / 400**0.5
+    assert ((draws.mean(0) - full.detach()).abs() < 3 * se).all(), (draws.mean(0), full, se)
+    assert (draws.std(0) > 0).all()  # the draws do differ
+
+
+def test_glimpse_weight_teaches_the_decoder_where_no_cell_is_present():
+    """Every presence pinned off (logit −40): the SPACE loss gives the decoder no gradient; with
+    glimpse_weight λ it does, and loss(λ) − loss(0) = −λ × the own-window term of the same draws."""
+    enc = _small_encoder()
+    enc.register_forward_hook(lambda mod, inp, cells: cells._replace(pres_logits=cells.pres_logits * 0 - 40.0))
+    x = _squares(2, gen=torch.Generator().manual_seed(3))
+    grads = []
+    for lam in (0.0, 0.5):
+        enc.zero_grad()
+        out = enc.space_loss(x, generator=torch.Generator().manual_seed(0), glimpse_weight=lam)
+        out.loss.backward()
+        grads.append(sum(p.grad.abs().sum() for p in enc.decoder.parameters()))
+        if lam == 0.0:
+            base = out
+        else:
+            torch.testing.assert_close(out.log_likelihood, base.log_likelihood)
+            extra = out.loss - base.loss
+    assert grads[0] < 1e-6 * grads[1], grads
+    gen = torch.Generator().manual_seed(0)  # the same draws as space_loss: u, then where, depth, what noise
+    cells = enc(x)
+    torch.rand(cells.pres_logits.shape, generator=gen)
+    where = cells.where_loc + cells.where_std * torch.randn(cells.where_loc.shape, generator=gen)
+    torch.randn(cells.depth_loc.shape, generator=gen)
+    what = cells.what_loc + cells.what_std * torch.randn(cells.what_loc.shape, generator=gen)
+    own = enc._own_window_log_likelihood(x, what, *enc.box(where), None, gen).mean()
+    torch.testing.assert_close(extra, -0.5 * own, rtol=1e-4, atol=1e-2)
+    with pytest.raises(ValueError, match="glimpse_weight must be >= 0, got -1"):
+        enc.space_loss(x, glimpse_weight=-1.0)
+
+
 def test_bad_images_are_refused():
     enc = _small_encoder()
     with pytest.raises(TypeError, match="x must be a floating-point"):
