@@ -42,7 +42,6 @@ train:
   space_iterations: 1500         # SPACE curriculum (the paper: 3000 on a GPU); at 600 the decoder drew every sprite grey (docs/experiments/appearance.md)
   space_background_iterations: 0 # of those, first the background alone against episode medians (background module only)
   space_kl_warmup_iterations: 0  # of the foreground curriculum steps, the first ramp the cells' KL weight 0 -> 1 (docs/experiments/pretraining_sprites.md)
-  space_glimpse_weight: 0.0      # λ of the curriculum's own-window term: every cell's glimpse scored in its box whatever its presence (docs/experiments/pretraining_foodchase.md)
   visibility_warmup_iterations: 0 # the first ELBO steps: a file is visible iff matched to a real slot (docs/experiments/pretraining_sprites.md)
   batch_size: 4
   seq_len: 30                    # >= a visible -> hidden (15-20 steps) -> visible cycle, to learn re-attachment

@@ -200,22 +200,6 @@ def test_space_kl_warmup_ramps_the_cells_kl_weight_after_the_background_warmup(d
     assert calls == [(False, 1.0), (True, 1 / 3), (True, 2 / 3), (True, 1.0), (True, 1.0)]
 
 
-def test_space_glimpse_weight_reaches_every_foreground_curriculum_step(dataset):
-    torch.manual_seed(0)
-    model = SWBWorldModel(SWBConfig.tiny(background=True))
-    calls = []
-    space_loss = model.space_loss
-
-    def spy(x, **kwargs):
-        calls.append((kwargs.get("foreground", True), kwargs.get("glimpse_weight", 0.0)))
-        return space_loss(x, **kwargs)
-
-    model.space_loss = spy
-    train(model, dataset, small(iterations=4, space_iterations=3, space_background_iterations=1,
-                                space_glimpse_weight=0.25), progress=False)
-    assert calls == [(False, 0.0), (True, 0.25), (True, 0.25)]
-
-
 def test_set_aside_logs_keeps_every_previous_run_and_leaves_a_fresh_folder(tmp_path):
     from torchrl_swb.train import set_aside_logs
 

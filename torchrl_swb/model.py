@@ -472,7 +472,7 @@ class SWBWorldModel(nn.Module):
 
     # ------------------------------------------------------------------------------- SPACE curriculum
     def space_loss(self, x: torch.Tensor, *, foreground: bool = True, target: torch.Tensor | None = None,
-                   generator: torch.Generator | None = None, kl_weight: float = 1.0, glimpse_weight: float = 0.0):
+                   generator: torch.Generator | None = None, kl_weight: float = 1.0):
         """The SPACE curriculum objective of single frames ``x [n, 3, H, W]`` (appendix "Curriculum").
 
         Without the background module this is ``encoder.space_loss(x)`` (cells over black). With
@@ -494,8 +494,6 @@ class SWBWorldModel(nn.Module):
             generator: for the samples' noise.
             kl_weight: β of the cells' where / depth / what KL (``Encoder.space_loss``); the
                 background's KL is not weighted.
-            glimpse_weight: λ of ``Encoder.space_loss``'s own-window term (0 = off); each cell's
-                glimpse is drawn over the background's image.
 
         Returns:
             :class:`~torchrl_swb.nn.encoder.SpaceLoss` (``reconstruction`` includes the background).
@@ -509,7 +507,7 @@ class SWBWorldModel(nn.Module):
         x = x.to(self._device(), non_blocking=True)
         target = None if target is None else target.to(x.device, non_blocking=True)
         if self.background is None:
-            return self.encoder.space_loss(x, generator=generator, kl_weight=kl_weight, glimpse_weight=glimpse_weight)
+            return self.encoder.space_loss(x, generator=generator, kl_weight=kl_weight)
         n = x.shape[0]
         z0 = x.new_zeros(n, 1, self.config.background_dim)  # [n, K=1, Dbg]
         box = x.new_zeros(n, 1, 1, 2)  # one dummy file box (the context is not used here)
@@ -529,8 +527,7 @@ class SWBWorldModel(nn.Module):
             log_lik = gaussian_log_likelihood(x if target is None else target, recon, self.config.sigma).mean()
             zero = log_lik.new_zeros(())
             return SpaceLoss(kl - log_lik, log_lik, zero, zero, zero, zero, recon)
-        out = self.encoder.space_loss(x, background=bg.image[:, 0], generator=generator, kl_weight=kl_weight,
-                                      glimpse_weight=glimpse_weight)
+        out = self.encoder.space_loss(x, background=bg.image[:, 0], generator=generator, kl_weight=kl_weight)
         return out._replace(loss=out.loss + kl)
 
     # ------------------------------------------------------------------------------- ELBO

@@ -109,7 +109,6 @@ class TrainConfig:
     space_lr: float = 1e-3  #: Adam learning rate of the SPACE curriculum
     space_background_iterations: int = 0  #: with the background module: the first curriculum steps train the background alone, to reconstruct each frame's episode median (not in the paper, see SWBWorldModel.space_loss)
     space_kl_warmup_iterations: int = 0  #: the first foreground curriculum steps weight the cells' where / depth / what KL by a β rising linearly from 0 to 1, so cells on objects learn to draw them before the KL of every cell can switch all presences off (not in the paper; measured on Food Chase, docs/experiments/pretraining_foodchase.md)
-    space_glimpse_weight: float = 0.0  #: λ of the own-window term of the foreground curriculum steps (``Encoder.space_loss(glimpse_weight=)``): every cell's glimpse, alone over the background in its box, is scored against the frame there whatever its presence, so the decoder learns every object's colour before presences settle (not in SPACE; measured on Food Chase, docs/experiments/pretraining_foodchase.md)
     visibility_warmup_iterations: int = 0  #: the first ELBO steps tie visibility to the match (FilterConfig.visibility_from_match), so renderer and prior learn the objects before the visibility posterior may turn files off (not in the paper; measured on Food Chase, docs/experiments/pretraining_foodchase.md)
     grad_clip: float = 10.0  #: max gradient norm
     seed: int = 0  #: seeds the sampler and the model's noise
@@ -470,8 +469,7 @@ def train(model: SWBWorldModel, dataset: TensorDict, cfg: TrainConfig, *, state_
                     loss, value = objective("space", x, foreground=False, target=target)
                 else:
                     x = sampler.frames(n, part=space_share).movedim(-1, -3).float() / 255.0
-                    loss, value = objective("space", x, kl_weight=space_kl_weight(cfg, it, model),
-                                            glimpse_weight=cfg.space_glimpse_weight)
+                    loss, value = objective("space", x, kl_weight=space_kl_weight(cfg, it, model))
                 phase = "space"
             else:
                 batch = sampler.sample(share)

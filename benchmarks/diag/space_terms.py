@@ -13,7 +13,6 @@ per frame; then on frame 5 of the dataset's last 50 episodes what ``cells.py`` r
     python benchmarks/diag/space_terms.py ... --what-det 300    # the first 300 foreground steps: z_what std x 0.01 (near its mean)
     python benchmarks/diag/space_terms.py ... --pres-bound 4    # presence logits bounded to (-4, 4) (4 tanh(l / 4))
     python benchmarks/diag/space_terms.py ... --channels 210    # the frames' colour channels permuted (RGB -> BGR)
-    python benchmarks/diag/space_terms.py ... --glimpse-weight 1   # Encoder.space_loss's own-window term, λ = 1
     python benchmarks/diag/space_terms.py foodchase DATA --iterations 3 --background-iterations 1 --eval-episodes 1   # a smoke run
 """
 import time
@@ -47,10 +46,6 @@ def main() -> None:
     p.add_argument("--what-det", type=int, default=0, help="the first foreground steps with z_what std x 0.01")
     p.add_argument("--pres-bound", type=float, default=None, help="presence logits bounded: L tanh(raw / L)")
     p.add_argument("--channels", default=None, help="a colour permutation of every frame, e.g. 210 (RGB -> BGR)")
-    p.add_argument("--glimpse-weight", type=float, default=0.0,
-                   help="λ of the own-window term of the foreground steps (Encoder.space_loss glimpse_weight; default 0)")
-    p.add_argument("--glimpse-steps", type=int, default=0,
-                   help="the own-window term only in this many first foreground steps (default 0: all)")
     p.add_argument("--save", default=None, help="write the trained model here")
     args = p.parse_args()
     torch.set_num_threads(1)
@@ -103,9 +98,7 @@ def main() -> None:
         else:
             (x,) = permute(sampler.frames(16).movedim(-1, -3).float() / 255.0)
             ramp = args.kl_ramp  # the cells' KL weighted 0 -> 1 over RAMP foreground steps
-            out = m.space_loss(x, kl_weight=min(1.0, (it - bgit + 1) / ramp) if ramp > 0 else 1.0,
-                               glimpse_weight=args.glimpse_weight
-                               if not args.glimpse_steps or it < bgit + args.glimpse_steps else 0.0)
+            out = m.space_loss(x, kl_weight=min(1.0, (it - bgit + 1) / ramp) if ramp > 0 else 1.0)
         opt.zero_grad(); out.loss.backward(); torch.nn.utils.clip_grad_norm_(m.parameters(), 10.0); opt.step()
         if it % 50 == 0 or it == iters - 1:
             with torch.no_grad():

@@ -23,7 +23,6 @@ import torch.nn.functional as F
 from torch import nn
 
 from ._checks import check_float, check_shape
-from .glimpse import crop
 from .renderer import GlimpseDecoder, composite_glimpses, gaussian_log_likelihood
 
 
@@ -62,11 +61,6 @@ class Slots(NamedTuple):
     box: torch.Tensor
     presence: torch.Tensor
     cell_index: torch.Tensor
-
-
-#: cells per image in the own-window term of ``GridEncoder.space_loss(glimpse_weight=)`` (an
-#: unbiased estimate of the sum over all of them; all 256 made a Food Chase curriculum step 4x slower)
-OWN_WINDOW_CELLS = 32
 
 
 class SpaceLoss(NamedTuple):
@@ -317,7 +311,6 @@ class GridEncoder(nn.Module):
         background: torch.Tensor | None = None,
         generator: torch.Generator | None = None,
         kl_weight: float = 1.0,
-        glimpse_weight: float = 0.0,
     ) -> SpaceLoss:
         """SPACE auto-encoding objective (appendix "Curriculum"), a scalar to minimise.
 
@@ -336,23 +329,12 @@ class GridEncoder(nn.Module):
             kl_weight: β in [0, 1] multiplying the where / depth / what KL terms in ``loss`` (the
                 terms themselves are reported unweighted); ``TrainConfig.space_kl_warmup_iterations``
                 ramps it from 0 to 1.
-            glimpse_weight: λ >= 0 of the own-window term (not in SPACE; 0 = off): ``loss`` adds
-                −λ Σ_cells log N(crop(x) | glimpse over crop(background), σ), every cell's glimpse
-                drawn alone over the background in its own box (detached) and scored against the
-                frame's pixels there, *whatever its presence*, in image-pixel units (× box pixels /
-                g²), its alpha detached (estimated from ``OWN_WINDOW_CELLS`` random cells per
-                image). So the decoder learns to draw every colour the frame holds, also where no
-                cell is present yet: without it an object whose colour the decoder has not learnt is
-                drawn worse by a cell than by none, its presence is pushed to 0 and its colour is
-                never learnt (docs/experiments/pretraining_foodchase.md).
 
         Returns:
             :class:`SpaceLoss`; ``loss`` is differentiable w.r.t. the encoder and its decoder.
         """
         if not 0.0 <= kl_weight <= 1.0:
             raise ValueError(f"kl_weight must be in [0, 1], got {kl_weight!r}")
-        if not glimpse_weight >= 0.0:
-            raise ValueError(f"glimpse_weight must be >= 0, got {glimpse_weight!r}")
         cells = self(x)  # checks x
         noise = lambda t: torch.randn(t.shape, generator=generator, device=t.device, dtype=t.dtype)  # noqa: E731
         u = torch.rand(cells.pres_logits.shape, generator=generator, device=x.device, dtype=x.dtype)
@@ -387,55 +369,4 @@ class GridEncoder(nn.Module):
         kl_what = (_kl_normal(cells.what_loc, cells.what_std).sum(-1) * z_pres).sum(-1)
         terms = [t.mean() for t in (log_lik, kl_pres, kl_where, kl_depth, kl_what)]
         loss = -(terms[0] - terms[1] - kl_weight * (terms[2] + terms[3] + terms[4]))
-        if glimpse_weight > 0:
-            import os
-            mode = os.environ.get("OWN_MODE", "detach")
-            w_in = z_what.detach() if mode in ("detach", "resid") else z_what
-            own = self._own_window_log_likelihood(x, w_in, position, size, background, generator)
-            if mode == "kl":
-                own = own - _kl_normal(cells.what_loc, cells.what_std).sum((-2, -1))
-            loss = loss - glimpse_weight * own.mean()
         return SpaceLoss(loss, *terms, reconstruction=recon)
-
-    def _own_window_log_likelihood(self, x, z_what, position, size, background, generator=None,
-                                   cells: int | None = OWN_WINDOW_CELLS) -> torch.Tensor:
-        """Σ_cells of each cell's glimpse alone over the background in its (detached) box, ``[*B]``.
-
-        Only the glimpse's colour is taught: its alpha is detached (the SPACE loss alone decides
-        what a cell covers; taught here too, every cell learnt to copy its crop opaquely and every
-        presence fell to 0 on Food Chase). The Gaussian's constant is left out; each cell's squared
-        error is scaled by its box's pixel count over g², so it weighs what the same error would in
-        the image. ``cells``: an unbiased estimate from that many cells per image drawn uniformly
-        without replacement (× C / cells; ``None`` = every cell).
-        """
-        C = z_what.shape[-2]
-        if cells is not None and cells < C:
-            batch = z_what.shape[:-2]
-            keys = torch.rand((*batch, C), generator=generator, device=z_what.device)
-            pick = keys.topk(cells, dim=-1).indices  # [*B, M]
-            take = lambda t: t.gather(-2, pick.unsqueeze(-1).expand(*pick.shape, t.shape[-1]))  # noqa: E731
-            z_what, position, size = take(z_what), take(position), take(size)
-        scale = 1.0 if cells is None or cells >= C else C / cells
-        glimpse = self.decoder(z_what)  # [*B, M, 4, g, g]
-        g = glimpse.shape[-1]
-        box = torch.cat((position, size), dim=-1).detach()  # [*B, M, 4]
-        target = crop(x, box, g)  # [*B, M, 3, g, g]
-        rgb, alpha = glimpse[..., :-1, :, :], glimpse[..., -1:, :, :].detach()
-        under = 0.0 if background is None else crop(background.expand_as(x), box, g)
-        drawn = alpha * rgb + (1 - alpha) * under
-        H, W = x.shape[-2:]
-        pixels = (size[..., 0] * size[..., 1]).detach() * (H * W / g**2)  # [*B, M]
-        import os
-        if os.environ.get("OWN_MODE") == "mean":
-            a = alpha  # detached
-            wsum = a.sum((-3, -2, -1)).clamp_min(1e-6)  # [*B, M]
-            c_t = (a * target).sum((-2, -1)) / wsum[..., None]
-            c_g = (a * rgb).sum((-2, -1)) / wsum[..., None]
-            sq = wsum * (c_g - c_t).square().sum(-1)
-        elif os.environ.get("OWN_MODE") in ("resid", "residw") and background is not None:
-            d2 = (target - under).square().sum(-3, keepdim=True)
-            wpix = 1 - torch.exp(-d2 / (8 * self.sigma**2))
-            sq = ((drawn - target).square() * wpix).sum((-3, -2, -1))
-        else:
-            sq = (drawn - target).square().sum((-3, -2, -1))  # [*B, M]
-        return (sq * pixels).sum(-1) * (-0.5 * scale / self.sigma**2)
