@@ -89,13 +89,19 @@ class Timed(TensorDictModuleBase):
         return out
 
 
-def load_models(world: str, quick: bool):
+def head_name(world: str, which: str, swb: str | None = None) -> str:
+    """The reward head's file stem: ``<world>_<which>_reward``, or ``<swb>_reward`` for ``--swb``."""
+    return f"{swb}_reward" if which == "swb" and swb else f"{world}_{which}_reward"
+
+
+def load_models(world: str, quick: bool, swb_name: str | None = None):
     if quick:
         torch.manual_seed(0)
         A = 5 if world == "maze" else 9
         return (SWBWorldModel(SWBConfig.tiny(num_actions=A)).eval(),
                 AESMCWorldModel(AESMCConfig.tiny(num_actions=A)).eval())
     _, swb, aesmc, _, _ = WORLDS[world]
+    swb = swb_name or swb
     from torchrl_swb.pretrained import checkpoint_path
 
     return SWBWorldModel.from_pretrained(swb).eval(), AESMCWorldModel.load(checkpoint_path(aesmc)).eval()
@@ -121,7 +127,7 @@ def training_episodes(world: str, args):
 
 def reward_head(world: str, which: str, model, args, out: Path):
     """The world model's reward head: shipped, or fitted here once (cached in OUT/heads)."""
-    name = f"{world}_{which}_reward"
+    name = head_name(world, which, args.swb)
     shipped = ROOT / "checkpoints" / f"{name}.pt"
     cached = out / "heads" / f"{name}.pt"
     for path in ([] if args.quick else [shipped]) + [cached]:
@@ -130,7 +136,7 @@ def reward_head(world: str, which: str, model, args, out: Path):
             return head, meta
     A = 5 if world == "maze" else 9
     t0 = time.time()
-    transitions = out / f"transitions_{world}_{which}_{args.head_episodes}"  # what benchmarks/diag/reward_head.py keeps
+    transitions = out / f"transitions_{name.removesuffix('_reward')}_{args.head_episodes}"  # what benchmarks/diag/reward_head.py keeps
     if not args.quick and (transitions / "meta.json").exists():
         from tensordict import TensorDict
 
@@ -209,7 +215,7 @@ def run(args) -> None:
         parse_row(r)
     for world in worlds:
         need = {parse_row(r)[0] for r in rows}
-        swb, aesmc = load_models(world, args.quick)
+        swb, aesmc = load_models(world, args.quick, args.swb)
         models = {"swb": swb, "aesmc": aesmc}
         heads = {k: reward_head(world, k, models[k], args, out)[0] for k in ("swb", "aesmc") if k in need}
         (out / world).mkdir(parents=True, exist_ok=True)
@@ -251,7 +257,8 @@ def gather(args) -> dict:
                          "steps": float(np.mean([r["steps"] for r in recs]))}
         heads = {}
         for which in ("swb", "aesmc"):
-            for p in (ROOT / "checkpoints" / f"{world}_{which}_reward.pt", out / "heads" / f"{world}_{which}_reward.pt"):
+            name = head_name(world, which, args.swb)
+            for p in (ROOT / "checkpoints" / f"{name}.pt", out / "heads" / f"{name}.pt"):
                 if p.exists():
                     heads[which] = load_reward_head(p)[1].get("report")
                     break
@@ -302,12 +309,22 @@ def main(argv=None) -> None:
     p.add_argument("--head-iterations", type=int, default=1500)
     p.add_argument("--head-width", type=int, default=128)
     p.add_argument("--head-weight-decay", type=float, default=1e-4)
+    p.add_argument("--swb", default=None,
+                   help="a pretrained SWB model to plan with instead of the world's (e.g. maze_motion); "
+                        "its reward head is <name>_reward (fitted once if not shipped); use its own --out-dir")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--out-dir", default=str(ROOT / "outputs" / "planning"))
     p.add_argument("--gather", action="store_true", help="write the table from the runs there are")
     p.add_argument("--quick", action="store_true", help="tiny untrained models, 2 episodes of 6 steps (a smoke run)")
     p.add_argument("--out", default=str(RESULTS / "planning.json"))
     args = p.parse_args(argv)
+    if args.swb is not None:
+        from torchrl_swb.pretrained import list_pretrained
+
+        if args.swb not in list_pretrained():
+            p.error(f"--swb must be one of {list_pretrained()}, got {args.swb!r}")
+        if args.world == "all":
+            p.error("--swb needs one --world (the model is one world's)")
     torch.set_num_threads(args.threads)
     if args.quick:
         import tempfile

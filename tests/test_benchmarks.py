@@ -262,3 +262,14 @@ def test_planning_benchmark_without_episodes_keeps_the_table(tmp_path):
                          capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr[-4000:]
     assert "is not written" in res.stdout and json.loads(out.read_text()) == {"kept": True}
+
+
+@pytest.mark.parametrize("extra, message", [
+    (["--swb", "no_such_model"], "--swb must be one of"),
+    (["--swb", "maze_motion", "--world", "all"], "--swb needs one --world"),
+])
+def test_planning_benchmark_refuses_a_bad_swb_model_before_any_work(tmp_path, extra, message):
+    res = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "planning.py"), *extra, "--out-dir", str(tmp_path)],
+                         capture_output=True, text=True, timeout=120)
+    assert res.returncode == 2 and message in res.stderr, res.stderr[-2000:]
+    assert not any(tmp_path.iterdir())

@@ -13,6 +13,7 @@ per frame; then on frame 5 of the dataset's last 50 episodes what ``cells.py`` r
     python benchmarks/diag/space_terms.py ... --what-det 300    # the first 300 foreground steps: z_what std x 0.01 (near its mean)
     python benchmarks/diag/space_terms.py ... --pres-bound 4    # presence logits bounded to (-4, 4) (4 tanh(l / 4))
     python benchmarks/diag/space_terms.py ... --channels 210    # the frames' colour channels permuted (RGB -> BGR)
+    python benchmarks/diag/space_terms.py ... --colour-skip 0.5 # each cell's mean pixel colour also enters the encoder's head
     python benchmarks/diag/space_terms.py foodchase DATA --iterations 3 --background-iterations 1 --eval-episodes 1   # a smoke run
 """
 import time
@@ -46,6 +47,9 @@ def main() -> None:
     p.add_argument("--what-det", type=int, default=0, help="the first foreground steps with z_what std x 0.01")
     p.add_argument("--pres-bound", type=float, default=None, help="presence logits bounded: L tanh(raw / L)")
     p.add_argument("--channels", default=None, help="a colour permutation of every frame, e.g. 210 (RGB -> BGR)")
+    p.add_argument("--colour-skip", type=float, default=0.0,
+                   help="probe: the cell's mean pixel colour (x pooled to the grid) also enters the encoder's head, "
+                        "its weights drawn with this std (0 = off)")
     p.add_argument("--save", default=None, help="write the trained model here")
     args = p.parse_args()
     torch.set_num_threads(1)
@@ -55,6 +59,17 @@ def main() -> None:
     cfg = getattr(SWBConfig, args.preset)(**changes)
     m = SWBWorldModel(cfg)
     step = {"it": 0}
+    if args.colour_skip:  # the head reads [backbone features, x average-pooled to the G x G cells]; --save's file cannot be loaded then
+        old = m.encoder.head
+        head = torch.nn.Conv2d(old.in_channels + 3, old.out_channels, 1)
+        with torch.no_grad():
+            head.weight.normal_(0, args.colour_skip)
+            head.weight[:, :old.in_channels] = old.weight
+            head.bias.copy_(old.bias)
+        m.encoder.head = head
+        ratio = cfg.image_size // cfg.grid_size
+        m.encoder.backbone.register_forward_hook(
+            lambda mod, inp, out: torch.cat((out, torch.nn.functional.avg_pool2d(inp[0], ratio)), 1))
     # the encoder's output reshaped by forward hooks, applied in this order
     if args.all_on:  # presence logits pinned at +12 (every cell drawn, its glimpse alpha decides) for the first foreground steps
         m.encoder.register_forward_hook(lambda mod, inp, c: c._replace(pres_logits=c.pres_logits.detach() * 0 + 12.0)
