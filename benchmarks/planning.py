@@ -316,7 +316,9 @@ def main(argv=None) -> None:
     p.add_argument("--out-dir", default=str(ROOT / "outputs" / "planning"))
     p.add_argument("--gather", action="store_true", help="write the table from the runs there are")
     p.add_argument("--quick", action="store_true", help="tiny untrained models, 2 episodes of 6 steps (a smoke run)")
-    p.add_argument("--out", default=str(RESULTS / "planning.json"))
+    p.add_argument("--out", default=None,
+                   help="the table's json (and png beside it); default benchmarks/results/planning.json for the "
+                        "default --out-dir, else OUT_DIR/planning.json (a side run never overwrites the table)")
     args = p.parse_args(argv)
     if args.swb is not None:
         from torchrl_swb.pretrained import list_pretrained
@@ -332,8 +334,9 @@ def main(argv=None) -> None:
         args.episodes, args.max_steps, args.futures, args.depth = 2, 6, 10, 2
         if args.out_dir == str(ROOT / "outputs" / "planning"):
             args.out_dir = tempfile.mkdtemp(prefix="swb_planning_quick_")
-        if args.out == str(RESULTS / "planning.json"):
-            args.out = str(Path(args.out_dir) / "planning.json")
+    if args.out is None:
+        default_dir = args.out_dir == str(ROOT / "outputs" / "planning")
+        args.out = str(RESULTS / "planning.json") if default_dir else str(Path(args.out_dir) / "planning.json")
     if not args.gather:
         run(args)
     result = gather(args)

@@ -273,3 +273,15 @@ def test_planning_benchmark_refuses_a_bad_swb_model_before_any_work(tmp_path, ex
                          capture_output=True, text=True, timeout=120)
     assert res.returncode == 2 and message in res.stderr, res.stderr[-2000:]
     assert not any(tmp_path.iterdir())
+
+
+def test_planning_benchmark_into_another_out_dir_leaves_the_shipped_table_alone(tmp_path):
+    """Without --out, a run into its own --out-dir writes OUT_DIR/planning.json, not the results table."""
+    table = ROOT / "benchmarks" / "results" / "planning.json"
+    before = table.read_bytes()
+    runs = tmp_path / "runs"
+    res = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "planning.py"), "--quick", "--world", "maze",
+                          "--rows", "random", "--out-dir", str(runs)], capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert json.loads((runs / "planning.json").read_text())["worlds"]["maze"]["rows"]["random"]["episodes"] == 2
+    assert (runs / "planning.png").exists() and table.read_bytes() == before
