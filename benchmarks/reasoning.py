@@ -10,8 +10,11 @@ Every step of a reasoning episode is labelled with the total value of the object
 visible or hidden (13 classes). For each world model and K, the training episodes (reset seeds
 40000+) and the test episodes (45000+) are filtered once by the frozen model
 (:func:`~torchrl_swb.reasoning.belief_dataset`); a :class:`~torchrl_swb.reasoning.BeliefClassifier`
-is trained on the training steps per seed and scored on every test step. Rows: ``swb_K*``,
-``aesmc_K*``, ``truth`` (the classifier on the true state: the ceiling) and the majority class.
+is trained on the training steps per seed and scored on every test step. Every SWB file carries the
+model's rendered background under it and its glimpse colour (the label is whether an object stands
+on a goal cell, which is background); the ``truth`` row (the ceiling) reads the true positions,
+values and the true background through the same readout. Rows: ``swb_K*``, ``aesmc_K*``, ``truth``
+and the majority class.
 Accuracy mean ± std over seeds; also on the steps where some object is hidden.
 
 The shipped maze models were trained on the maze *game* (a blue agent and two diamond enemies);

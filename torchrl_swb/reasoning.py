@@ -4,13 +4,17 @@
 cells, visible or hidden (13 classes). :class:`BeliefClassifier` reads a world model's belief with
 the paper's belief encoder (§5: a shared file MLP, mean over a particle's files, the particle's
 weight appended, a particle MLP, mean over particles, an MLP), plus the background state of each
-particle (the goal cells are background), and predicts the label. The world model is frozen: the
-classifier's inputs are :func:`~torchrl_swb.reward.belief_features` of the filtered beliefs,
-computed once under ``no_grad`` (:func:`belief_dataset`), so no gradient can reach it.
+particle, and predicts the label. The label is a relation between each object and the episode's
+goal cells, which are background; the encoder alone does not learn it from a few hundred episodes
+(not even from the true positions with the six goal centres as the context), so every SWB file also
+carries what the model's own decoders draw for it: the rendered background under its position
+(:func:`background_under`) and its glimpse's colour. The world model is frozen: the classifier's
+inputs are computed once under ``no_grad`` (:func:`belief_dataset`), so no gradient can reach it.
 
 An unstructured AESMC belief is read by the same classifier as one "file" per particle (its latent
-and RNN state), as the reward head does. The ceiling row reads the true state instead
-(:func:`truth_features`: each object's position, value and whether it stands on a goal cell).
+and RNN state), as the reward head does: it has no files to look under. The ceiling row reads the
+true state through the same readout (:func:`truth_features`: each object's position, value, and the
+true background under it).
 
 Example:
     >>> import torch
@@ -31,25 +35,28 @@ import torch
 from tensordict import TensorDict
 from torch import nn
 
+from . import keys
 from .reward import belief_features
 
-__all__ = ["reasoning_episodes", "belief_dataset", "truth_features", "BeliefClassifier", "fit_classifier"]
+__all__ = ["reasoning_episodes", "belief_dataset", "background_under", "truth_features", "BeliefClassifier", "fit_classifier"]
 
 ENV_ID = "swb/MazeReasoning-v0"
 
 
 def reasoning_episodes(num_episodes: int, steps: int, *, seed: int, image_size: int = 64) -> TensorDict:
     """Episodes ``[E, T]`` of ``swb/MazeReasoning-v0`` (reset seeds ``seed + e``): ``pixels``, ``label``
-    and the ground truth (``gt_position``, ``gt_color``, ``value``, ``on_goal``, ``gt_visible``)."""
+    and the ground truth (``gt_position``, ``gt_color``, ``value``, ``on_goal``, ``gt_visible``, and
+    ``background``: the episode's walls and goal cells without the objects, uint8 like ``pixels``)."""
     from .envs.maze import VALUES
 
     env = gym.make(ENV_ID, max_steps=steps + 1, image_size=image_size)
-    rows = []
+    rows, backgrounds = [], []
     try:
         for e in range(num_episodes):
             obs, info = env.reset(seed=seed + e)
             core = env.unwrapped
             frames, labels, pos, col, goal, vis = [], [], [], [], [], []
+            backgrounds.append(core._background.copy())  # walls and goal cells, drawn without the objects
             for t in range(steps):
                 if t:
                     obs, _, _, _, info = env.step(0)
@@ -64,20 +71,31 @@ def reasoning_episodes(num_episodes: int, steps: int, *, seed: int, image_size: 
         env.close()
     px, lab, pos, col, goal, vis = (torch.as_tensor(np.stack(x)) for x in zip(*rows))
     return TensorDict({"pixels": px, "label": lab.long(), "gt_position": pos, "gt_color": col.long(),
-                       "value": torch.as_tensor(VALUES)[col.long()], "on_goal": goal, "gt_visible": vis},
+                       "value": torch.as_tensor(VALUES)[col.long()], "on_goal": goal, "gt_visible": vis,
+                       "background": torch.as_tensor(np.stack(backgrounds))[:, None].expand(px.shape)},
                       batch_size=px.shape[:2])
 
 
 @torch.no_grad()
 def belief_dataset(model, pixels: torch.Tensor, *, num_particles: int, batch_episodes: int = 25, seed: int = 0,
-                   progress: bool = True) -> TensorDict:
+                   read_renders: bool = True, progress: bool = True) -> TensorDict:
     """Filter ``pixels [E, T, H, W, 3]`` with the frozen ``model`` (no actions) and keep, per step, what
-    the classifier reads: ``x [E, T, K, N, D]``, ``mask``, ``context`` and ``log_weights [E, T, K]``."""
+    the classifier reads: ``x [E, T, K, N, D]``, ``mask``, ``context`` and ``log_weights [E, T, K]``.
+
+    With ``read_renders`` (an SWB model with a background module) every file vector also holds what
+    the model's own decoders draw for it: :func:`background_under` of its particle's rendered
+    background y^bg at the file's position (the goal cells are background: how a file knows what it
+    stands on) and its glimpse's colour (:func:`~torchrl_swb.evaluate.file_colours`; an object's
+    value is its colour). Both are functions of the belief; the classifier reads nothing else."""
     from tqdm.auto import tqdm
+
+    from .evaluate import file_colours
 
     if not isinstance(pixels, torch.Tensor) or pixels.dim() != 5:
         raise ValueError(f"pixels must be a uint8 tensor [E, T, H, W, 3], got {getattr(pixels, 'shape', pixels)!r}")
     E, T = pixels.shape[:2]
+    read = read_renders and getattr(model, "background", None) is not None and keys.BACKGROUND in \
+        model.init_belief((1,), 1).keys()
     g = torch.Generator().manual_seed(seed)
     was = model.training
     model.eval()
@@ -92,7 +110,12 @@ def belief_dataset(model, pixels: torch.Tensor, *, num_particles: int, batch_epi
             for t in range(T):
                 belief, _ = model.filter_step(belief, px[:, t], none, generator=g)
                 f = belief_features(model, belief)
-                steps.append(TensorDict({"x": f.x.half(), "mask": f.mask, "context": f.context.half(),
+                x = f.x
+                if read:
+                    image = model.background.render(belief[keys.BACKGROUND])  # [n, K, C, H, W]
+                    files = belief[keys.FILES]
+                    x = torch.cat((x, background_under(image, files[keys.POSITION]), file_colours(model, files)), -1)
+                steps.append(TensorDict({"x": x.half(), "mask": f.mask, "context": f.context.half(),
                                          "log_weights": belief["log_weights"]}, batch_size=[n]))
             out.append(torch.stack(steps, 1))
     finally:
@@ -101,14 +124,47 @@ def belief_dataset(model, pixels: torch.Tensor, *, num_particles: int, batch_epi
 
 
 def truth_features(episodes: TensorDict) -> TensorDict:
-    """The ceiling's input: the true state as one particle of J "files" (position, value one-hot,
-    on a goal cell), in the layout :class:`BeliefClassifier` reads."""
+    """The ceiling's input: the true state as one particle of J "files", each its true position, its
+    value (one-hot) and :func:`background_under` of the true background at that position — the read an
+    SWB file gets from its rendered background, so the ceiling and the belief rows share the readout
+    (the goal cells are found by looking under the object, not handed over as a flag)."""
     v = torch.nn.functional.one_hot(episodes["value"].clamp_min(0), 4).float()
-    x = torch.cat((episodes["gt_position"].float(), v, episodes["on_goal"].float().unsqueeze(-1)), -1)  # [E, T, J, 7]
+    pos = episodes["gt_position"].float()
+    image = episodes["background"].permute(0, 1, 4, 2, 3).float() / 255.0  # [E, T, 3, H, W]
+    x = torch.cat((pos, v, background_under(image, pos)), -1)  # [E, T, J, 6 + 3 g g]
     E, T, J = x.shape[:3]
     return TensorDict({"x": x.unsqueeze(2), "mask": torch.ones(E, T, 1, J, dtype=torch.bool),
                        "context": torch.zeros(E, T, 1, 0), "log_weights": torch.zeros(E, T, 1)},
                       batch_size=[E, T])
+
+
+#: side of the box read under a file, as a fraction of the image (a maze cell's interior: 8 of 64 pixels)
+READ_SIZE = 0.125
+#: the read is a READ_GRID x READ_GRID bilinear sample of the box (RGB each)
+READ_GRID = 3
+
+
+def background_under(image: torch.Tensor, position: torch.Tensor, *, size: float = READ_SIZE,
+                     grid: int = READ_GRID) -> torch.Tensor:
+    """What lies under each file: a ``grid x grid`` RGB sample of ``image`` in the square box of side
+    ``size`` centred on the file's position, flattened: ``[*B, N, C grid grid]``.
+
+    Args:
+        image: ``[*B, C, H, W]`` float (a rendered background, or a true one for the ceiling row).
+        position: file centres ``[*B, N, 2]`` in the [-1, 1] box convention of :mod:`torchrl_swb.nn.glimpse`.
+
+    >>> img = torch.zeros(1, 3, 8, 8); img[0, 0, :4, :4] = 1.0     # red top-left quarter
+    >>> background_under(img, torch.tensor([[[-0.5, -0.5], [0.5, 0.5]]]), size=0.25, grid=1)
+    tensor([[[1., 0., 0.],
+             [0., 0., 0.]]])
+    """
+    from .nn.glimpse import crop
+
+    if position.shape[-1] != 2 or tuple(position.shape[:-2]) != tuple(image.shape[:-3]):
+        raise ValueError(f"position must be [*B, N, 2] with *B = {tuple(image.shape[:-3])} (of image), "
+                         f"got {tuple(position.shape)}")
+    box = torch.cat((position, position.new_full(position.shape, size)), -1)
+    return crop(image, box, grid).flatten(-3)
 
 
 def _mlp(i: int, h: int, o: int) -> nn.Sequential:

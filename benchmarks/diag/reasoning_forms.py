@@ -43,6 +43,32 @@ class FileContextClassifier(BeliefClassifier):
         return self.out(self.particle_mlp(torch.cat([h, c, td["log_weights"].softmax(-1).unsqueeze(-1)], -1)).mean(-2))
 
 
+def backgrounds(n: int, seed: int) -> torch.Tensor:
+    """The true background image (walls, goal cells) of each episode: float [E, 3, H, W] in [0, 1]."""
+    env = gym.make("swb/MazeReasoning-v0", max_steps=2)
+    try:
+        rows = []
+        for e in range(n):
+            env.reset(seed=seed + e)
+            rows.append(env.unwrapped._background.copy())
+    finally:
+        env.close()
+    return torch.as_tensor(np.stack(rows)).permute(0, 3, 1, 2).float() / 255.0
+
+
+def truth_with_image(eps: TensorDict, bg: torch.Tensor) -> TensorDict:
+    """True positions and values; each object also holds the true background under it (BACKGROUND_READ)."""
+    from torchrl_swb.reasoning import background_under
+
+    v = nn.functional.one_hot(eps["value"].clamp_min(0), 4).float()
+    E, T, J = v.shape[:3]
+    pos = eps["gt_position"].float()
+    under = background_under(bg[:, None].expand(E, T, *bg.shape[1:]), pos)  # [E, T, J, F]
+    x = torch.cat((pos, v, under), -1).unsqueeze(2)
+    return TensorDict({"x": x, "mask": torch.ones(E, T, 1, J, dtype=torch.bool),
+                       "context": torch.zeros(E, T, 1, 0), "log_weights": torch.zeros(E, T, 1)}, [E, T])
+
+
 def goal_centres(n: int, seed: int) -> torch.Tensor:
     env = gym.make("swb/MazeReasoning-v0", max_steps=2)
     try:
@@ -85,7 +111,7 @@ def with_background_under_files(model, pixels: torch.Tensor, K: int, seed: int) 
 
 def main() -> None:
     p = make_parser(__doc__)
-    p.add_argument("--features", choices=("truth-goals", "belief"), required=True)
+    p.add_argument("--features", choices=("truth-goals", "truth-image", "belief"), required=True)
     p.add_argument("--model", default="maze")
     p.add_argument("--kind", choices=("swb", "aesmc"), default="swb")
     p.add_argument("--K", type=int, default=1)
@@ -102,6 +128,9 @@ def main() -> None:
     if args.features == "truth-goals":
         ftr = truth_with_goals(tr, goal_centres(args.train_episodes, 40000))
         fva = truth_with_goals(va, goal_centres(args.val_episodes, 40000 + args.train_episodes))
+    elif args.features == "truth-image":
+        ftr = truth_with_image(tr, backgrounds(args.train_episodes, 40000))
+        fva = truth_with_image(va, backgrounds(args.val_episodes, 40000 + args.train_episodes))
     else:
         model = (load_model(args.model) if args.kind == "swb" else AESMCWorldModel.load(args.model)).eval()
         if args.file_background:
