@@ -1,6 +1,6 @@
 """Supervised reasoning on the frozen belief (the paper's Table 2) on ``swb/MazeReasoning-v0``.
 
-    python benchmarks/reasoning.py                      # SWB and AESMC (the shipped maze models), K = 1 / 3 / 5 / 10, 3 seeds
+    python benchmarks/reasoning.py                      # SWB and AESMC (maze_reasoning, aesmc_maze_reasoning), K = 1 / 3 / 5 / 10, 3 seeds
     python benchmarks/reasoning.py --swb FILE --aesmc FILE   # world models trained on the reasoning variant
     python benchmarks/reasoning.py --quick              # tiny untrained models, a smoke run
     python benchmarks/reasoning.py --kinds swb --out A.json   # one model's rows (another process: --kinds aesmc)
@@ -17,9 +17,8 @@ values and the true background through the same readout. Rows: ``swb_K*``, ``aes
 and the majority class.
 Accuracy mean ± std over seeds; also on the steps where some object is hidden.
 
-The shipped maze models were trained on the maze *game* (a blue agent and two diamond enemies);
-the reasoning variant has four walkers of other shapes and colours and six goal cells, so by
-default both world models are read out of the world they were trained on, alike.
+The default world models, ``maze_reasoning`` and ``aesmc_maze_reasoning``, were trained on random
+episodes of the reasoning variant itself (same data, same wall-clock budget).
 Writes ``benchmarks/results/reasoning.json``.
 """
 from __future__ import annotations
@@ -50,8 +49,8 @@ def load(args):
         return {"swb": SWBWorldModel(SWBConfig.tiny()).eval(), "aesmc": AESMCWorldModel(AESMCConfig.tiny()).eval()}
     from torchrl_swb.pretrained import checkpoint_path
 
-    return {"swb": SWBWorldModel.load(args.swb or checkpoint_path("maze")).eval(),
-            "aesmc": AESMCWorldModel.load(args.aesmc or checkpoint_path("aesmc_maze")).eval()}
+    return {"swb": SWBWorldModel.load(args.swb or checkpoint_path("maze_reasoning")).eval(),
+            "aesmc": AESMCWorldModel.load(args.aesmc or checkpoint_path("aesmc_maze_reasoning")).eval()}
 
 
 def score(train, test, eps_tr, eps_te, args, name: str) -> dict:
@@ -99,8 +98,8 @@ def merge(paths, out) -> dict:
 
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--swb", default=None, help="SWB model file (default: the shipped maze model)")
-    p.add_argument("--aesmc", default=None, help="AESMC model file (default: the shipped aesmc_maze)")
+    p.add_argument("--swb", default=None, help="SWB model file (default: the shipped maze_reasoning)")
+    p.add_argument("--aesmc", default=None, help="AESMC model file (default: the shipped aesmc_maze_reasoning)")
     p.add_argument("--particles", type=int, nargs="+", default=[1, 3, 5, 10])
     p.add_argument("--train-episodes", type=int, default=200)
     p.add_argument("--test-episodes", type=int, default=50)

@@ -56,6 +56,9 @@ PRETRAINED: dict[str, Pretrained] = {p.name: p for p in (
     Pretrained("maze_motion", "SWB", "maze", "swb/Maze-v0",
                "maze with a learned step motion prior (the walls around a hidden enemy, its what): hidden "
                "enemies imagined along the corridors (docs/experiments/imagination.md)"),
+    Pretrained("maze_reasoning", "SWB", "maze", "swb/MazeReasoning-v0",
+               "the maze's reasoning variant (four walkers, six goal cells; the reasoning table, "
+               "docs/experiments/planning.md)"),
     Pretrained("gswm_like_sprites", "SWB", "sprites", _SPRITES,
                "baseline: GSWM-like (no object permanence, K = 1 in training)"),
     Pretrained("ablation_no_match_interaction", "SWB", "sprites", _SPRITES,
@@ -67,6 +70,8 @@ PRETRAINED: dict[str, Pretrained] = {p.name: p for p in (
     Pretrained("aesmc_maze", "AESMC", "maze", "swb/Maze-v0", "baseline: AESMC on the maze (same data and budget as maze)"),
     Pretrained("aesmc_maze_probe", "probe", "maze", "swb/Maze-v0",
                "the position probe read out of aesmc_maze's frozen belief"),
+    Pretrained("aesmc_maze_reasoning", "AESMC", "maze", "swb/MazeReasoning-v0",
+               "baseline: AESMC on the reasoning variant (same data and wall-clock budget as maze_reasoning)"),
     Pretrained("aesmc_foodchase", "AESMC", "foodchase", "swb/FoodChase3D-v0",
                "baseline: AESMC on Food Chase (same data and budget as foodchase)"),
     Pretrained("aesmc_foodchase_probe", "probe", "foodchase", "swb/FoodChase3D-v0",

@@ -9,6 +9,8 @@ seeds 40000+, validation episodes 40150+, never the benchmark's test seeds 45000
     python benchmarks/diag/reasoning_forms.py --features truth-goals --file-context   # ... the context also given to every file's MLP
     python benchmarks/diag/reasoning_forms.py --features belief --model maze --kind swb --K 1 [--file-background]
     python benchmarks/diag/reasoning_forms.py --features belief --model FILE --kind aesmc --K 1
+    python benchmarks/diag/reasoning_forms.py --features truth-image                 # true positions + values + the true background under each object
+    python benchmarks/diag/reasoning_forms.py --features belief --model FILE --kind swb --K 1 --no-renders   # files without what the model draws for them
 
 ``--file-background`` appends to each SWB file the model's own encoding of the background under
 it (z^bg rendered and cropped at the file's box by the background module's context CNN);
@@ -117,6 +119,7 @@ def main() -> None:
     p.add_argument("--K", type=int, default=1)
     p.add_argument("--file-background", action="store_true")
     p.add_argument("--file-context", action="store_true")
+    p.add_argument("--no-renders", action="store_true", help="belief files without the rendered background under them and their glimpse colour")
     p.add_argument("--train-episodes", type=int, default=150)
     p.add_argument("--val-episodes", type=int, default=30)
     p.add_argument("--iterations", type=int, default=2000)
@@ -137,8 +140,10 @@ def main() -> None:
             ftr = with_background_under_files(model, tr["pixels"], args.K, 0)
             fva = with_background_under_files(model, va["pixels"], args.K, 1)
         else:
-            ftr = belief_dataset(model, tr["pixels"], num_particles=args.K, progress=False)
-            fva = belief_dataset(model, va["pixels"], num_particles=args.K, progress=False, seed=1)
+            ftr = belief_dataset(model, tr["pixels"], num_particles=args.K, progress=False,
+                                 read_renders=not args.no_renders)
+            fva = belief_dataset(model, va["pixels"], num_particles=args.K, progress=False, seed=1,
+                                 read_renders=not args.no_renders)
     cls = FileContextClassifier if args.file_context else BeliefClassifier
     accs = []
     for s in range(args.seeds):
@@ -147,7 +152,7 @@ def main() -> None:
         r = fit_classifier(clf, ftr, tr["label"], fva, va["label"], iterations=args.iterations, seed=s, progress=False)
         accs.append(r["accuracy"])
     print(f"{args.features} ({args.kind if args.features == 'belief' else 'truth'}, K {args.K}, file_background "
-          f"{args.file_background}, file_context {args.file_context}, {args.iterations} steps): validation accuracy "
+          f"{args.file_background}, file_context {args.file_context}, renders {not args.no_renders}, {args.iterations} steps): validation accuracy "
           f"{np.round(accs, 3).tolist()}, majority {r['majority_accuracy']:.3f}")
 
 
