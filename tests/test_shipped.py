@@ -172,3 +172,36 @@ def test_shipped_minigrid_model_tracks_the_obstacles():
     figures = tracking_figures(model, episodes, num_particles=4, seed=0, min_gap=2)
     assert figures["visible_position_error"] < 0.22, figures
     assert figures["false_files_per_step"] < 0.3, figures
+
+
+def test_maze_reasoning_files_see_the_goal_cells_under_their_objects():
+    """The reasoning table's readout on the shipped model: for every visible object with an active file within 0.1
+    (K = 1, 3 fresh episodes of 20 steps), the rendered background that file reads is the goal colour when the
+    object stands on a goal cell and not otherwise, on >= 0.9 of those object-steps (the classifier's input is right)."""
+    from torchrl_swb import keys
+    from torchrl_swb.envs.maze import GOAL_COLOR
+    from torchrl_swb.reasoning import READ_GRID, background_under, reasoning_episodes
+
+    model = SWBWorldModel.from_pretrained("maze_reasoning").eval()
+    eps = reasoning_episodes(3, 20, seed=47000)
+    goal = torch.as_tensor(GOAL_COLOR, dtype=torch.float32) / 255.0
+    g = torch.Generator().manual_seed(0)
+    belief = model.init_belief((3,), 1)
+    right, total, on_goal, on_goal_right = 0, 0, 0, 0
+    with torch.no_grad():
+        for t in range(20):
+            belief, _ = model.filter_step(belief, eps["pixels"][:, t], None, generator=g)
+            files = belief[keys.FILES]
+            pos = files[keys.POSITION][:, 0]  # [E, N, 2]
+            read = background_under(model.background.render(belief[keys.BACKGROUND])[:, 0], pos)
+            on_read = (read.unflatten(-1, (3, READ_GRID ** 2)).mean(-1) - goal).norm(dim=-1) < 0.3  # [E, N]
+            d = (pos.unsqueeze(-2) - eps["gt_position"][:, t].float().unsqueeze(-3)).norm(dim=-1)  # [E, N, J]
+            d = d.masked_fill(~(files[keys.ID][:, 0] > 0).unsqueeze(-1), 9.0)
+            dmin, idx = d.min(-2)  # [E, J]
+            ok = (dmin < 0.1) & eps["gt_visible"][:, t].bool()
+            agree = on_read.gather(-1, idx) == eps["on_goal"][:, t]
+            right, total = right + int((agree & ok).sum()), total + int(ok.sum())
+            on = ok & eps["on_goal"][:, t]
+            on_goal, on_goal_right = on_goal + int(on.sum()), on_goal_right + int((agree & on).sum())
+    assert total >= 100 and right / total >= 0.9, (right, total)
+    assert on_goal >= 10 and on_goal_right / on_goal >= 0.8, (on_goal_right, on_goal)  # not "never on a goal"
