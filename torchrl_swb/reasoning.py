@@ -94,8 +94,7 @@ def belief_dataset(model, pixels: torch.Tensor, *, num_particles: int, batch_epi
     if not isinstance(pixels, torch.Tensor) or pixels.dim() != 5:
         raise ValueError(f"pixels must be a uint8 tensor [E, T, H, W, 3], got {getattr(pixels, 'shape', pixels)!r}")
     E, T = pixels.shape[:2]
-    read = read_renders and getattr(model, "background", None) is not None and keys.BACKGROUND in \
-        model.init_belief((1,), 1).keys()
+    read = read_renders and getattr(model, "background", None) is not None  # SWB with a background module
     g = torch.Generator().manual_seed(seed)
     was = model.training
     model.eval()

@@ -25,7 +25,7 @@ from torch import nn
 from common import load_model, make_parser
 from torchrl_swb import keys
 from torchrl_swb.baselines.aesmc import AESMCWorldModel
-from torchrl_swb.reasoning import BeliefClassifier, belief_dataset, fit_classifier, reasoning_episodes
+from torchrl_swb.reasoning import BeliefClassifier, belief_dataset, fit_classifier, reasoning_episodes, truth_features
 from torchrl_swb.reward import belief_features
 
 
@@ -43,32 +43,6 @@ class FileContextClassifier(BeliefClassifier):
         x = torch.cat((x, c.unsqueeze(-2).expand(*x.shape[:-1], c.shape[-1])), -1)
         h = (self.file_mlp(x) * m).sum(-2) / m.sum(-2).clamp_min(1.0)
         return self.out(self.particle_mlp(torch.cat([h, c, td["log_weights"].softmax(-1).unsqueeze(-1)], -1)).mean(-2))
-
-
-def backgrounds(n: int, seed: int) -> torch.Tensor:
-    """The true background image (walls, goal cells) of each episode: float [E, 3, H, W] in [0, 1]."""
-    env = gym.make("swb/MazeReasoning-v0", max_steps=2)
-    try:
-        rows = []
-        for e in range(n):
-            env.reset(seed=seed + e)
-            rows.append(env.unwrapped._background.copy())
-    finally:
-        env.close()
-    return torch.as_tensor(np.stack(rows)).permute(0, 3, 1, 2).float() / 255.0
-
-
-def truth_with_image(eps: TensorDict, bg: torch.Tensor) -> TensorDict:
-    """True positions and values; each object also holds the true background under it (BACKGROUND_READ)."""
-    from torchrl_swb.reasoning import background_under
-
-    v = nn.functional.one_hot(eps["value"].clamp_min(0), 4).float()
-    E, T, J = v.shape[:3]
-    pos = eps["gt_position"].float()
-    under = background_under(bg[:, None].expand(E, T, *bg.shape[1:]), pos)  # [E, T, J, F]
-    x = torch.cat((pos, v, under), -1).unsqueeze(2)
-    return TensorDict({"x": x, "mask": torch.ones(E, T, 1, J, dtype=torch.bool),
-                       "context": torch.zeros(E, T, 1, 0), "log_weights": torch.zeros(E, T, 1)}, [E, T])
 
 
 def goal_centres(n: int, seed: int) -> torch.Tensor:
@@ -132,8 +106,7 @@ def main() -> None:
         ftr = truth_with_goals(tr, goal_centres(args.train_episodes, 40000))
         fva = truth_with_goals(va, goal_centres(args.val_episodes, 40000 + args.train_episodes))
     elif args.features == "truth-image":
-        ftr = truth_with_image(tr, backgrounds(args.train_episodes, 40000))
-        fva = truth_with_image(va, backgrounds(args.val_episodes, 40000 + args.train_episodes))
+        ftr, fva = truth_features(tr), truth_features(va)  # the benchmark's ceiling: the true background under each object
     else:
         model = (load_model(args.model) if args.kind == "swb" else AESMCWorldModel.load(args.model)).eval()
         if args.file_background:
