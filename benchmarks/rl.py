@@ -20,7 +20,9 @@ observable game and the fully observable one (``env.observable=true``), ``--seed
 - ``DVRL`` (``examples/dvrl.py``: AESMC trained with the A2C loss) live, at ``--dvrl-frames``.
 
 Computed, not trained, and printed with every table: ``greedy-oracle`` (each step the best action
-of the true state) and ``random`` (uniform actions), on the evaluation seeds.
+of the true state), ``greedy-posterior`` (each step the best action in expectation given the frames
+seen so far, :func:`torchrl_swb.game.posterior_action_values`: the ceiling of any belief of the
+partially observable game) and ``random`` (uniform actions), on the evaluation seeds.
 
 The game's actions change nothing in the world, so every row but DVRL trains on a **belief cache**
 (``outputs/rl_cache/``, recorded once per (what the agent reads, K, observability) by
@@ -318,9 +320,18 @@ def plot(result: dict, path: Path) -> None:
 
 
 def computed_rows(args) -> dict:
-    """greedy-oracle and random on ``--computed-episodes`` live episodes of the evaluation seeds
-    (1000+), each observability (the rewards do not depend on it: the same numbers twice)."""
-    from torchrl_swb.game import GreedyOraclePolicy, UniformRandomPolicy, make_game_env, play
+    """greedy-oracle, greedy-posterior and random on ``--computed-episodes`` live episodes of the
+    evaluation seeds (1000+). greedy-oracle and random do not depend on the observability;
+    greedy-posterior is the partially observable game's (the fully observable one's is greedy-oracle)."""
+    from torchrl_swb.game import (
+        ACTION_REWARDS,
+        ORACLE,
+        GreedyOraclePolicy,
+        UniformRandomPolicy,
+        greedy_posterior_rewards,
+        make_game_env,
+        play,
+    )
 
     out = {}
     E = args.computed_episodes
@@ -335,6 +346,17 @@ def computed_rows(args) -> dict:
             r = np.array(rewards[:E])
             out[label] = {"mean": float(r.mean()), "std": float(r.std(ddof=1)), "se": float(r.std(ddof=1) / np.sqrt(E)),
                           "episodes": E}
+        # the posterior ceiling: each step the best action in expectation given the frames so far (actions
+        # change nothing in the game, so acting on the rolled-out episodes equals playing it live)
+        env.set_seed(1000)
+        rewards = []
+        while len(rewards) < E:
+            td = env.rollout(args.max_steps, GreedyOraclePolicy(), auto_reset=True, break_when_any_done=False)
+            rewards += greedy_posterior_rewards(td[ORACLE], td[ACTION_REWARDS]).tolist()
+        r = np.array(rewards[:E])
+        out["greedy-posterior"] = {"mean": float(r.mean()), "std": float(r.std(ddof=1)),
+                                   "se": float(r.std(ddof=1) / np.sqrt(E)), "episodes": E,
+                                   "observability": "partial (the fully observable game's is greedy-oracle)"}
     finally:
         env.close()
     return out

@@ -13,7 +13,9 @@ trained on the first 80 % of the cache's episodes (Adam, MSE) and scored on the 
   ``|reward|``, whether hidden sprites sit on the edge, which needs positions but no colour);
 - ``argmax_reward``: the mean episode reward of acting on the probe's argmax (what a perfect
   policy on that input could reach at best, up to the probe's capacity), beside the greedy
-  ceiling (the true argmax) and uniform random actions on the same episodes.
+  ceiling (the true argmax), the posterior ceiling (partially observable game: the argmax of
+  :func:`~torchrl_swb.game.posterior_action_values`, every action's expected reward given the
+  frames so far, the best any belief can do) and uniform random actions on the same episodes.
 
 No RL here: the probe says whether the information is in the belief; the RL table says whether an
 agent finds it. Writes benchmarks/results/rl_probe.json.
@@ -34,7 +36,14 @@ from _belief import RESULTS, ROOT, write  # noqa: E402
 
 from torchrl_swb import SWBConfig, SWBWorldModel, keys  # noqa: E402
 from torchrl_swb.agent import BeliefEncoder  # noqa: E402
-from torchrl_swb.game import ACTION_REWARDS, ORACLE, cache_meta, load_belief_cache, record_belief_cache  # noqa: E402
+from torchrl_swb.game import (  # noqa: E402
+    ACTION_REWARDS,
+    ORACLE,
+    cache_meta,
+    greedy_posterior_rewards,
+    load_belief_cache,
+    record_belief_cache,
+)
 
 
 class Probe(nn.Module):
@@ -53,7 +62,7 @@ class Probe(nn.Module):
 
 
 def probe(data, kind: str, config, *, iterations: int, batch_size: int, lr: float, seed: int,
-          target: str = "reward") -> dict:
+          target: str = "reward", observable: bool = False) -> dict:
     E, T1 = data.shape
     T = T1 - 1  # the last observation is never acted on
     split = int(0.8 * E)
@@ -84,9 +93,12 @@ def probe(data, kind: str, config, *, iterations: int, batch_size: int, lr: floa
     greedy = truth.max(-1).values.sum(-1)
     rng = torch.Generator().manual_seed(seed + 1)
     random = truth.gather(-1, torch.randint(9, target.shape[:-1] + (1,), generator=rng)).squeeze(-1).sum(-1)
+    posterior = torch.as_tensor(greedy_posterior_rewards(test[ORACLE], truth)) if not observable else None
     se = lambda v: float(v.std() / np.sqrt(v.numel())) if v.numel() > 1 else float("nan")  # noqa: E731
     return {"r2": float(1 - sse / sst), "argmax_reward": float(collected.mean()), "argmax_reward_se": se(collected),
             "greedy_ceiling": float(greedy.mean()), "random": float(random.mean()), "test_episodes": int(E - split),
+            "greedy_posterior": None if posterior is None else float(posterior.mean()),
+            "greedy_posterior_se": None if posterior is None else se(posterior),
             "train_steps": int(train.shape[0]), "final_train_mse": float(loss.detach()), "seconds": round(time.time() - t0, 1)}
 
 
@@ -128,11 +140,13 @@ def main() -> None:
                 data = data.exclude("pixels").clone()  # in RAM: the probe samples steps at random
             row = probe(data, "oracle" if k is None else "belief", None if k is None else model.config,
                         iterations=args.iterations, batch_size=args.batch_size, lr=args.lr, seed=0,
-                        target=args.target)
+                        target=args.target, observable=observable)
             key = f"{label} ({'fully' if observable else 'partially'} observable)"
             rows[key] = row
             print(f"{key:40s} R2 {row['r2']:.3f}; argmax reward {row['argmax_reward']:+.2f} +- {row['argmax_reward_se']:.2f} "
-                  f"(greedy {row['greedy_ceiling']:+.2f}, random {row['random']:+.2f}; {row['test_episodes']} held-out "
+                  f"(greedy {row['greedy_ceiling']:+.2f}, "
+                  + ("" if row["greedy_posterior"] is None else f"greedy-posterior {row['greedy_posterior']:+.2f}, ")
+                  + f"random {row['random']:+.2f}; {row['test_episodes']} held-out "
                   f"episodes; {row['seconds']:.0f} s)", flush=True)
     write({"settings": vars(args) | {"model": name}, "rows": rows}, args.out)
 

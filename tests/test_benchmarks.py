@@ -106,6 +106,9 @@ def test_rl_benchmark_quick_runs_the_grid_and_resumes(tmp_path):
                                      for kind in ("partially", "fully")}
     # the computed rows: the greedy ceiling never loses reward; both on the same evaluation episodes
     assert result["computed"]["greedy-oracle"]["mean"] >= 0 and result["computed"]["random"]["episodes"] == 4
+    # ... and the posterior ceiling (what the frames allow) never above it, on the same episodes
+    c = result["computed"]
+    assert c["greedy-posterior"]["episodes"] == 4 and c["greedy-posterior"]["mean"] <= c["greedy-oracle"]["mean"] + 1e-6
     # every trained row ran on its belief cache (recorded once, under the runs folder in --quick)
     assert all(any(c.startswith("env.cache=") for c in cmd) for cmd in result["settings"]["commands"].values())
     assert sorted(p.name for p in (tmp_path / "runs" / "cache").iterdir()) == [
@@ -181,6 +184,7 @@ def test_rl_probe_quick(tmp_path):
     assert set(rows) == {"oracle (partially observable)", "SWB K=2 (partially observable)"}
     for r in rows.values():
         assert r["argmax_reward"] <= r["greedy_ceiling"] + 1e-6 and r["test_episodes"] == 2
+        assert r["greedy_posterior"] <= r["greedy_ceiling"] + 1e-6
 
 
 def test_planning_benchmark_quick_runs_every_row_and_resumes(tmp_path):

@@ -20,9 +20,12 @@ from torchrl_swb.game import (
     GameTruthTransform,
     GreedyOraclePolicy,
     UniformRandomPolicy,
+    greedy_posterior_rewards,
     load_belief_cache,
     make_game_env,
+    oracle_pieces,
     play,
+    posterior_action_values,
     record_belief_cache,
 )
 
@@ -163,3 +166,111 @@ def test_cache_random_order_is_a_permutation_and_refusals(tmp_path):
         load_belief_cache(path)
     with pytest.raises(ValueError, match="order must be"):
         CachedGameEnv(data, order="shuffled")
+
+
+# ---------------------------------------------------------------- the posterior of the frames
+def _game_episodes(n: int, seed: int, steps: int = 100):
+    """n numpy game episodes (action 0: actions change nothing): the posterior's inputs and the
+    true reward of every action at every step."""
+    from torchrl_swb.envs.branching_sprites import reward_vector
+
+    out = {k: [] for k in ("position", "visible", "present", "sign", "reward")}
+    for e in range(n):
+        env = BranchingSpritesEnv("game", max_steps=steps)
+        _, info = env.reset(seed=seed + e)
+        ep = {k: [] for k in out}
+        for _ in range(steps):
+            ep["position"].append(info["gt_position"])
+            ep["visible"].append(info["gt_visible"])
+            ep["present"].append(info["gt_present"])
+            ep["sign"].append(REWARD_TABLE[info["gt_color"]])
+            ep["reward"].append(reward_vector(info["gt_visible"], info["gt_present"], info["gt_edge"], info["gt_color"]))
+            _, _, _, _, info = env.step(0)
+        for k in out:
+            out[k].append(np.array(ep[k]))
+    return {k: np.array(v) for k, v in out.items()}
+
+
+@pytest.fixture(scope="module")
+def game_episodes():
+    return _game_episodes(60, seed=7000)
+
+
+def test_posterior_values_are_the_expected_reward(game_episodes):
+    """v_t(a) = E[r_t(a) | frames 0..t]: the true reward minus v has mean 0 given any value of v
+    (each bucket within 4 standard errors), and where v is +-1 (position and colour both certain)
+    the reward is exactly v. 60 episodes of 100 steps (measured on 200: 20,599 nonzero cells)."""
+    g = game_episodes
+    v = posterior_action_values(g["position"], g["visible"], g["present"], g["sign"])
+    r = g["reward"]
+    assert v.shape == r.shape
+    nonzero = v[..., 1:] != 0
+    assert nonzero.sum() > 3000  # hidden sprites on the leaves are common: not vacuous
+    d = (r - v)[..., 1:][nonzero]
+    assert abs(d.mean()) < 4 * d.std() / np.sqrt(d.size)
+    checked = 0
+    for value in (-0.5, -0.25, -0.125, 0.125, 0.25, 0.5):  # 1, 2 or 3 splits unseen
+        cell = np.isclose(v[..., 1:], value)
+        if cell.sum() < 200:
+            continue
+        err = r[..., 1:][cell] - value
+        assert abs(err.mean()) < 4 * err.std() / np.sqrt(err.size) + 1e-9, value
+        checked += 1
+    assert checked >= 4
+    certain = np.isclose(np.abs(v[..., 1:]), 1.0)
+    assert certain.sum() > 100
+    np.testing.assert_array_equal(r[..., 1:][certain], v[..., 1:][certain])
+    # no expected reward where nothing hidden sits on the leaves
+    assert (v[..., 0] == 0).all()
+
+
+def test_posterior_reads_only_past_frames_and_seen_sprites(game_episodes):
+    """Changing what the frames do not show (hidden sprites' positions and colours, the future)
+    changes no value up to that point."""
+    g = {k: v[:6] for k, v in game_episodes.items()}
+    v = posterior_action_values(g["position"], g["visible"], g["present"], g["sign"])
+    rng = np.random.default_rng(0)
+    hidden = ~g["visible"]
+    pos, sign = g["position"].copy(), g["sign"].copy()
+    pos[hidden] = rng.uniform(-1, 1, size=pos[hidden].shape)
+    sign[hidden] = -sign[hidden]
+    np.testing.assert_allclose(posterior_action_values(pos, g["visible"], g["present"], sign), v, rtol=0, atol=1e-12)
+    t = 40  # the future after t: anything
+    pos, sign, vis = g["position"].copy(), g["sign"].copy(), g["visible"].copy()
+    pos[:, t + 1:] = rng.uniform(-1, 1, size=pos[:, t + 1:].shape)
+    sign[:, t + 1:] = rng.choice([-1.0, 1.0], size=sign[:, t + 1:].shape)
+    vis[:, t + 1:] = rng.random(vis[:, t + 1:].shape) < 0.5
+    np.testing.assert_allclose(posterior_action_values(pos, vis, g["present"], sign)[:, : t + 1], v[:, : t + 1],
+                               rtol=0, atol=1e-12)
+
+
+def test_greedy_posterior_between_the_floor_and_the_ceiling():
+    """On the TorchRL env: the oracle features hold the posterior's inputs exactly; the greedy
+    posterior never beats the greedy oracle on an episode, and collects far more than random.
+    Measured over 200 episodes: greedy-oracle +18.52, greedy-posterior +9.40, random -0.04."""
+    env = make_game_env(None, num_envs=8, seed=21, max_steps=100)
+    try:
+        td = _live_steps(env, 100, GreedyOraclePolicy())
+    finally:
+        env.close()
+    position, visible, present, sign = oracle_pieces(td[ORACLE])
+    np.testing.assert_allclose(position, td["gt_position"].numpy(), rtol=0, atol=1e-6)
+    np.testing.assert_array_equal(visible, td["gt_visible"].numpy())
+    np.testing.assert_array_equal(present, td["gt_present"].numpy())
+    np.testing.assert_array_equal(sign, REWARD_TABLE[td["gt_color"].numpy()])
+    posterior = greedy_posterior_rewards(td[ORACLE], td[ACTION_REWARDS])
+    greedy = td[ACTION_REWARDS].max(-1).values.sum(-1).numpy()
+    assert (posterior <= greedy + 1e-6).all()
+    assert posterior.mean() > 4.0  # 8 episodes' se ~2.2 around +9.4
+
+
+def test_posterior_refuses_bad_input():
+    pos, vis = np.zeros((5, 3, 2)), np.ones((5, 3), bool)
+    with pytest.raises(ValueError, match="visible must have shape"):
+        posterior_action_values(pos, vis[:, :2], vis, np.ones((5, 3)))
+    with pytest.raises(ValueError, match=r"position must be \[\.\.\., T, J, 2\]"):
+        posterior_action_values(np.zeros((5, 3)), vis, vis, np.ones((5, 3)))
+    absent = vis.copy()
+    absent[0, 1] = False
+    with pytest.raises(ValueError, match="present is False"):
+        posterior_action_values(pos, vis, absent, np.ones((5, 3)))

@@ -164,6 +164,129 @@ class UniformRandomPolicy(TensorDictModuleBase):
         return tensordict
 
 
+# ------------------------------------------------------------------- the posterior of the frames
+def posterior_action_values(position, visible, present, sign) -> np.ndarray:
+    """Every action's expected reward given the frames seen so far, under the game's own rules: the
+    ceiling of any belief of the partially observable game (a perfect tracker that knows the world).
+
+    Arguments are whole episodes of the game's ground truth, time on axis ``-3`` / ``-2``: ``position``
+    ``[..., T, J, 2]``, ``visible``, ``present`` ``[..., T, J]`` and ``sign`` ``[..., T, J]``, the sign
+    of each sprite's current colour's reward (+1 / -1; :data:`ORACLE` holds it). Only what the frames
+    show is read: a sprite's position and colour at the steps it is visible. Returns ``[..., T, 9]``:
+    entry ``t`` uses steps ``0..t`` only. For a hidden sprite:
+
+    - *where*: x moves on at the constant speed from where it was last seen (wrapping at the right
+      border); the branch signs of the splits crossed before that sighting, on the current pass,
+      are read from its height; every later split's sign is +1 or -1 with probability 1/2;
+    - *colour*: the start sign s0 and the phase of the 5-step switch clock are uniform a priori
+      (10 hypotheses); those consistent with every sign seen so far are equally likely.
+
+    Its contribution to action ``1 + e`` is P(on leaf edge e) x E[sign]. Exact for the game
+    (``swb/BranchingSpritesGame-v0``: every sprite present from step 0), an upper bound on what a
+    belief read from pixels can know (a split crossed a moment before a sighting is read from a
+    height offset a pixel observer may not resolve).
+
+    Raises:
+        ValueError: mismatched shapes, or a sprite absent at some step (not the game).
+
+    Example:
+        >>> import numpy as np
+        >>> T = 12  # one sprite, seen at x = 0.52 on edge 5 (signs +, -, +) for 6 steps, then hidden
+        >>> x = 0.52 + 0.04 * np.arange(T)
+        >>> from torchrl_swb.envs.branching_sprites import lane_y
+        >>> y = lane_y(x, np.tile([1.0, -1.0, 1.0], (T, 1)))
+        >>> position = np.stack([x, y], -1)[:, None]
+        >>> visible = (np.arange(T) < 6)[:, None]
+        >>> sign = np.where((np.arange(T) + 2) // 5 % 2 == 0, 1.0, -1.0)[:, None]  # clock phase 2
+        >>> v = posterior_action_values(position, visible, np.ones_like(visible), sign)
+        >>> v[8].round(2).tolist() == [0, 0, 0, 0, 0, 0, 1.0, 0, 0]  # step 8: sign +1, edge 5 (action 6)
+        True
+    """
+    from .envs.branching_sprites import LANE_OFFSETS, NUM_EDGES, RAMP, SPEED, SPLIT_X
+
+    position = np.asarray(position, dtype=np.float64)
+    visible, present = np.asarray(visible, dtype=bool), np.asarray(present, dtype=bool)
+    sign = np.asarray(sign, dtype=np.float64)
+    if position.ndim < 3 or position.shape[-1] != 2:
+        raise ValueError(f"position must be [..., T, J, 2], got shape {position.shape}")
+    for name, value in (("visible", visible), ("present", present), ("sign", sign)):
+        if value.shape != position.shape[:-1]:
+            raise ValueError(f"{name} must have shape {position.shape[:-1]} (position's without the last axis), "
+                             f"got {value.shape}")
+    if not present.all():
+        raise ValueError("posterior_action_values is exact for the game, where every sprite is present from "
+                         "step 0; present is False somewhere")
+    lead, (T, J) = position.shape[:-3], position.shape[-3:-1]
+    pos, vis, sgn = position.reshape(-1, T, J, 2), visible.reshape(-1, T, J), sign.reshape(-1, T, J)
+    B = pos.shape[0]
+    # colour: hypotheses (phase, s0); the sign at t is s0 (-1)^floor((phase + t) / 5)
+    phase = np.arange(5)[:, None]
+    s0 = np.array([1.0, -1.0])[None, :]
+    t_axis = np.arange(T)
+    flips = ((phase[..., None] + t_axis) // 5) % 2  # [5, 1, T]
+    hyp = s0[..., None] * np.where(flips == 0, 1.0, -1.0)  # [5, 2, T]
+    consistent = np.ones((B, J, 5, 2), dtype=bool)
+    # where: the last sighting's x and the branch bits known then (-1 unknown, 0 up, 1 down)
+    last_x = np.full((B, J), np.nan)
+    last_t = np.full((B, J), -1)
+    bits = np.full((B, J, 3), -1)
+    edges = np.arange(NUM_EDGES)
+    edge_bits = np.stack([(edges >> 2) & 1, (edges >> 1) & 1, edges & 1], -1)  # [8, 3]
+    out = np.zeros((B, T, 1 + NUM_EDGES))
+    for t in range(T):
+        seen = vis[:, t]  # [B, J]
+        if seen.any():
+            match = hyp[None, None, :, :, t] == np.sign(sgn[:, t])[..., None, None]  # [B, J, 5, 2]
+            consistent = np.where(seen[..., None, None], consistent & match, consistent)
+            x, y = pos[:, t, :, 0], pos[:, t, :, 1]
+            ramp = np.clip((x[..., None] - SPLIT_X) / RAMP, 0.0, 1.0)  # [B, J, 3]
+            known, residual, read = np.full((B, J, 3), -1), y.copy(), np.zeros((B, J, 3), dtype=bool)
+            for i in range(3):
+                part = LANE_OFFSETS[i] * ramp[..., i]
+                ok = part > 1e-3  # the split's offset is readable
+                b = np.where(residual > 0, 1, 0)
+                known[..., i] = np.where(ok, b, -1)
+                residual = residual - np.where(ok, np.where(b == 1, part, -part), 0.0)
+                read[..., i] = ok
+            bits = np.where(seen[..., None], known, bits)
+            last_x = np.where(seen, x, last_x)
+            last_t = np.where(seen, t, last_t)
+        hidden = ~vis[:, t] & (last_t >= 0)
+        if not hidden.any():
+            continue
+        steps = t - last_t  # >= 1 where hidden
+        x_now = last_x + SPEED * steps
+        wrapped = x_now >= 1.0
+        x_now = np.where(wrapped, x_now - 2.0 * np.floor((x_now + 1.0) / 2.0), x_now)
+        crossed_since = (last_x[..., None] < SPLIT_X) | wrapped[..., None]  # [B, J, 3]: drawn after the sighting
+        b_now = np.where(crossed_since, -1, bits)
+        p_bit = np.where(b_now[..., None, :] < 0, 0.5, (b_now[..., None, :] == edge_bits).astype(float))  # [B, J, 8, 3]
+        p_edge = p_bit.prod(-1) * (hidden & (x_now >= SPLIT_X[-1]))[..., None]  # [B, J, 8]
+        n = consistent.sum((-1, -2))  # [B, J]
+        mean_sign = (consistent * hyp[None, None, :, :, t]).sum((-1, -2)) / np.maximum(n, 1)
+        out[:, t, 1:] = (p_edge * mean_sign[..., None]).sum(1)
+    return out.reshape(lead + (T, 1 + NUM_EDGES))
+
+
+def oracle_pieces(oracle: torch.Tensor) -> tuple[np.ndarray, ...]:
+    """``(position, visible, present, sign)`` of :data:`ORACLE` features ``[..., J * 14]`` (the
+    inputs of :func:`posterior_action_values`)."""
+    o = np.asarray(oracle.detach().cpu().numpy() if torch.is_tensor(oracle) else oracle, dtype=np.float64)
+    o = o.reshape(o.shape[:-1] + (-1, ORACLE_FEATURES_PER_SPRITE))
+    return o[..., 0:2], o[..., 2] > 0.5, o[..., 3] > 0.5, o[..., 4]
+
+
+def greedy_posterior_rewards(oracle, action_rewards_) -> np.ndarray:
+    """Episode rewards ``[E]`` of acting each step on the argmax of :func:`posterior_action_values`
+    (ties: the lowest action, so 0 when nothing is expected to pay), from whole episodes'
+    :data:`ORACLE` features ``[E, T, J * 14]`` and :data:`ACTION_REWARDS` ``[E, T, 9]``. The game's
+    actions change nothing in the world, so this equals playing that policy live."""
+    values = posterior_action_values(*oracle_pieces(oracle))
+    truth = np.asarray(action_rewards_.detach().cpu().numpy() if torch.is_tensor(action_rewards_) else action_rewards_)
+    action = values.argmax(-1)
+    return np.take_along_axis(truth, action[..., None], -1)[..., 0].sum(-1)
+
+
 @torch.no_grad()
 def play(policy, env: EnvBase, *, max_steps: int) -> list[float]:
     """One episode per env of ``env`` (a batched env of the game, ``max_steps`` its episode length)
