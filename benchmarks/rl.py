@@ -7,6 +7,7 @@ calibrated between a floor and a ceiling.
     python benchmarks/rl.py --reverse            # a second process beside a first: from the grid's end
     python benchmarks/rl.py --gather             # run nothing: rl.json / rl.png from the kept runs so far
     python benchmarks/rl.py --tune               # choose the A2C settings on the oracle row (validation seeds)
+    python benchmarks/rl.py --algo ppo           # the second table: PPO (examples/ppo.py), oracle and SWB rows
 
 Rows, every one trained by ``examples/a2c.py`` with the same A2C settings (:data:`TUNED`, chosen by
 ``--tune`` on the ``oracle`` row only, on validation seeds) and frame budget, on the partially
@@ -63,6 +64,9 @@ EXAMPLES = ROOT / "examples"
 #: state and action only, and actions change nothing), so the discount and GAE's lambda are 0
 TUNED = {"loss.gamma": 0.0, "loss.gae_lambda": 0.0, "optim.lr": 1e-3, "loss.entropy_coeff": 0.01,
          "env.num_envs": 8, "collector.frames_per_batch": 160}
+#: ``--algo ppo`` (the second table): A2C's tuned settings carried over, with PPO's own (examples/ppo.yaml:
+#: 4 epochs a batch, clipping 0.2, advantages normalised per minibatch) and minibatches of 40 frames
+PPO_TUNED = {**TUNED, "loss.mini_batch_size": 40}
 #: the frame budget of every cached row: twice the frames the tuned oracle row took to reach 80 % of the
 #: greedy ceiling on the validation seeds (rl_tuning.json: 5 validation seeds per tied candidate)
 BUDGET = 400_000
@@ -85,11 +89,11 @@ DEFAULT_MODEL = "branching_sprites_colour"
 def grid(args) -> list[dict]:
     rows = []
     if "oracle" in args.rows:
-        rows.append({"label": "oracle", "script": "a2c.py", "overrides": ["agent.input=oracle"], "cache": "truth"})
-    if "lstm" in args.rows:
+        rows.append({"label": "oracle", "script": f"{args.algo}.py", "overrides": ["agent.input=oracle"], "cache": "truth"})
+    if "lstm" in args.rows and args.algo == "a2c":  # the pixel LSTM recipe is A2C's (examples/ppo.py has none)
         rows.append({"label": "lstm", "script": "a2c.py", "overrides": ["agent.input=lstm"], "cache": "truth"})
     if "swb" in args.rows:
-        rows += [{"label": f"SWB K={k}", "script": "a2c.py", "cache": ("swb", k),
+        rows += [{"label": f"SWB K={k}", "script": f"{args.algo}.py", "cache": ("swb", k),
                   "overrides": [f"world_model.pretrained={args.model}", f"world_model.num_particles={k}"]}
                  for k in args.ks]
     if "dvrl" in args.rows and (EXAMPLES / "dvrl.py").exists() and not args.no_dvrl:
@@ -159,8 +163,9 @@ def resumable(out: Path) -> bool:
 
 
 def settings(args) -> dict:
-    """The A2C settings of every row: TUNED, with --set's changes."""
-    return {**TUNED, **dict(kv.split("=", 1) for kv in args.set)}
+    """The settings of every row: TUNED (``--algo ppo``: PPO_TUNED), with --set's changes."""
+    base = PPO_TUNED if getattr(args, "algo", "a2c") == "ppo" else TUNED
+    return {**base, **dict(kv.split("=", 1) for kv in args.set)}
 
 
 def command(run: dict, args, *, resume: bool = False) -> list[str]:
@@ -171,7 +176,7 @@ def command(run: dict, args, *, resume: bool = False) -> list[str]:
            f"logger.test_interval={args.test_interval}", f"logger.num_test_episodes={args.test_episodes}",
            f"logger.out={out}", "logger.progress=false", "logger.backend=csv", f"threads={args.threads}",
            f"env.max_steps={args.max_steps}"]
-    if run["script"] == "a2c.py":
+    if run["script"] in ("a2c.py", "ppo.py"):
         cmd += [f"{k}={v}" for k, v in settings(args).items()]
         path = cache_path(run, args)
         if path is not None:
@@ -180,6 +185,8 @@ def command(run: dict, args, *, resume: bool = False) -> list[str]:
         cmd.append("resume=true")
     if args.quick:
         cmd += ["env.batched=serial", "env.num_envs=2", "collector.frames_per_batch=20"]
+        if run["script"] == "ppo.py":
+            cmd += ["loss.mini_batch_size=10"]
         if run["label"].startswith("SWB"):
             cmd += ["world_model.random_init=true", "world_model.random_init_preset=tiny"]
         if run["script"] == "dvrl.py":
@@ -198,7 +205,7 @@ def is_done(run: dict, args, keep: Path | None = None) -> bool:
     frames = _kept_frames(kept(run, args) if keep is None else keep)
     if frames is None:
         return False
-    if run["script"] == "a2c.py":
+    if run["script"] in ("a2c.py", "ppo.py"):
         batch = int(dict(settings(args)).get("collector.frames_per_batch", 1))
         if args.quick:
             batch = 20
@@ -495,9 +502,19 @@ def main() -> None:
     parser.add_argument("--tune", action="store_true", help="choose the A2C settings on the oracle row")
     parser.add_argument("--candidates", type=int, nargs="*", default=None, help="--tune: which TUNE_GRID entries")
     parser.add_argument("--tune-seeds", type=int, default=1, help="--tune: validation seeds per candidate")
+    parser.add_argument("--algo", choices=("a2c", "ppo"), default="a2c",
+                        help="the trained rows' algorithm (ppo: no lstm row; default --runs, --keep, --out get _ppo)")
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--out", default=str(RESULTS / "rl.json"))
     args = parser.parse_args()
+    if args.algo == "ppo":
+        if args.tune:
+            parser.error("--tune chooses the A2C settings; --algo ppo uses them (PPO_TUNED)")
+        for name, suffix in (("runs", ""), ("keep", ""), ("out", ".json")):
+            if getattr(args, name) == parser.get_default(name):
+                path = Path(getattr(args, name))
+                stem = path.name[: -len(suffix)] if suffix else path.name
+                setattr(args, name, str(path.with_name(f"{stem}_ppo{suffix}")))
     for kv in args.set:
         if "=" not in kv:
             parser.error(f"--set takes KEY=VALUE, got {kv!r}")
@@ -521,7 +538,8 @@ def main() -> None:
     result = {"settings": {"quick": args.quick, "rows": args.rows, "ks": args.ks, "model": args.model, "seeds": args.seeds,
                            "frames_per_run": args.frames, "dvrl_frames_per_run": args.dvrl_frames,
                            "test_interval": args.test_interval, "test_episodes": args.test_episodes,
-                           "cache_episodes": args.cache_episodes, "a2c": settings(args), "jobs": args.jobs,
+                           "cache_episodes": args.cache_episodes, "algo": args.algo, args.algo: settings(args),
+                           "jobs": args.jobs,
                            "threads": args.threads, "env": "swb/BranchingSpritesGame-v0",
                            "commands": {r["name"]: command(r, args) for r in runs}},
               "runs": statuses, "computed": computed_rows(args), "curves": curves(runs, args),

@@ -172,6 +172,22 @@ def test_appearance_benchmark_smoke(tmp_path):
     assert s["frame_colour_match"] == 1.0
 
 
+def test_rl_benchmark_ppo_table_quick(tmp_path):
+    """--algo ppo: the oracle row trained by examples/ppo.py with PPO_TUNED; no lstm row (A2C's recipe)."""
+    cmd = [sys.executable, str(ROOT / "benchmarks" / "rl.py"), "--quick", "--algo", "ppo", "--rows", "oracle", "lstm",
+           "--observability", "partial", "--runs", str(tmp_path / "runs"), "--keep", str(tmp_path / "kept"),
+           "--out", str(tmp_path / "rl.json")]
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr[-4000:] + res.stdout[-2000:]
+    result = json.loads((tmp_path / "rl.json").read_text())
+    assert [r["status"] for r in result["runs"]] == ["ran"] * 2
+    assert result["settings"]["algo"] == "ppo" and "loss.mini_batch_size" in result["settings"]["ppo"]
+    commands = result["settings"]["commands"]
+    assert set(commands) == {"oracle/partial/seed0", "oracle/partial/seed1"}
+    assert all(Path(c[1]).name == "ppo.py" for c in commands.values())
+    assert set(result["curves"]) == {"oracle (partially observable)"}
+
+
 def test_rl_probe_quick(tmp_path):
     """benchmarks/rl_probe.py --quick: the probe on the true state and on a tiny model's belief; the
     greedy ceiling bounds what acting on any probe collects."""

@@ -240,14 +240,13 @@ def posterior_action_values(position, visible, present, sign) -> np.ndarray:
             consistent = np.where(seen[..., None, None], consistent & match, consistent)
             x, y = pos[:, t, :, 0], pos[:, t, :, 1]
             ramp = np.clip((x[..., None] - SPLIT_X) / RAMP, 0.0, 1.0)  # [B, J, 3]
-            known, residual, read = np.full((B, J, 3), -1), y.copy(), np.zeros((B, J, 3), dtype=bool)
+            known, residual = np.full((B, J, 3), -1), y.copy()
             for i in range(3):
                 part = LANE_OFFSETS[i] * ramp[..., i]
                 ok = part > 1e-3  # the split's offset is readable
                 b = np.where(residual > 0, 1, 0)
                 known[..., i] = np.where(ok, b, -1)
                 residual = residual - np.where(ok, np.where(b == 1, part, -part), 0.0)
-                read[..., i] = ok
             bits = np.where(seen[..., None], known, bits)
             last_x = np.where(seen, x, last_x)
             last_t = np.where(seen, t, last_t)
