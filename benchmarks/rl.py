@@ -93,8 +93,10 @@ def grid(args) -> list[dict]:
     if "lstm" in args.rows and args.algo == "a2c":  # the pixel LSTM recipe is A2C's (examples/ppo.py has none)
         rows.append({"label": "lstm", "script": "a2c.py", "overrides": ["agent.input=lstm"], "cache": "truth"})
     if "swb" in args.rows:
+        source = (f"world_model.checkpoint={Path(args.model).resolve()}" if Path(args.model).is_file()
+                  else f"world_model.pretrained={args.model}")
         rows += [{"label": f"SWB K={k}", "script": f"{args.algo}.py", "cache": ("swb", k),
-                  "overrides": [f"world_model.pretrained={args.model}", f"world_model.num_particles={k}"]}
+                  "overrides": [source, f"world_model.num_particles={k}"]}
                  for k in args.ks]
     if "dvrl" in args.rows and (EXAMPLES / "dvrl.py").exists() and not args.no_dvrl:
         rows.append({"label": "DVRL", "script": "dvrl.py", "overrides": [], "cache": None})
@@ -116,8 +118,21 @@ def cache_path(run: dict, args) -> Path | None:
     if run["cache"] == "truth":
         return Path(args.cache_dir) / f"truth_{obs}"
     _, k = run["cache"]
-    model = "tiny_random" if args.quick else args.model
-    return Path(args.cache_dir) / f"{model}_K{k}_{obs}"
+    return Path(args.cache_dir) / f"{model_name(args)}_K{k}_{obs}"
+
+
+def model_name(args) -> str:
+    """The SWB rows' model in cache names: a shipped name, or a model file's stem."""
+    if args.quick:
+        return "tiny_random"
+    return Path(args.model).stem if Path(args.model).is_file() else args.model
+
+
+def load_swb(name: str):
+    """A shipped world model by name, or a model file (``SWBWorldModel.save``)."""
+    from torchrl_swb import SWBWorldModel
+
+    return SWBWorldModel.load(name) if Path(name).is_file() else SWBWorldModel.from_pretrained(name)
 
 
 def ensure_caches(runs: list[dict], args) -> None:
@@ -141,13 +156,14 @@ def ensure_caches(runs: list[dict], args) -> None:
             from torchrl_swb import SWBConfig, SWBWorldModel
 
             k = run["cache"][1]
-            model = SWBWorldModel(SWBConfig.tiny()) if args.quick else SWBWorldModel.from_pretrained(args.model)
+            model = SWBWorldModel(SWBConfig.tiny()) if args.quick else load_swb(args.model)
         t0 = time.time()
         torch.set_num_threads(args.threads)
         record_belief_cache(path, model, num_episodes=args.cache_episodes, num_particles=k or 1,
                             observable=run["observable"], seed=100, num_envs=8, max_steps=args.max_steps,
                             pixels=run["cache"] == "truth", overwrite=True, progress=not args.quick,
-                            model_name=None if model is None or args.quick else f"pretrained:{args.model}")
+                            model_name=None if model is None or args.quick else
+                            (str(args.model) if Path(args.model).is_file() else f"pretrained:{args.model}"))
         print(f"cache {path}: {args.cache_episodes} episodes in {time.time() - t0:.0f} s", flush=True)
 
 
@@ -476,7 +492,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--rows", nargs="*", choices=ROWS, default=list(ROWS), help="which trained rows")
     parser.add_argument("--ks", type=int, nargs="*", default=[10, 3, 1], help="SWB rows' K (none: no SWB row)")
-    parser.add_argument("--model", default=DEFAULT_MODEL, help="the shipped world model of the SWB rows")
+    parser.add_argument("--model", default=DEFAULT_MODEL, help="the SWB rows' world model: a shipped name or a model file")
     parser.add_argument("--observability", choices=("both", "partial", "full"), default="both")
     parser.add_argument("--seeds", type=int, default=5)
     parser.add_argument("--frames", type=int, default=BUDGET, help="frames per cached run (oracle, lstm, SWB)")

@@ -104,7 +104,7 @@ def probe(data, kind: str, config, *, iterations: int, batch_size: int, lr: floa
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--model", default="branching_sprites_colour")
+    parser.add_argument("--model", default="branching_sprites_colour", help="a shipped name or a model file")
     parser.add_argument("--ks", type=int, nargs="*", default=[10, 3, 1])
     parser.add_argument("--observability", choices=("partial", "full", "both"), default="both")
     parser.add_argument("--cache-dir", default=str(ROOT / "outputs" / "rl_cache"))
@@ -123,8 +123,12 @@ def main() -> None:
     if args.quick:
         args.ks, args.cache_episodes, args.iterations, max_steps = [2], 10, 20, 20
     kinds = {"both": (False, True), "partial": (False,), "full": (True,)}[args.observability]
-    model = SWBWorldModel(SWBConfig.tiny()) if args.quick else SWBWorldModel.from_pretrained(args.model)
-    name = "tiny_random" if args.quick else args.model
+    is_file = Path(args.model).is_file()
+    if args.quick:
+        model = SWBWorldModel(SWBConfig.tiny())
+    else:
+        model = SWBWorldModel.load(args.model) if is_file else SWBWorldModel.from_pretrained(args.model)
+    name = "tiny_random" if args.quick else Path(args.model).stem if is_file else args.model
     rows = {}
     for observable in kinds:
         obs = "full" if observable else "partial"
@@ -134,7 +138,8 @@ def main() -> None:
                 record_belief_cache(path, None if k is None else model, num_episodes=args.cache_episodes,
                                     num_particles=k or 1, observable=observable, seed=100, num_envs=8,
                                     max_steps=max_steps, pixels=k is None, overwrite=True, progress=not args.quick,
-                                    model_name=None if k is None or args.quick else f"pretrained:{args.model}")
+                                    model_name=None if k is None or args.quick else
+                                    (args.model if is_file else f"pretrained:{args.model}"))
             data = load_belief_cache(path)[: args.cache_episodes]
             if not args.quick:
                 data = data.exclude("pixels").clone()  # in RAM: the probe samples steps at random

@@ -7,7 +7,7 @@
    the greedy-posterior and greedy-oracle episode rewards, and the calibration of
    :func:`torchrl_swb.game.posterior_action_values`: per value bucket, the mean true reward.
 2. With ``--cache`` (a belief cache of ``benchmarks/rl.py``): by steps since a sprite was hidden, the
-   particle weight with a hidden file within 0.2 of it, beside the posterior's probability mass
+   particle weight with a hidden file within 0.2 of it (x on the world's circle), beside the posterior's probability mass
    within 0.2 (the lanes its unseen branches allow, x exact), on the first ``--cache-episodes``.
 """
 import argparse
@@ -99,7 +99,9 @@ def against_cache(path: str, n: int) -> None:
     files = d["belief", "files"]
     w = d["belief", "log_weights"].softmax(-1).unsqueeze(-1)
     hidden_file = ((files["id"] > 0) & ~files["visible"]).unsqueeze(-1)
-    dist = (files["position"].unsqueeze(-2) - pos[:, :, None, None]).norm(dim=-1)  # [E, T, K, N, J]
+    delta = files["position"].unsqueeze(-2) - pos[:, :, None, None]  # [E, T, K, N, J, 2]
+    delta[..., 0] = torch.remainder(delta[..., 0] + 1.0, 2.0) - 1.0  # x lies on a circle (the world wraps it)
+    dist = delta.norm(dim=-1)  # [E, T, K, N, J]
     best = torch.where(hidden_file, dist, torch.full_like(dist, 9.0)).min(-2).values
     weight = ((best < 0.2).float() * w).sum(-2)  # [E, T, J]
     dy = (files["position"][..., 1].unsqueeze(-1) - pos[:, :, None, None, :, 1]).abs()  # [E, T, K, N, J]
