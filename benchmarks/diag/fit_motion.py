@@ -26,6 +26,27 @@ from torchrl_swb.refit import MOTION_CONTEXT, collect_file_runs, fit_branch_moti
 FIELDS = (keys.ID, keys.VISIBLE, keys.POSITION)
 
 
+def smooth_runs(runs: TensorDict, half: int) -> TensorDict:
+    """Centred moving average of each file's visible positions over +- ``half`` steps of its own
+    visible stretch (the one-particle filter's positions are sampled: their step noise would become
+    the prior's), x differences taken on the circle [-1, 1)."""
+    pos, vis, ids = runs[keys.POSITION], runs[keys.VISIBLE], runs[keys.ID]  # [E, T, N, 2], [E, T, N]
+    T = pos.shape[1]
+    total, count = torch.zeros_like(pos), torch.zeros(pos.shape[:-1], dtype=pos.dtype)
+    for o in range(-half, half + 1):
+        lo, hi = max(0, -o), min(T, T - o)  # t in [lo, hi): t + o in range
+        same = vis[:, lo + o:hi + o] & vis[:, lo:hi] & (ids[:, lo + o:hi + o] == ids[:, lo:hi]) & (ids[:, lo:hi] > 0)
+        d = pos[:, lo + o:hi + o] - pos[:, lo:hi]
+        d[..., 0] = torch.remainder(d[..., 0] + 1.0, 2.0) - 1.0
+        total[:, lo:hi] += d * same.unsqueeze(-1)
+        count[:, lo:hi] += same
+    smoothed = pos + total / count.clamp_min(1).unsqueeze(-1)
+    smoothed[..., 0] = torch.remainder(smoothed[..., 0] + 1.0, 2.0) - 1.0
+    out = runs.clone()
+    out[keys.POSITION] = torch.where((count > 0).unsqueeze(-1), smoothed, pos)
+    return out
+
+
 def main() -> None:
     p = make_parser(__doc__)
     add_model_arg(p, default="branching_sprites_clock")
@@ -45,6 +66,9 @@ def main() -> None:
     p.add_argument("--context-size", type=float, default=0.5, help="the crop's side as a fraction of the image")
     p.add_argument("--what", action="store_true", help="step only: the motion also reads the file's what")
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--smooth", type=int, default=0,
+                   help="> 0: each visible position of the runs replaced by the mean over +- this many steps of the "
+                        "same file's visible stretch (x on the world's circle), before the fit")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     base = load_model(args.model)
@@ -68,6 +92,8 @@ def main() -> None:
         if cache is not None:
             cache.parent.mkdir(parents=True, exist_ok=True)
             torch.save({k: runs[k] for k in FIELDS + ((MOTION_CONTEXT,) if model.branch_motion.reads_context else ())}, cache)
+    if args.smooth > 0:
+        runs = smooth_runs(runs, args.smooth)
     report = fit_branch_motion(model, None, runs=runs, iterations=args.iterations, window=args.window,
                                bridge=args.bridge, outlier=args.outlier)
     print(json.dumps(report))
