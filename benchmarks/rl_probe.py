@@ -17,6 +17,10 @@ trained on the first 80 % of the cache's episodes (Adam, MSE) and scored on the 
   :func:`~torchrl_swb.game.posterior_action_values`, every action's expected reward given the
   frames so far, the best any belief can do) and uniform random actions on the same episodes.
 
+``--bandit-actions M``: the probe sees, per training step, only the rewards of M uniformly drawn edge
+actions (the feedback an agent gets, M = 10 about the RL rows' 400k frames over the 40k cached
+steps), a reward model learnt from experience rather than a read-out of the whole reward vector.
+
 No RL here: the probe says whether the information is in the belief; the RL table says whether an
 agent finds it. Writes benchmarks/results/rl_probe.json.
 """
@@ -62,7 +66,7 @@ class Probe(nn.Module):
 
 
 def probe(data, kind: str, config, *, iterations: int, batch_size: int, lr: float, seed: int,
-          target: str = "reward", observable: bool = False) -> dict:
+          target: str = "reward", observable: bool = False, bandit_actions: int = 0, keep: dict | None = None) -> dict:
     E, T1 = data.shape
     T = T1 - 1  # the last observation is never acted on
     split = int(0.8 * E)
@@ -73,15 +77,25 @@ def probe(data, kind: str, config, *, iterations: int, batch_size: int, lr: floa
     model = Probe(kind, config, in_features)
     opt = torch.optim.Adam(model.parameters(), lr=lr)
     g = torch.Generator().manual_seed(seed)
+    seen = None  # bandit feedback: the (step, edge action) pairs whose reward the learner observed
+    if bandit_actions > 0:
+        drawn = torch.randint(1, 9, (train.shape[0], bandit_actions), generator=torch.Generator().manual_seed(seed + 2))
+        seen = torch.zeros(train.shape[0], 9).scatter_add_(1, drawn, torch.ones(drawn.shape))
     t0 = time.time()
     for it in range(iterations):
         idx = torch.randint(train.shape[0], (batch_size,), generator=g)
         batch = train[idx]
         y = batch[ACTION_REWARDS].abs() if target == "where" else batch[ACTION_REWARDS]
-        loss = (model(batch) - y)[..., 1:].pow(2).mean()
+        if seen is None:
+            loss = (model(batch) - y)[..., 1:].pow(2).mean()
+        else:
+            w = seen[idx]
+            loss = ((model(batch) - y).pow(2) * w).sum() / w.sum()
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
+    if keep is not None:
+        keep["model"] = model.eval()
     with torch.no_grad():
         flat = test.reshape(-1)
         pred = torch.cat([model(flat[i:i + 4096]) for i in range(0, flat.shape[0], 4096)]).reshape(*test.shape, 9)
@@ -115,6 +129,9 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--target", choices=("reward", "where"), default="reward",
                         help="where: regress |reward| (is a hidden sprite on the edge: positions only, no colour)")
+    parser.add_argument("--bandit-actions", type=int, default=0,
+                        help="> 0: bandit feedback: the probe learns from this many random edge actions' rewards per "
+                             "training step (what a random policy would observe), not all nine")
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--out", default=str(RESULTS / "rl_probe.json"))
     args = parser.parse_args()
@@ -145,7 +162,7 @@ def main() -> None:
                 data = data.exclude("pixels").clone()  # in RAM: the probe samples steps at random
             row = probe(data, "oracle" if k is None else "belief", None if k is None else model.config,
                         iterations=args.iterations, batch_size=args.batch_size, lr=args.lr, seed=0,
-                        target=args.target, observable=observable)
+                        target=args.target, observable=observable, bandit_actions=args.bandit_actions)
             key = f"{label} ({'fully' if observable else 'partially'} observable)"
             rows[key] = row
             print(f"{key:40s} R2 {row['r2']:.3f}; argmax reward {row['argmax_reward']:+.2f} +- {row['argmax_reward_se']:.2f} "

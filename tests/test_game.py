@@ -247,7 +247,7 @@ def test_posterior_reads_only_past_frames_and_seen_sprites(game_episodes):
 def test_greedy_posterior_between_the_floor_and_the_ceiling():
     """On the TorchRL env: the oracle features hold the posterior's inputs exactly; the greedy
     posterior never beats the greedy oracle on an episode, and collects far more than random.
-    Measured over 200 episodes: greedy-oracle +18.52, greedy-posterior +9.40, random -0.04."""
+    Measured over 200 episodes: greedy-oracle +18.52, greedy-posterior +9.39, random -0.04."""
     env = make_game_env(None, num_envs=8, seed=21, max_steps=100)
     try:
         td = _live_steps(env, 100, GreedyOraclePolicy())
