@@ -27,6 +27,7 @@ from torchrl_swb.game import (
     play,
     posterior_action_values,
     record_belief_cache,
+    truth_episodes,
 )
 
 
@@ -169,31 +170,9 @@ def test_cache_random_order_is_a_permutation_and_refusals(tmp_path):
 
 
 # ---------------------------------------------------------------- the posterior of the frames
-def _game_episodes(n: int, seed: int, steps: int = 100):
-    """n numpy game episodes (action 0: actions change nothing): the posterior's inputs and the
-    true reward of every action at every step."""
-    from torchrl_swb.envs.branching_sprites import reward_vector
-
-    out = {k: [] for k in ("position", "visible", "present", "sign", "reward")}
-    for e in range(n):
-        env = BranchingSpritesEnv("game", max_steps=steps)
-        _, info = env.reset(seed=seed + e)
-        ep = {k: [] for k in out}
-        for _ in range(steps):
-            ep["position"].append(info["gt_position"])
-            ep["visible"].append(info["gt_visible"])
-            ep["present"].append(info["gt_present"])
-            ep["sign"].append(REWARD_TABLE[info["gt_color"]])
-            ep["reward"].append(reward_vector(info["gt_visible"], info["gt_present"], info["gt_edge"], info["gt_color"]))
-            _, _, _, _, info = env.step(0)
-        for k in out:
-            out[k].append(np.array(ep[k]))
-    return {k: np.array(v) for k, v in out.items()}
-
-
 @pytest.fixture(scope="module")
 def game_episodes():
-    return _game_episodes(60, seed=7000)
+    return truth_episodes(60, seed=7000)
 
 
 def test_posterior_values_are_the_expected_reward(game_episodes):

@@ -267,6 +267,32 @@ def posterior_action_values(position, visible, present, sign) -> np.ndarray:
     return out.reshape(lead + (T, 1 + NUM_EDGES))
 
 
+def truth_episodes(num_episodes: int, *, seed: int, max_steps: int = 100) -> dict:
+    """Whole episodes of the game's ground truth, in numpy (the env itself, no TorchRL; action 0 every
+    step, which changes nothing in the world): ``position [E, T, J, 2]``, ``visible``, ``present``,
+    ``sign [E, T, J]`` (the inputs of :func:`posterior_action_values`) and ``reward [E, T, 9]``, every
+    action's reward by the game's rule. Episode e is reset with seed ``seed + e``."""
+    from .envs.branching_sprites import REWARD_TABLE, BranchingSpritesEnv, reward_vector
+
+    names = ("position", "visible", "present", "sign", "reward")
+    out = {k: [] for k in names}
+    for e in range(num_episodes):
+        env = BranchingSpritesEnv("game", max_steps=max_steps)
+        _, info = env.reset(seed=seed + e)
+        ep = {k: [] for k in names}
+        for _ in range(max_steps):
+            ep["position"].append(info["gt_position"])
+            ep["visible"].append(info["gt_visible"])
+            ep["present"].append(info["gt_present"])
+            ep["sign"].append(REWARD_TABLE[info["gt_color"]])
+            ep["reward"].append(reward_vector(info["gt_visible"], info["gt_present"], info["gt_edge"], info["gt_color"]))
+            _, _, _, _, info = env.step(0)
+        env.close()
+        for k in names:
+            out[k].append(np.array(ep[k]))
+    return {k: np.array(v) for k, v in out.items()}
+
+
 def oracle_pieces(oracle: torch.Tensor) -> tuple[np.ndarray, ...]:
     """``(position, visible, present, sign)`` of :data:`ORACLE` features ``[..., J * 14]`` (the
     inputs of :func:`posterior_action_values`)."""

@@ -13,39 +13,23 @@
 import argparse
 import itertools
 
-import gymnasium as gym
 import numpy as np
 import torch
 
-import torchrl_swb  # noqa: F401  (registers the envs)
-from torchrl_swb.envs.branching_sprites import LANE_OFFSETS, RAMP, REWARD_TABLE, SPEED, SPLIT_X, lane_y, reward_vector
-from torchrl_swb.game import GAME_ID, ORACLE, ORACLE_FEATURES_PER_SPRITE, load_belief_cache, posterior_action_values
+from torchrl_swb.envs.branching_sprites import LANE_OFFSETS, RAMP, SPEED, SPLIT_X, lane_y
+from torchrl_swb.game import (
+    ORACLE,
+    ORACLE_FEATURES_PER_SPRITE,
+    load_belief_cache,
+    posterior_action_values,
+    truth_episodes,
+)
 
 AGES = ((1, 5), (6, 10), (11, 15), (16, 20), (21, 25), (26, 30), (31, 40))
 
 
-def episodes(n: int, seed: int, steps: int = 100):
-    keys = ("position", "visible", "present", "sign", "reward")
-    out = {k: [] for k in keys}
-    for e in range(n):
-        env = gym.make(GAME_ID, max_steps=steps)
-        _, info = env.reset(seed=seed + e)
-        ep = {k: [] for k in keys}
-        for _ in range(steps):
-            ep["position"].append(info["gt_position"])
-            ep["visible"].append(info["gt_visible"])
-            ep["present"].append(info["gt_present"])
-            ep["sign"].append(REWARD_TABLE[info["gt_color"]])
-            ep["reward"].append(reward_vector(info["gt_visible"], info["gt_present"], info["gt_edge"], info["gt_color"]))
-            _, _, _, _, info = env.step(0)
-        env.close()
-        for k in keys:
-            out[k].append(np.array(ep[k]))
-    return {k: np.array(v) for k, v in out.items()}
-
-
 def calibration(n: int, seed: int) -> None:
-    g = episodes(n, seed)
+    g = truth_episodes(n, seed=seed)
     v = posterior_action_values(g["position"], g["visible"], g["present"], g["sign"])
     r = g["reward"]
     got = np.take_along_axis(r, v.argmax(-1)[..., None], -1)[..., 0].sum(-1)
