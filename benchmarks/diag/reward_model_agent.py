@@ -6,10 +6,11 @@ Fits ``benchmarks/rl_probe.py``'s probe (a BeliefEncoder and a linear head) on t
 cache (``outputs/rl_cache/<model>_K<k>_partial``, the first 320 of its 400 episodes) from
 ``--bandit-actions`` random edge actions' rewards per step (what a random policy observes), then acts
 greedily on it (action 0, which pays 0, when no edge is predicted to pay) in ``--episodes`` fresh
-live episodes of the evaluation seeds (1000+) through ``SWBTransform``. Prints the mean episode
+live episodes of the evaluation seeds (1000 + ``--seed``, as the RL rows' evaluation) through ``SWBTransform``. Prints the mean episode
 reward beside the computed greedy-posterior / greedy-oracle rows of the same episodes.
 """
 import argparse
+import json
 import sys
 from pathlib import Path
 
@@ -47,6 +48,9 @@ def main() -> None:
     p.add_argument("--num-envs", type=int, default=10)
     p.add_argument("--cache-dir", default=str(ROOT / "outputs" / "rl_cache"))
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--seed", type=int, default=0,
+                   help="the probe's seed; the live episodes are those of the RL rows' seed (env seed 1000 + seed)")
+    p.add_argument("--out", default=None, help="also write the figures here (json)")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     is_file = Path(args.model).is_file()
@@ -54,13 +58,13 @@ def main() -> None:
     name = Path(args.model).stem if is_file else args.model
     data = load_belief_cache(Path(args.cache_dir) / f"{name}_K{args.k}_partial")[:400].exclude("pixels").clone()
     keep = {}
-    row = probe(data, "belief", model.config, iterations=3000, batch_size=256, lr=1e-3, seed=0,
+    row = probe(data, "belief", model.config, iterations=3000, batch_size=256, lr=1e-3, seed=args.seed,
                 bandit_actions=args.bandit_actions, keep=keep)
     print(f"probe on the cache (80 held-out episodes): R2 {row['r2']:.3f}, argmax reward {row['argmax_reward']:+.2f} "
           f"+- {row['argmax_reward_se']:.2f}", flush=True)
     policy = Greedy(keep["model"])
     rewards, posterior, oracle = [], [], []
-    env = make_game_env(model, num_envs=args.num_envs, num_particles=args.k, seed=1000, max_steps=100)
+    env = make_game_env(model, num_envs=args.num_envs, num_particles=args.k, seed=1000 + args.seed, max_steps=100)
     try:
         while len(rewards) < args.episodes:
             td = env.rollout(100, policy, auto_reset=True, break_when_any_done=False)
@@ -74,6 +78,12 @@ def main() -> None:
     se = r.std(ddof=1) / np.sqrt(len(r))
     print(f"live, {len(r)} episodes (seeds 1000+), {name} K = {args.k}: greedy on the reward model {r.mean():+.2f} +- "
           f"{se:.2f}; greedy-posterior {np.mean(posterior[:len(r)]):+.2f}; greedy-oracle {np.mean(oracle[:len(r)]):+.2f}")
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(json.dumps({"model": name, "k": args.k, "seed": args.seed, "episodes": len(r),
+                                              "mean": float(r.mean()), "se": float(se), "probe": row,
+                                              "greedy_posterior": float(np.mean(posterior[:len(r)])),
+                                              "greedy_oracle": float(np.mean(oracle[:len(r)]))}, indent=1))
 
 
 if __name__ == "__main__":
