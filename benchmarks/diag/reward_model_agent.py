@@ -1,6 +1,9 @@
 """A reward model on the frozen belief, learnt from bandit feedback, played live: does the belief win the game?
 
     python benchmarks/diag/reward_model_agent.py --model branching_sprites_clock_motion --k 10 --episodes 20
+    for k in 10 3 1; do for s in 0 1 2 3 4; do python benchmarks/diag/reward_model_agent.py --k $k --num-envs 20 \
+        --seed $s --out outputs/rma/k${k}_seed$s.json; done; done       # the RL rows' protocol: 5 seeds x 20 episodes
+    python benchmarks/diag/reward_model_agent.py --gather outputs/rma/*.json --out benchmarks/results/rl_reward_model.json
 
 Fits ``benchmarks/rl_probe.py``'s probe (a BeliefEncoder and a linear head) on the model's belief
 cache (``outputs/rl_cache/<model>_K<k>_partial``, the first 320 of its 400 episodes) from
@@ -39,6 +42,26 @@ class Greedy(TensorDictModuleBase):
         return td
 
 
+def gather(paths, out) -> None:
+    runs = [json.loads(Path(f).read_text()) for f in paths]
+    table = {}
+    for k in sorted({r["k"] for r in runs}, reverse=True):
+        rows = sorted((r for r in runs if r["k"] == k), key=lambda r: r["seed"])
+        m = np.array([r["mean"] for r in rows])
+        table[f"K={k}"] = {"seeds": [r["seed"] for r in rows], "episodes_per_seed": rows[0]["episodes"],
+                           "per_seed": m.tolist(), "mean": float(m.mean()),
+                           "se": float(m.std(ddof=1) / np.sqrt(len(m))) if len(m) > 1 else None,
+                           "greedy_posterior": float(np.mean([r["greedy_posterior"] for r in rows])),
+                           "greedy_oracle": float(np.mean([r["greedy_oracle"] for r in rows])),
+                           "probe_argmax": float(np.mean([r["probe"]["argmax_reward"] for r in rows]))}
+        t = table[f"K={k}"]
+        print(f"K = {k:2d}: {len(m)} seeds x {t['episodes_per_seed']} live episodes: {t['mean']:+.2f} +- {t['se']:.2f} "
+              f"(greedy-posterior {t['greedy_posterior']:+.2f}, greedy-oracle {t['greedy_oracle']:+.2f})")
+    if out:
+        Path(out).write_text(json.dumps({"model": runs[0]["model"], "rows": table}, indent=1))
+        print("wrote", out)
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--model", default="branching_sprites_clock_motion", help="a shipped name or a model file")
@@ -51,7 +74,11 @@ def main() -> None:
     p.add_argument("--seed", type=int, default=0,
                    help="the probe's seed; the live episodes are those of the RL rows' seed (env seed 1000 + seed)")
     p.add_argument("--out", default=None, help="also write the figures here (json)")
+    p.add_argument("--gather", nargs="*", default=None, metavar="JSON",
+                   help="run nothing: per K, the mean +- standard error over the seeds of these --out files")
     args = p.parse_args()
+    if args.gather is not None:
+        return gather(args.gather, args.out)
     torch.set_num_threads(args.threads)
     is_file = Path(args.model).is_file()
     model = SWBWorldModel.load(args.model) if is_file else SWBWorldModel.from_pretrained(args.model)
