@@ -41,6 +41,26 @@ def load_swb(path: str | None, name: str = "branching_sprites", *, image_size: i
     return None
 
 
+def is_model_file(name_or_path: str) -> bool:
+    """Whether a ``--model`` argument names a model file (else a shipped checkpoint's name)."""
+    return Path(name_or_path).is_file()
+
+
+def model_stem(name_or_path: str) -> str:
+    """A ``--model`` argument as it appears in cache and result names: a file's stem, or the name."""
+    return Path(name_or_path).stem if is_model_file(name_or_path) else name_or_path
+
+
+def load_named_swb(name_or_path: str) -> SWBWorldModel:
+    """A ``--model`` argument's world model: a model file (``SWBWorldModel.save``) or a shipped name."""
+    return SWBWorldModel.load(name_or_path) if is_model_file(name_or_path) else SWBWorldModel.from_pretrained(name_or_path)
+
+
+def model_source(name_or_path: str) -> str:
+    """What a belief cache records as its model: the file, or ``pretrained:NAME``."""
+    return str(name_or_path) if is_model_file(name_or_path) else f"pretrained:{name_or_path}"
+
+
 class AESMCRow:
     """An AESMC model with its position probe, evaluated through the probe's read-out."""
 

@@ -54,7 +54,17 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _belief import RESULTS, ROOT, pyplot, save_figure, write  # noqa: E402
+from _belief import (  # noqa: E402
+    RESULTS,
+    ROOT,
+    is_model_file,
+    load_named_swb,
+    model_source,
+    model_stem,
+    pyplot,
+    save_figure,
+    write,
+)
 
 EXAMPLES = ROOT / "examples"
 
@@ -93,7 +103,7 @@ def grid(args) -> list[dict]:
     if "lstm" in args.rows and args.algo == "a2c":  # the pixel LSTM recipe is A2C's (examples/ppo.py has none)
         rows.append({"label": "lstm", "script": "a2c.py", "overrides": ["agent.input=lstm"], "cache": "truth"})
     if "swb" in args.rows:
-        source = (f"world_model.checkpoint={Path(args.model).resolve()}" if Path(args.model).is_file()
+        source = (f"world_model.checkpoint={Path(args.model).resolve()}" if is_model_file(args.model)
                   else f"world_model.pretrained={args.model}")
         rows += [{"label": f"SWB K={k}", "script": f"{args.algo}.py", "cache": ("swb", k),
                   "overrides": [source, f"world_model.num_particles={k}"]}
@@ -123,16 +133,7 @@ def cache_path(run: dict, args) -> Path | None:
 
 def model_name(args) -> str:
     """The SWB rows' model in cache names: a shipped name, or a model file's stem."""
-    if args.quick:
-        return "tiny_random"
-    return Path(args.model).stem if Path(args.model).is_file() else args.model
-
-
-def load_swb(name: str):
-    """A shipped world model by name, or a model file (``SWBWorldModel.save``)."""
-    from torchrl_swb import SWBWorldModel
-
-    return SWBWorldModel.load(name) if Path(name).is_file() else SWBWorldModel.from_pretrained(name)
+    return "tiny_random" if args.quick else model_stem(args.model)
 
 
 def ensure_caches(runs: list[dict], args) -> None:
@@ -156,14 +157,13 @@ def ensure_caches(runs: list[dict], args) -> None:
             from torchrl_swb import SWBConfig, SWBWorldModel
 
             k = run["cache"][1]
-            model = SWBWorldModel(SWBConfig.tiny()) if args.quick else load_swb(args.model)
+            model = SWBWorldModel(SWBConfig.tiny()) if args.quick else load_named_swb(args.model)
         t0 = time.time()
         torch.set_num_threads(args.threads)
         record_belief_cache(path, model, num_episodes=args.cache_episodes, num_particles=k or 1,
                             observable=run["observable"], seed=100, num_envs=8, max_steps=args.max_steps,
                             pixels=run["cache"] == "truth", overwrite=True, progress=not args.quick,
-                            model_name=None if model is None or args.quick else
-                            (str(args.model) if Path(args.model).is_file() else f"pretrained:{args.model}"))
+                            model_name=None if model is None or args.quick else model_source(args.model))
         print(f"cache {path}: {args.cache_episodes} episodes in {time.time() - t0:.0f} s", flush=True)
 
 

@@ -36,7 +36,7 @@ import torch
 from torch import nn
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _belief import RESULTS, ROOT, write  # noqa: E402
+from _belief import RESULTS, ROOT, load_named_swb, model_source, model_stem, write  # noqa: E402
 
 from torchrl_swb import SWBConfig, SWBWorldModel, keys  # noqa: E402
 from torchrl_swb.agent import BeliefEncoder  # noqa: E402
@@ -140,12 +140,8 @@ def main() -> None:
     if args.quick:
         args.ks, args.cache_episodes, args.iterations, max_steps = [2], 10, 20, 20
     kinds = {"both": (False, True), "partial": (False,), "full": (True,)}[args.observability]
-    is_file = Path(args.model).is_file()
-    if args.quick:
-        model = SWBWorldModel(SWBConfig.tiny())
-    else:
-        model = SWBWorldModel.load(args.model) if is_file else SWBWorldModel.from_pretrained(args.model)
-    name = "tiny_random" if args.quick else Path(args.model).stem if is_file else args.model
+    model = SWBWorldModel(SWBConfig.tiny()) if args.quick else load_named_swb(args.model)
+    name = "tiny_random" if args.quick else model_stem(args.model)
     rows = {}
     for observable in kinds:
         obs = "full" if observable else "partial"
@@ -155,8 +151,7 @@ def main() -> None:
                 record_belief_cache(path, None if k is None else model, num_episodes=args.cache_episodes,
                                     num_particles=k or 1, observable=observable, seed=100, num_envs=8,
                                     max_steps=max_steps, pixels=k is None, overwrite=True, progress=not args.quick,
-                                    model_name=None if k is None or args.quick else
-                                    (args.model if is_file else f"pretrained:{args.model}"))
+                                    model_name=None if k is None or args.quick else model_source(args.model))
             data = load_belief_cache(path)[: args.cache_episodes]
             if not args.quick:
                 data = data.exclude("pixels").clone()  # in RAM: the probe samples steps at random

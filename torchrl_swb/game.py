@@ -165,6 +165,32 @@ class UniformRandomPolicy(TensorDictModuleBase):
 
 
 # ------------------------------------------------------------------- the posterior of the frames
+def read_branch_bits(x, y) -> np.ndarray:
+    """The branch signs a sprite's position shows: ``[..., 3]`` int, 1 down, 0 up, -1 not shown (a split
+    not crossed yet on this pass, or crossed too recently for its height offset to exceed 1e-3).
+    ``x``, ``y`` ``[...]``: positions on the game's lanes. Each split's offset is larger than the sum
+    of the later ones', so the signs are read in order from the height.
+
+    Example:
+        >>> from torchrl_swb.envs.branching_sprites import lane_y
+        >>> x = np.array([-0.8, 0.1, 0.9])
+        >>> read_branch_bits(x, lane_y(x, np.tile([1.0, -1.0, 1.0], (3, 1)))).tolist()
+        [[-1, -1, -1], [1, 0, -1], [1, 0, 1]]
+    """
+    from .envs.branching_sprites import LANE_OFFSETS, RAMP, SPLIT_X
+
+    x, y = np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64)
+    ramp = np.clip((x[..., None] - SPLIT_X) / RAMP, 0.0, 1.0)  # [..., 3]
+    bits, residual = np.full(x.shape + (3,), -1), y.copy()
+    for i in range(3):
+        part = LANE_OFFSETS[i] * ramp[..., i]
+        shown = part > 1e-3
+        b = np.where(residual > 0, 1, 0)
+        bits[..., i] = np.where(shown, b, -1)
+        residual = residual - np.where(shown, np.where(b == 1, part, -part), 0.0)
+    return bits
+
+
 def posterior_action_values(position, visible, present, sign) -> np.ndarray:
     """Every action's expected reward given the frames seen so far, under the game's own rules: the
     ceiling of any belief of the partially observable game (a perfect tracker that knows the world).
@@ -202,7 +228,7 @@ def posterior_action_values(position, visible, present, sign) -> np.ndarray:
         >>> v[8].round(2).tolist() == [0, 0, 0, 0, 0, 0, 1.0, 0, 0]  # step 8: sign +1, edge 5 (action 6)
         True
     """
-    from .envs.branching_sprites import LANE_OFFSETS, NUM_EDGES, RAMP, SPEED, SPLIT_X
+    from .envs.branching_sprites import NUM_EDGES, SPEED, SPLIT_X
 
     position = np.asarray(position, dtype=np.float64)
     visible, present = np.asarray(visible, dtype=bool), np.asarray(present, dtype=bool)
@@ -238,16 +264,8 @@ def posterior_action_values(position, visible, present, sign) -> np.ndarray:
         if seen.any():
             match = hyp[None, None, :, :, t] == np.sign(sgn[:, t])[..., None, None]  # [B, J, 5, 2]
             consistent = np.where(seen[..., None, None], consistent & match, consistent)
-            x, y = pos[:, t, :, 0], pos[:, t, :, 1]
-            ramp = np.clip((x[..., None] - SPLIT_X) / RAMP, 0.0, 1.0)  # [B, J, 3]
-            known, residual = np.full((B, J, 3), -1), y.copy()
-            for i in range(3):
-                part = LANE_OFFSETS[i] * ramp[..., i]
-                ok = part > 1e-3  # the split's offset is readable
-                b = np.where(residual > 0, 1, 0)
-                known[..., i] = np.where(ok, b, -1)
-                residual = residual - np.where(ok, np.where(b == 1, part, -part), 0.0)
-            bits = np.where(seen[..., None], known, bits)
+            x = pos[:, t, :, 0]
+            bits = np.where(seen[..., None], read_branch_bits(x, pos[:, t, :, 1]), bits)
             last_x = np.where(seen, x, last_x)
             last_t = np.where(seen, t, last_t)
         hidden = ~vis[:, t] & (last_t >= 0)

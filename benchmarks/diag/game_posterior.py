@@ -16,12 +16,13 @@ import itertools
 import numpy as np
 import torch
 
-from torchrl_swb.envs.branching_sprites import LANE_OFFSETS, RAMP, SPEED, SPLIT_X, lane_y
+from torchrl_swb.envs.branching_sprites import SPEED, lane_y
 from torchrl_swb.game import (
     ORACLE,
     ORACLE_FEATURES_PER_SPRITE,
     load_belief_cache,
     posterior_action_values,
+    read_branch_bits,
     truth_episodes,
 )
 
@@ -56,12 +57,8 @@ def posterior_mass(pos: np.ndarray, vis: np.ndarray) -> dict:
         for t in range(T):
             if vis[e, t, j]:
                 last, (x0, y0) = t, pos[e, t, j]
-                ramp, known, rest = np.clip((x0 - SPLIT_X) / RAMP, 0, 1), np.zeros(3), y0
-                for i in range(3):
-                    part = LANE_OFFSETS[i] * ramp[i]
-                    if part > 1e-3:
-                        known[i] = 1.0 if rest > 0 else -1.0
-                        rest -= known[i] * part
+                bits = read_branch_bits(x0, y0)
+                known = np.where(bits < 0, 0.0, 2.0 * bits - 1.0)  # +1 down, -1 up, 0 not shown
                 continue
             if last < 0:
                 continue

@@ -23,9 +23,10 @@ from tensordict.nn import TensorDictModuleBase
 
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT / "benchmarks"))
+from _belief import load_named_swb, model_stem  # noqa: E402
 from rl_probe import probe  # noqa: E402
 
-from torchrl_swb import SWBWorldModel, keys  # noqa: E402
+from torchrl_swb import keys  # noqa: E402
 from torchrl_swb.game import ACTION_REWARDS, ORACLE, greedy_posterior_rewards, load_belief_cache, make_game_env  # noqa: E402
 
 
@@ -80,9 +81,7 @@ def main() -> None:
     if args.gather is not None:
         return gather(args.gather, args.out)
     torch.set_num_threads(args.threads)
-    is_file = Path(args.model).is_file()
-    model = SWBWorldModel.load(args.model) if is_file else SWBWorldModel.from_pretrained(args.model)
-    name = Path(args.model).stem if is_file else args.model
+    model, name = load_named_swb(args.model), model_stem(args.model)
     data = load_belief_cache(Path(args.cache_dir) / f"{name}_K{args.k}_partial")[:400].exclude("pixels").clone()
     keep = {}
     row = probe(data, "belief", model.config, iterations=3000, batch_size=256, lr=1e-3, seed=args.seed,
